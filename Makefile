@@ -1,0 +1,119 @@
+# hiflpc_ros: two-command set-up.
+#   make demo   - set up (first time only) and run the demo
+#   make test   - set up (first time only) and run the test suite
+# `make setup` is idempotent: stamp files make a second run a no-op, and the
+# colcon install space is rebuilt only when the package's sources change.
+
+SHELL := /bin/bash
+
+# Interpreter used to create the venv (the ROS 2 wheels are cp311).
+PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
+VENV   ?= .venv
+VPY    := $(VENV)/bin/python
+VPIP   := $(VPY) -m pip
+COLCON := $(VENV)/bin/colcon
+
+PKG          := hiflpc_ros
+BUILD_BASE   := build
+INSTALL_BASE := install
+LOG_BASE     := log
+PKG_PREFIX   := $(INSTALL_BASE)/$(PKG)
+EXES         := plant controller recorder hiflpc
+
+# Stamps live inside the directories they describe, so deleting .venv or
+# install/ by hand also invalidates them.
+DEPS_STAMP     := $(VENV)/.hiflpc-deps.stamp
+EDITABLE_STAMP := $(VENV)/.hiflpc-editable.stamp
+COLCON_STAMP   := $(INSTALL_BASE)/.hiflpc-colcon.stamp
+SOURCES_LIST   := $(VENV)/.hiflpc-sources.list
+
+# Everything colcon copies into the install space.
+PKG_SOURCES := $(shell find $(PKG) config resource -type f \
+                 ! -path '*/__pycache__/*' ! -name '*.py[co]' 2>/dev/null | LC_ALL=C sort) \
+               setup.py setup.cfg package.xml
+
+PYTEST_ARGS ?=
+# ROS_DOMAIN_ID for `make test`: random-ish per run (1..101) unless given.
+TEST_ROS_DOMAIN_ID ?=
+
+# The venv is the only ROS underlay: do not let a sourced ROS install or a
+# parent process of another venv leak into builds and tests. The wheels'
+# bootstrapper re-executes Python once to set LD_LIBRARY_PATH unless
+# _ROS_WHEELS_BOOTSTRAP_COMPLETE is set, so an inherited one must go.
+unexport PYTHONPATH AMENT_PREFIX_PATH COLCON_PREFIX_PATH _ROS_WHEELS_BOOTSTRAP_COMPLETE
+
+.PHONY: all setup test demo bench clean distclean constraints FORCE
+.DEFAULT_GOAL := setup
+
+all: setup
+
+setup: $(COLCON_STAMP)
+
+# 1. venv + pinned dependencies
+$(DEPS_STAMP): requirements.txt constraints.txt
+	@test -x $(VPY) || { echo "creating $(VENV) with $(PYTHON)"; $(PYTHON) -m venv $(VENV); }
+	@$(VPY) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "hiflpc_ros needs Python 3.11 (the ROS 2 wheels are cp311); remove $(VENV) and set PYTHON=python3.11")'
+	$(VPIP) install --disable-pip-version-check -q -r requirements.txt -c constraints.txt
+	@touch $@
+
+# 2. editable install: `hiflpc` in .venv/bin and `import hiflpc_ros` use the work tree
+$(EDITABLE_STAMP): $(DEPS_STAMP) setup.py setup.cfg package.xml
+	$(VPIP) install --disable-pip-version-check -q --no-deps -e .
+	@touch $@
+
+# List of source files; rewritten only when a file is added or removed, so
+# that a deletion also triggers a clean rebuild of the install space.
+$(SOURCES_LIST): FORCE
+	@mkdir -p $(@D)
+	@printf '%s\n' $(PKG_SOURCES) > $@.tmp
+	@if cmp -s $@.tmp $@; then rm -f $@.tmp; else mv -f $@.tmp $@; fi
+
+# 3. colcon install space, the one `ros2 run hiflpc_ros <exe>` would use
+$(COLCON_STAMP): $(EDITABLE_STAMP) $(SOURCES_LIST) $(PKG_SOURCES)
+	@$(COLCON) list --base-paths . | grep -q "^$(PKG)[[:space:]].*(ros\.ament_python)$$" \
+	  || { echo "colcon does not identify $(PKG) as ros.ament_python:"; $(COLCON) list --base-paths .; exit 1; }
+	rm -rf $(BUILD_BASE)/$(PKG) $(PKG_PREFIX)
+	$(COLCON) --log-base $(LOG_BASE) build --base-paths . \
+	  --build-base $(BUILD_BASE) --install-base $(INSTALL_BASE) \
+	  --event-handlers console_direct- \
+	  || { cat $(LOG_BASE)/latest_build/$(PKG)/stdout_stderr.log; exit 1; }
+	@for exe in $(EXES); do \
+	  test -x $(PKG_PREFIX)/lib/$(PKG)/$$exe || { echo "missing $(PKG_PREFIX)/lib/$(PKG)/$$exe"; exit 1; }; \
+	done
+	@test -f $(PKG_PREFIX)/share/ament_index/resource_index/packages/$(PKG) \
+	  || { echo "missing ament index marker in $(PKG_PREFIX)"; exit 1; }
+	@touch $@
+
+test: setup
+	@domain="$(TEST_ROS_DOMAIN_ID)"; domain="$${domain:-$$(( $$$$ % 101 + 1 ))}"; \
+	echo "ROS_DOMAIN_ID=$$domain ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST"; \
+	ROS_DOMAIN_ID=$$domain ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST \
+	  $(VPY) -m pytest -q $(PYTEST_ARGS) test
+
+demo: setup
+	$(VENV)/bin/hiflpc demo
+
+bench: setup
+	$(VPY) -m hiflpc_ros.bench
+
+# Regenerate constraints.txt from a fresh throwaway venv built from
+# requirements.txt alone (needs network access to the package index).
+constraints:
+	@tmp=$$(mktemp -d); trap 'rm -rf "$$tmp"' EXIT; \
+	$(PYTHON) -m venv "$$tmp/venv" && \
+	"$$tmp/venv/bin/python" -m pip install --disable-pip-version-check -q -r requirements.txt && \
+	{ echo "# Full freeze of a venv built with: pip install -r requirements.txt"; \
+	  echo "# (Python 3.11, x86_64 Linux). Used as: pip install -r requirements.txt -c constraints.txt"; \
+	  echo "# Regenerate: make constraints"; \
+	  "$$tmp/venv/bin/python" -m pip freeze --all --exclude pip | LC_ALL=C sort -f; } > constraints.txt.new && \
+	mv constraints.txt.new constraints.txt && echo "constraints.txt regenerated"
+
+# Keeps .venv (and the editable install's *.egg-info); `distclean` removes both.
+clean:
+	rm -rf $(BUILD_BASE) $(INSTALL_BASE) $(LOG_BASE) .pytest_cache
+	find . -name __pycache__ -type d -not -path './$(VENV)/*' -prune -exec rm -rf {} +
+
+distclean: clean
+	rm -rf $(VENV) *.egg-info
+
+FORCE:
