@@ -5,8 +5,8 @@
   <version>0.1.0</version>
   <description>
     ROS 2 emulator of the propane high-inertance free-liquid-piston compressor
-    (HIFLPC, Willhite 2010, Vanderbilt): a plant node publishing chamber
-    pressures at 10 kHz, a controller mirroring the Real-Time Workshop diagram,
+    (HIFLPC, Willhite 2010, Vanderbilt): a plant node publishing pressures
+    at 10 kHz, a controller mirroring the Real-Time Workshop diagram,
     rosbag recording and sim-to-real gap diagnosis.
   </description>
   <maintainer email="hiflpc-maintainers@example.com">HIFLPC maintainers</maintainer>
