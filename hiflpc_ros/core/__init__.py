@@ -1,0 +1,1 @@
+"""ROS-free numerical core of hiflpc_ros: channels, config, model kernel, sensors, analysis."""

@@ -1,0 +1,536 @@
+"""The compiled hot path: right-hand side of the HIFLPC model and its integrator.
+
+Numba-compiled, SI units, no Python objects. `rhs` is the model (ch. 5 Eq 13-38, ch. 6 Eq 20);
+`advance` integrates it over whole 1e-4 s samples with an adaptive two-stage Rosenbrock-W
+method (ROS2, Verwer et al. 1999) whose W-matrix is the analytic diagonal of the Jacobian:
+
+    (I - g h D) k1 = f(y_n)
+    (I - g h D) k2 = f(y_n + h k1) - 2 k1,        g = 1 + 1/sqrt(2)
+    y_{n+1} = y_n + h (3/2 k1 + 1/2 k2)
+
+ROS2 is second order for *any* matrix D (a W-method), so D only has to capture the stiff modes
+for stability: here those are the small chambers' pressures relaxing through orifices (the
+sqrt(dP) flow law near equal pressures, the 20 mm^3 end volume with the pump valve open) and
+the combustion poles. The embedded estimate is the linearly implicit Euler solution y_n + h k1.
+Samples between steps come from cubic Hermite interpolation; commands change only at sample
+instants, where a step always ends. End stops (piston, pump check valve) are projections with
+the seed's restitution coefficients.
+
+State, command and output indices come from `channels`; parameter indices are below.
+"""
+import math
+
+import numpy as np
+from numba import njit
+
+from .channels import C, O, S, N_OUTPUTS, N_STATES, FIRST_ACCUMULATOR, SAMPLE_DT_S
+
+# --- kernel parameter vector (filled by model.pack_params) -----------------------------------
+KPARAMS = (
+    "p_atm", "t_amb", "cp", "gam", "r_air", "r_prop", "gam_prop", "lhv", "afr",
+    "c1_air", "c2_air", "pcr_air", "psi_lam_air", "c1_prop", "c2_prop", "pcr_prop",
+    "psi_lam_prop", "r_lam",
+    "inert", "fric", "dia_damp", "resti", "resid_q",
+    "kc3", "kc2", "kc1", "kc0",
+    "v_comb_min", "v_comp_min", "v_sum", "v_res",
+    "cd", "zeta_v", "a_air", "wn_air", "a_fuel", "wn_fuel", "a_exh", "wn_exh",
+    "a_int", "wn_int", "int_band", "a_bfv", "wn_bfv", "flap_crack", "flap_full",
+    "ck_m", "ck_k", "ck_b", "ck_r", "ck_a", "ck_av", "ck_x0", "ck_xmax", "ck_e", "ck_leak",
+    "comb_k", "comb_a", "comb_zeta", "c_hr", "wall_h",
+    "res_h", "res_leak", "buf_v", "buf_supply",
+    "rtol", "h_max",
+)
+K = {n: i for i, n in enumerate(KPARAMS)}
+N_KPARAMS = len(KPARAMS)
+
+# Inputs seen by the kernel: the command channels plus the internal ignition trigger.
+U_IGNITE = len(C)
+N_INPUTS = len(C) + 1
+
+# Named indices as module constants (numba freezes globals at compile time).
+P_ATM, T_AMB, CP, GAM, R_AIR, R_PROP, GAM_PROP, LHV, AFR = (K[n] for n in KPARAMS[:9])
+C1_AIR, C2_AIR, PCR_AIR, PSI_LAM_AIR = K["c1_air"], K["c2_air"], K["pcr_air"], K["psi_lam_air"]
+C1_PROP, C2_PROP, PCR_PROP, PSI_LAM_PROP = (K["c1_prop"], K["c2_prop"], K["pcr_prop"],
+                                            K["psi_lam_prop"])
+R_LAM, INERT, FRIC, DIA_DAMP, RESTI, RESID_Q = (K[n] for n in
+                                                ("r_lam", "inert", "fric", "dia_damp",
+                                                 "resti", "resid_q"))
+KC3, KC2, KC1, KC0 = K["kc3"], K["kc2"], K["kc1"], K["kc0"]
+V_COMB_MIN, V_COMP_MIN, V_SUM, V_RES = (K["v_comb_min"], K["v_comp_min"], K["v_sum"],
+                                        K["v_res"])
+CD, ZETA_V = K["cd"], K["zeta_v"]
+A_AIR, WN_AIR, A_FUEL, WN_FUEL, A_EXH, WN_EXH = (K[n] for n in
+                                                 ("a_air", "wn_air", "a_fuel", "wn_fuel",
+                                                  "a_exh", "wn_exh"))
+A_INT, WN_INT, INT_BAND, A_BFV, WN_BFV = (K[n] for n in
+                                          ("a_int", "wn_int", "int_band", "a_bfv", "wn_bfv"))
+FLAP_CRACK, FLAP_FULL = K["flap_crack"], K["flap_full"]
+CK_M, CK_K, CK_B, CK_R, CK_A, CK_AV, CK_X0, CK_XMAX, CK_E, CK_LEAK = (
+    K[n] for n in ("ck_m", "ck_k", "ck_b", "ck_r", "ck_a", "ck_av", "ck_x0", "ck_xmax",
+                   "ck_e", "ck_leak"))
+COMB_K, COMB_A, COMB_ZETA, C_HR, WALL_H = (K[n] for n in
+                                           ("comb_k", "comb_a", "comb_zeta", "c_hr", "wall_h"))
+RES_H, RES_LEAK, BUF_V, BUF_SUPPLY = K["res_h"], K["res_leak"], K["buf_v"], K["buf_supply"]
+RTOL, H_MAX = K["rtol"], K["h_max"]
+
+# state indices
+PC, MC, MFC, MPC = S["p_comb_pa"], S["m_comb_kg"], S["m_fuel_comb_kg"], S["m_prod_comb_kg"]
+PP, MP, PR, MR, PB = S["p_comp_pa"], S["m_comp_kg"], S["p_res_pa"], S["m_res_kg"], S["p_buf_pa"]
+VC, Q, XK, VK = S["v_comb_m3"], S["q_m3_s"], S["x_check_m"], S["v_check_m_s"]
+AA, DAA, AF, DAF = S["a_air"], S["da_air_1_s"], S["a_fuel"], S["da_fuel_1_s"]
+AX, DAX, AI, DAI = S["a_exh"], S["da_exh_1_s"], S["a_int"], S["da_int_1_s"]
+AB, DAB, E1, E2 = S["a_bfv"], S["da_bfv_1_s"], S["e_unburnt_j"], S["e_flame_j"]
+ACC_QC, ACC_QR, ACC_QW, ACC_WD = (S["acc_q_comb_j"], S["acc_q_res_loss_j"],
+                                  S["acc_q_wall_loss_j"], S["acc_w_diss_j"])
+ACC_HX, ACC_HI, ACC_HR, ACC_HF = (S["acc_h_comb_out_j"], S["acc_h_comp_in_j"],
+                                  S["acc_h_res_out_j"], S["acc_h_fuel_in_j"])
+ACC_MF, ACC_MA, ACC_MP, ACC_MX = (S["acc_m_fuel_in_kg"], S["acc_m_air_in_kg"],
+                                  S["acc_m_pumped_kg"], S["acc_m_exh_kg"])
+ACC_MI, ACC_MR, ACC_MB = S["acc_m_intake_kg"], S["acc_m_res_out_kg"], S["acc_m_buf_fill_kg"]
+
+# output indices
+O_P_COMB_PA = O["p_comb_pa"]
+O_P_COMP_PA = O["p_comp_pa"]
+O_P_RES_PA = O["p_res_pa"]
+O_P_BUF_PA = O["p_buf_pa"]
+O_V_COMB_M3 = O["v_comb_m3"]
+O_V_COMP_M3 = O["v_comp_m3"]
+O_Q_M3_S = O["q_m3_s"]
+O_X_CHECK_M = O["x_check_m"]
+O_T_COMB_K = O["t_comb_k"]
+O_T_COMP_K = O["t_comp_k"]
+O_T_RES_K = O["t_res_k"]
+O_QDOT_COMB_W = O["qdot_comb_w"]
+O_A_AIR = O["a_air"]
+O_A_FUEL = O["a_fuel"]
+O_A_EXH = O["a_exh"]
+O_A_INT = O["a_int"]
+O_M_FUEL_IN_KG = O["m_fuel_in_kg"]
+O_E_RELEASE_J = O["e_release_j"]
+
+# command indices
+U_SPARK, U_AIR, U_FUEL, U_EXH, U_BFV, U_DRAW = (C["spark"], C["air_inj"], C["fuel_inj"],
+                                                C["exhaust"], C["buf_valve"], C["draw_kg_s"])
+
+# error-control absolute tolerances per state (SI); accumulators are not error-controlled
+ATOL = np.zeros(N_STATES)
+for _name, _tol in (("p_comb_pa", 10.0), ("m_comb_kg", 1e-10), ("m_fuel_comb_kg", 1e-11),
+                    ("m_prod_comb_kg", 1e-10), ("p_comp_pa", 10.0), ("m_comp_kg", 1e-10),
+                    ("p_res_pa", 10.0), ("m_res_kg", 1e-9), ("p_buf_pa", 10.0),
+                    ("v_comb_m3", 1e-9), ("q_m3_s", 1e-6), ("x_check_m", 1e-6),
+                    ("v_check_m_s", 1e-4), ("a_air", 1e-4), ("da_air_1_s", 0.1),
+                    ("a_fuel", 1e-4), ("da_fuel_1_s", 0.1), ("a_exh", 1e-4),
+                    ("da_exh_1_s", 0.1), ("a_int", 1e-4), ("da_int_1_s", 0.1),
+                    ("a_bfv", 1e-4), ("da_bfv_1_s", 0.1), ("e_unburnt_j", 1e-3),
+                    ("e_flame_j", 1e-3)):
+    ATOL[S[_name]] = _tol
+N_CTRL = FIRST_ACCUMULATOR  # states 0..N_CTRL-1 are error-controlled
+
+
+@njit(cache=True, inline="always")
+def _clip01(x):
+    return 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
+
+
+@njit(cache=True)
+def orifice(cda, p1, t1, p2, t2, gam, c1, c2, pcr, psi_lam, r_lam):
+    """Isentropic orifice mass flow from side 1 to side 2 (Eq 30-31, Richer & Hurmuzlu).
+
+    Returns (mdot, d mdot/d p1, d mdot/d p2); negative mdot flows from 2 to 1. Above the
+    pressure ratio `r_lam` the flow is blended linearly to zero at equal pressures, which keeps
+    the slope finite (the sqrt law has an infinite one there).
+    """
+    if cda <= 0.0:
+        return 0.0, 0.0, 0.0
+    if p1 >= p2:
+        pu, tu, pd, sgn = p1, t1, p2, 1.0
+    else:
+        pu, tu, pd, sgn = p2, t2, p1, -1.0
+    if pu <= 0.0 or tu <= 0.0:
+        return 0.0, 0.0, 0.0
+    r = pd / pu
+    kk = cda / math.sqrt(tu)
+    if r <= pcr:  # choked
+        m = kk * c1 * pu
+        dmu = kk * c1
+        dmd = 0.0
+    elif r < r_lam:  # subsonic
+        a = r ** (1.0 / gam)
+        b = r ** ((gam - 1.0) / gam)
+        s = math.sqrt(1.0 - b)
+        psi = a * s
+        dpsi = a * s / (gam * r) - a * b * (gam - 1.0) / (gam * r) / (2.0 * s)
+        m = kk * c2 * pu * psi
+        dmd = kk * c2 * dpsi
+        dmu = kk * c2 * (psi - r * dpsi)
+    else:  # laminar blend
+        kl = kk * c2 * psi_lam / (1.0 - r_lam)
+        m = kl * (pu - pd)
+        dmu = kl
+        dmd = -kl
+    if sgn > 0.0:
+        return m, dmu, dmd
+    return -m, -dmd, -dmu
+
+
+@njit(cache=True, inline="always")
+def flap(dp, crack, full):
+    """Injector check-flap effective-area factor (Eq 34-36): 0 below cracking, linear, 1."""
+    if dp <= crack:
+        return 0.0
+    if dp >= full:
+        return 1.0
+    return (dp - crack) / (full - crack)
+
+
+@njit(cache=True, inline="always")
+def diaphragm_pressure(dv, p):
+    """Pressure held by the two diaphragms at displacement dv [m^3] (Eq 33, P = K_tot dV)."""
+    x = dv * 1e9  # mm^3, the units of the Eq 33 fit
+    k = ((p[KC3] * x + p[KC2]) * x + p[KC1]) * x + p[KC0]  # kPa/mm^3, already x2 and scaled
+    return 1e3 * k * x
+
+
+@njit(cache=True)
+def diaphragm_energy(dv, p):
+    """Energy stored in the diaphragms at displacement dv [J]: integral of P dV."""
+    x = dv * 1e9
+    e = p[KC3] * x ** 5 / 5.0 + p[KC2] * x ** 4 / 4.0 + p[KC1] * x ** 3 / 3.0 + p[KC0] * x ** 2 / 2.0
+    return e * 1e-6  # kPa mm^3 = 1e-6 J
+
+
+@njit(cache=True)
+def temperatures(y, p):
+    """Gas temperatures of the three control volumes (Eq 19-21: T = P V / (m R))."""
+    vc = y[VC]
+    vp = p[V_SUM] - vc
+    tc = y[PC] * vc / (max(y[MC], 1e-15) * p[R_AIR])
+    tp = y[PP] * vp / (max(y[MP], 1e-15) * p[R_AIR])
+    tr = y[PR] * p[V_RES] / (max(y[MR], 1e-15) * p[R_AIR])
+    return tc, tp, tr
+
+
+@njit(cache=True, inline="always")
+def _valve(y, dy, ia, ida, u, wn, zeta):
+    """Second-order valve opening (Eq 32): a/u = wn^2 / (s^2 + 2 zeta wn s + wn^2)."""
+    dy[ia] = y[ida]
+    dy[ida] = wn * wn * (u - y[ia]) - 2.0 * zeta * wn * y[ida]
+
+
+@njit(cache=True)
+def combustion_poles(tc, p):
+    """The two real poles of Eq 28 with the Arrhenius-like rate of Eq 29, wc = K exp(-A/T)."""
+    wc = p[COMB_K] * math.exp(-p[COMB_A] / max(tc, 1.0))
+    z = p[COMB_ZETA]
+    root = math.sqrt(max(z * z - 1.0, 0.0))
+    return wc * (z - root), wc * (z + root)
+
+
+@njit(cache=True)
+def rhs(y, u, p, dy, dg):
+    """dy = f(y, u); dg = the diagonal of df/dy used as the W-matrix (stiff terms only)."""
+    gm1 = p[GAM] - 1.0
+    cp = p[CP]
+    p_atm = p[P_ATM]
+    t_amb = p[T_AMB]
+    vc = y[VC]
+    vp = p[V_SUM] - vc
+    tc, tp, tr = temperatures(y, p)
+    pc, pp, pr, pb = y[PC], y[PP], y[PR], y[PB]
+    q = y[Q]
+    ga, gp, gc, gl = p[GAM], p[C1_AIR], p[C2_AIR], p[PCR_AIR]
+    psa, rl = p[PSI_LAM_AIR], p[R_LAM]
+
+    # --- orifice flows (Eq 30-31), valve areas (Eq 32), injector flaps (Eq 34-36) ----------
+    cda = p[CD] * p[A_AIR] * _clip01(y[AA]) * flap(pr - pc, p[FLAP_CRACK], p[FLAP_FULL])
+    m_air, dair_r, dair_c = orifice(cda, pr, tr, pc, tc, ga, gp, gc, gl, psa, rl)
+    cda = p[CD] * p[A_FUEL] * _clip01(y[AF]) * flap(pb - pc, p[FLAP_CRACK], p[FLAP_FULL])
+    m_fuel, dfu_b, dfu_c = orifice(cda, pb, t_amb, pc, tc, p[GAM_PROP], p[C1_PROP], p[C2_PROP],
+                                   p[PCR_PROP], p[PSI_LAM_PROP], rl)
+    cda = p[CD] * p[A_EXH] * _clip01(y[AX])
+    m_exh, dexh_c, _ = orifice(cda, pc, tc, p_atm, t_amb, ga, gp, gc, gl, psa, rl)
+    cda = p[CD] * p[A_INT] * _clip01(y[AI])
+    m_int, _, dint_p = orifice(cda, p_atm, t_amb, pp, tp, ga, gp, gc, gl, psa, rl)
+    x = y[XK]
+    a_ck = min(2.0 * math.pi * p[CK_R] * max(x, 0.0), p[CK_AV])
+    cda = p[CD] * (a_ck + p[CK_LEAK])
+    m_pump, dpu_p, dpu_r = orifice(cda, pp, tp, pr, tr, ga, gp, gc, gl, psa, rl)
+    cda = p[CD] * p[RES_LEAK]
+    m_leak, dlk_r, _ = orifice(cda, pr, tr, p_atm, t_amb, ga, gp, gc, gl, psa, rl)
+    cda = p[CD] * p[A_BFV] * _clip01(y[AB])
+    m_fill, _, dfi_b = orifice(cda, p[BUF_SUPPLY], t_amb, pb, t_amb, p[GAM_PROP], p[C1_PROP],
+                               p[C2_PROP], p[PCR_PROP], p[PSI_LAM_PROP], rl)
+    # the robot's draw: a mass-flow sink, fading out as the reservoir nears atmospheric
+    m_draw = max(u[U_DRAW], 0.0) * _clip01((pr - p_atm) / 5e3)
+
+    # enthalpy flows, at the upstream temperature
+    h_air = m_air * cp * (tr if m_air > 0.0 else tc)
+    h_fuel = m_fuel * cp * t_amb if m_fuel > 0.0 else m_fuel * cp * tc
+    h_exh = m_exh * cp * (tc if m_exh > 0.0 else t_amb)
+    h_int = m_int * cp * (t_amb if m_int > 0.0 else tp)
+    h_pump = m_pump * cp * (tp if m_pump > 0.0 else tr)
+    h_out_res = (m_draw + m_leak) * cp * tr
+
+    # --- heat: combustion (Eq 28-29 as two first-order stages), wall, reservoir (ch. 6 Eq 20)
+    p1, p2 = combustion_poles(tc, p)
+    q_comb = p2 * y[E2]
+    q_wall = p[WALL_H] * (tc - t_amb)
+    q_res = p[RES_H] * (tr - t_amb)
+
+    # --- control volumes (Eq 13-16, 19-21) ---------------------------------------------------
+    h_c = h_air + h_fuel - h_exh
+    dy[PC] = (gm1 * (h_c + q_comb - q_wall) - p[GAM] * pc * q) / vc
+    dy[MC] = m_air + m_fuel - m_exh
+    mc = max(y[MC], 1e-15)
+    out_c = max(m_exh, 0.0) + max(-m_fuel, 0.0) + max(-m_air, 0.0)
+    dy[MFC] = max(m_fuel, 0.0) - y[MFC] / mc * out_c
+    dy[MPC] = -y[MPC] / mc * out_c
+    dy[PP] = (gm1 * (h_int - h_pump) + p[GAM] * pp * q) / vp
+    dy[MP] = m_int - m_pump
+    dy[PR] = gm1 * (h_pump - h_air - h_out_res - q_res) / p[V_RES]
+    dy[MR] = m_pump - m_air - m_draw - m_leak
+    kb = p[R_PROP] * t_amb / p[BUF_V]
+    dy[PB] = kb * (m_fill - m_fuel)
+
+    # --- liquid piston (Eq 17-18, 33) with its end stops ------------------------------------
+    dv = vc - p[V_COMB_MIN]
+    f = (pc - pp - diaphragm_pressure(dv, p) - p[FRIC] * abs(q) * q - p[DIA_DAMP] * q)
+    if (dv <= 0.0 and q <= 0.0 and f < 0.0) or (vp <= p[V_COMP_MIN] and q >= 0.0 and f > 0.0):
+        f = 0.0  # resting on a stop
+    dy[VC] = q
+    dy[Q] = f / p[INERT]
+
+    # --- pump check valve (Eq 37-38) ----------------------------------------------------------
+    fk = (pp - pr) * p[CK_A] - p[CK_K] * (x + p[CK_X0]) - p[CK_B] * y[VK]
+    if (x <= 0.0 and fk < 0.0 and y[VK] <= 0.0) or (x >= p[CK_XMAX] and fk > 0.0 and y[VK] >= 0.0):
+        fk = 0.0
+    dy[XK] = y[VK]
+    dy[VK] = fk / p[CK_M]
+
+    # --- valves (Eq 32); the intake check valve is commanded by its own pressure difference ---
+    z = p[ZETA_V]
+    _valve(y, dy, AA, DAA, u[U_AIR], p[WN_AIR], z)
+    _valve(y, dy, AF, DAF, u[U_FUEL], p[WN_FUEL], z)
+    _valve(y, dy, AX, DAX, u[U_EXH], p[WN_EXH], z)
+    _valve(y, dy, AI, DAI, _clip01((p_atm - pp) / p[INT_BAND]), p[WN_INT], z)
+    _valve(y, dy, AB, DAB, u[U_BFV], p[WN_BFV], z)
+
+    # --- combustion stages -------------------------------------------------------------------
+    dy[E1] = -p1 * y[E1]
+    dy[E2] = p1 * y[E1] - p2 * y[E2]
+
+    # --- accumulators ------------------------------------------------------------------------
+    dy[ACC_QC] = q_comb
+    dy[ACC_QR] = q_res
+    dy[ACC_QW] = q_wall
+    dy[ACC_WD] = p[FRIC] * abs(q) * q * q + p[DIA_DAMP] * q * q
+    dy[ACC_HX] = h_exh
+    dy[ACC_HI] = h_int
+    dy[ACC_HR] = h_out_res
+    dy[ACC_HF] = h_fuel
+    dy[ACC_MF] = m_fuel
+    dy[ACC_MA] = m_air
+    dy[ACC_MP] = m_pump
+    dy[ACC_MX] = m_exh
+    dy[ACC_MI] = m_int
+    dy[ACC_MR] = m_draw + m_leak
+    dy[ACC_MB] = m_fill
+
+    # --- W-matrix diagonal: d(dP/dt)/dP through the orifices, combustion poles, dampers -------
+    tu_air = tr if m_air > 0.0 else tc
+    tu_fuel = t_amb if m_fuel > 0.0 else tc
+    tu_exh = tc if m_exh > 0.0 else t_amb
+    tu_int = t_amb if m_int > 0.0 else tp
+    tu_pump = tp if m_pump > 0.0 else tr
+    dg[PC] = (gm1 * cp * (tu_air * dair_c + tu_fuel * dfu_c - tu_exh * dexh_c)
+              - p[GAM] * q) / vc
+    dg[PP] = (gm1 * cp * (tu_int * dint_p - tu_pump * dpu_p) + p[GAM] * q) / vp
+    dg[PR] = gm1 * cp * (tu_pump * dpu_r - tu_air * dair_r - tr * dlk_r) / p[V_RES]
+    dg[PB] = kb * (dfi_b - dfu_b)
+    dg[Q] = -(2.0 * p[FRIC] * abs(q) + p[DIA_DAMP]) / p[INERT]
+    dg[VK] = -p[CK_B] / p[CK_M]
+    dg[DAA] = -2.0 * z * p[WN_AIR]
+    dg[DAF] = -2.0 * z * p[WN_FUEL]
+    dg[DAX] = -2.0 * z * p[WN_EXH]
+    dg[DAI] = -2.0 * z * p[WN_INT]
+    dg[DAB] = -2.0 * z * p[WN_BFV]
+    dg[E1] = -p1
+    dg[E2] = -p2
+
+
+@njit(cache=True)
+def outputs(y, p, out):
+    """The per-sample output row (channels.OUTPUTS) from a state vector."""
+    tc, tp, tr = temperatures(y, p)
+    out[O_P_COMB_PA] = y[PC]
+    out[O_P_COMP_PA] = y[PP]
+    out[O_P_RES_PA] = y[PR]
+    out[O_P_BUF_PA] = y[PB]
+    out[O_V_COMB_M3] = y[VC]
+    out[O_V_COMP_M3] = p[V_SUM] - y[VC]
+    out[O_Q_M3_S] = y[Q]
+    out[O_X_CHECK_M] = y[XK]
+    out[O_T_COMB_K] = tc
+    out[O_T_COMP_K] = tp
+    out[O_T_RES_K] = tr
+    out[O_QDOT_COMB_W] = combustion_poles(tc, p)[1] * y[E2]
+    out[O_A_AIR] = y[AA]
+    out[O_A_FUEL] = y[AF]
+    out[O_A_EXH] = y[AX]
+    out[O_A_INT] = y[AI]
+    out[O_M_FUEL_IN_KG] = y[ACC_MF]
+    out[O_E_RELEASE_J] = y[ACC_QC]
+
+
+@njit(cache=True)
+def project_stops(y, p):
+    """End stops as projections with restitution (App. B coefficients); losses are booked."""
+    dv = y[VC] - p[V_COMB_MIN]
+    vmax = p[V_SUM] - p[V_COMP_MIN]
+    if dv < 0.0 or y[VC] > vmax:
+        y[VC] = p[V_COMB_MIN] if dv < 0.0 else vmax
+        q0 = y[Q]
+        if (dv < 0.0 and q0 < 0.0) or (dv >= 0.0 and q0 > 0.0):
+            y[Q] = -p[RESTI] * q0
+            y[ACC_WD] += 0.5 * p[INERT] * (q0 * q0 - y[Q] * y[Q])
+    x = y[XK]
+    if x < 0.0 or x > p[CK_XMAX]:
+        y[XK] = 0.0 if x < 0.0 else p[CK_XMAX]
+        v0 = y[VK]
+        if (x < 0.0 and v0 < 0.0) or (x > 0.0 and v0 > 0.0):
+            y[VK] = -p[CK_E] * v0
+    for i in (AA, AF, AX, AI, AB, E1, E2, MFC, MPC):
+        if y[i] < 0.0:
+            y[i] = 0.0
+
+
+@njit(cache=True)
+def apply_event(y, u, ch, val, p):
+    """A command taking effect at a sample instant. Returns 1 if it ignited a charge."""
+    if ch == U_IGNITE:
+        # Eq 22: E_c = C_Hr H_r m_c; with separate injectors, the burnable mixture is the
+        # propane (or the air, if lean of it) in stoichiometric proportion (README decision).
+        m_air_free = y[MC] - y[MFC] - y[MPC]
+        m_b = min(y[MFC], max(m_air_free, 0.0) / p[AFR])
+        if m_b > 0.0:
+            y[E1] += p[C_HR] * p[LHV] * m_b
+            y[MFC] -= m_b
+            y[MPC] += m_b * (1.0 + p[AFR])
+        return 1
+    prev = u[ch]
+    u[ch] = val
+    # residual piston motion: the piston still moves when a cycle's injection starts
+    if (ch == U_AIR or ch == U_FUEL) and prev == 0.0 and val != 0.0 and p[RESID_Q] > 0.0:
+        other = u[U_FUEL] if ch == U_AIR else u[U_AIR]
+        if other == 0.0:
+            y[Q] += p[RESID_Q]
+    return 0
+
+
+@njit(cache=True)
+def _err_norm(y0, y1, e, rtol):
+    s = 0.0
+    for i in range(N_CTRL):
+        sc = ATOL[i] + rtol * max(abs(y0[i]), abs(y1[i]))
+        r = e[i] / sc
+        s += r * r
+    return math.sqrt(s / N_CTRL)
+
+
+@njit(cache=True)
+def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
+    """Integrate n samples from the current state.
+
+    y: state at sample 0 of this call (updated in place to the state at sample n).
+    u: command levels in force (updated in place). ev_k/ev_ch/ev_val: events at relative sample
+    indices 0..n-1, sorted by index. out[j] / cmd_out[j]: output row and command levels of
+    sample j (commands as applied at that sample). hstate[0]: step size carried between calls.
+    stats: [accepted steps, rejected steps, ignitions] accumulated.
+    """
+    g = 1.0 + 1.0 / math.sqrt(2.0)
+    dt = SAMPLE_DT_S
+    rtol = p[RTOL]
+    hmax = p[H_MAX]
+    nst = N_STATES
+    f0 = np.empty(nst)
+    dg = np.zeros(nst)
+    dtmp = np.zeros(nst)
+    k1 = np.empty(nst)
+    k2 = np.empty(nst)
+    y1 = np.empty(nst)
+    ytmp = np.empty(nst)
+    f1 = np.empty(nst)
+    err = np.empty(nst)
+    yi = np.empty(nst)
+    row = np.empty(out.shape[1])
+    h = hstate[0]
+    e_ptr = 0
+    n_ev = ev_k.shape[0]
+    t = 0.0
+    j = 0  # next sample to emit
+    stop_k = 0  # sample index at which the current integration leg ends
+    at_stop = True  # t == stop_k * dt: commands may change here
+    while True:
+        if at_stop:
+            if stop_k >= n:
+                break
+            outputs(y, p, row)  # the state at this instant, before its events
+            while e_ptr < n_ev and ev_k[e_ptr] == j:
+                stats[2] += apply_event(y, u, ev_ch[e_ptr], ev_val[e_ptr], p)
+                e_ptr += 1
+            out[j, :] = row
+            cmd_out[j, :] = u[:cmd_out.shape[1]]
+            j += 1
+            stop_k = ev_k[e_ptr] if e_ptr < n_ev else n
+            rhs(y, u, p, f0, dg)
+            at_stop = False
+        t_stop = stop_k * dt
+        # --- one adaptive ROS2 step toward t_stop ---------------------------------------------
+        last = False
+        hh = min(h, hmax)
+        if t + hh >= t_stop - 1e-12:
+            hh = t_stop - t
+            last = True
+        for i in range(nst):
+            k1[i] = f0[i] / (1.0 - g * hh * dg[i])
+            ytmp[i] = y[i] + hh * k1[i]
+        rhs(ytmp, u, p, f1, dtmp)
+        for i in range(nst):
+            k2[i] = (f1[i] - 2.0 * k1[i]) / (1.0 - g * hh * dg[i])
+            y1[i] = y[i] + hh * (1.5 * k1[i] + 0.5 * k2[i])
+            err[i] = 0.5 * hh * (k1[i] + k2[i])
+        en = _err_norm(y, y1, err, rtol)
+        if not (en <= 1.0):
+            stats[1] += 1
+            h = hh * max(0.2, 0.9 / math.sqrt(en)) if math.isfinite(en) else hh * 0.2
+            if h < 1e-13:
+                raise FloatingPointError("step size underflow")
+            continue
+        stats[0] += 1
+        project_stops(y1, p)
+        t_new = t_stop if last else t + hh
+        rhs(y1, u, p, f1, dtmp)
+        # emit the samples inside (t, t_new]; the one at t_stop waits for its events
+        while j < n and (j * dt < t_new - 1e-12 or (j * dt <= t_new + 1e-12 and j != stop_k)):
+            th = (j * dt - t) / hh
+            if th > 1.0:
+                th = 1.0
+            h00 = (1.0 + 2.0 * th) * (1.0 - th) ** 2
+            h10 = th * (1.0 - th) ** 2
+            h01 = th * th * (3.0 - 2.0 * th)
+            h11 = th * th * (th - 1.0)
+            for i in range(nst):
+                yi[i] = h00 * y[i] + hh * h10 * f0[i] + h01 * y1[i] + hh * h11 * f1[i]
+            outputs(yi, p, row)
+            out[j, :] = row
+            cmd_out[j, :] = u[:cmd_out.shape[1]]
+            j += 1
+        for i in range(nst):  # accept
+            y[i] = y1[i]
+            f0[i] = f1[i]
+            dg[i] = dtmp[i]
+        t = t_new
+        if not last or hh >= h:
+            h = hh * min(5.0, max(0.2, 0.9 / math.sqrt(max(en, 1e-10))))
+        at_stop = last
+    hstate[0] = h

@@ -1,0 +1,260 @@
+"""The HIFLPC plant: parameters packed for the kernel, initial state, and the Simulator.
+
+The Simulator holds the model state and a schedule of commands in simulated time. It never
+reads a clock: a caller asks for samples (`advance`) and pushes commands stamped with the sample
+at which they take effect (`push`). Integration always proceeds in whole controller periods
+(the sync grid), so the samples do not depend on how a caller chunks its requests: a ROS plant
+publishing 100-sample batches and `hiflpc simulate` writing a CSV produce identical numbers.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import kernel
+from .channels import (C, COMMAND_NAMES, BINARY_COMMANDS, N_COMMANDS, N_OUTPUTS, N_STATES, O,
+                       S, SAMPLE_DT_S, STATE_NAMES)
+from .config import Config, ConfigError, load_config
+from .sensors import SensorBank
+
+
+class CommandError(ValueError):
+    """A command is malformed, names an unknown channel, or lies in the simulated past."""
+
+
+def gas_constants(gam: float, r_gas: float, r_lam: float):
+    """C1, C2, P_cr of the orifice law (Eq 30-31) and its laminar-blend value psi(r_lam)."""
+    c1 = math.sqrt(gam / r_gas * (2.0 / (gam + 1.0)) ** ((gam + 1.0) / (gam - 1.0)))
+    c2 = math.sqrt(2.0 * gam / (r_gas * (gam - 1.0)))
+    pcr = (2.0 / (gam + 1.0)) ** (gam / (gam - 1.0))
+    psi = r_lam ** (1.0 / gam) * math.sqrt(1.0 - r_lam ** ((gam - 1.0) / gam))
+    return c1, c2, pcr, psi
+
+
+def pack_params(cfg: Config) -> np.ndarray:
+    """The kernel's parameter vector (kernel.KPARAMS) from a validated Config."""
+    g = cfg.section
+    gas, pis, dia, ch, va, ck, co, res, buf, num = (
+        g("gas"), g("piston"), g("diaphragm"), g("chambers"), g("valves"), g("check_valve"),
+        g("combustion"), g("reservoir"), g("buffer"), g("numerics"))
+    r_air = gas["cp_air_j_kg_k"] - gas["cv_air_j_kg_k"]
+    gam = gas["cp_air_j_kg_k"] / gas["cv_air_j_kg_k"]
+    r_lam = num["laminar_ratio"]
+    c1a, c2a, pcra, psia = gas_constants(gam, r_air, r_lam)
+    c1p, c2p, pcrp, psip = gas_constants(gas["gamma_propane"], gas["r_propane_j_kg_k"], r_lam)
+    d2 = math.sqrt(4.0 * pis["a2_m2"] / math.pi)
+    # Darcy-Weisbach: R Q = 8 f rho L2 |Q| Q / (pi^2 d2^5)   (ch. 5, Eq 17 loss term)
+    fric = 8.0 * pis["friction_factor"] * pis["rho_kg_m3"] * pis["l2_m"] / (math.pi ** 2 * d2 ** 5)
+    ks = 2.0 * dia["stiffness_scale"]  # Eq 33 fits K_tot / 2
+    if ch["v_comb_init_m3"] < ch["v_comb_min_m3"]:
+        raise ConfigError("'chambers.v_comb_init_m3' must be >= 'chambers.v_comb_min_m3'",
+                          "chambers.v_comb_init_m3")
+    v_sum = ch["v_comb_init_m3"] + ch["v_comp_init_m3"]
+    if v_sum - ch["v_comp_min_m3"] <= ch["v_comb_min_m3"]:
+        raise ConfigError("chamber volumes leave the piston no stroke", "chambers.v_comp_init_m3")
+    vals = dict(
+        p_atm=gas["p_atm_pa"], t_amb=gas["t_amb_k"], cp=gas["cp_air_j_kg_k"], gam=gam,
+        r_air=r_air, r_prop=gas["r_propane_j_kg_k"], gam_prop=gas["gamma_propane"],
+        lhv=gas["lhv_propane_j_kg"], afr=gas["afr_stoich"],
+        c1_air=c1a, c2_air=c2a, pcr_air=pcra, psi_lam_air=psia,
+        c1_prop=c1p, c2_prop=c2p, pcr_prop=pcrp, psi_lam_prop=psip, r_lam=r_lam,
+        inert=pis["inertance_kg_m4"], fric=fric, dia_damp=pis["diaphragm_damping_pa_s_m3"],
+        resti=pis["restitution"], resid_q=pis["residual_flow_m3_s"],
+        kc3=ks * dia["c3_kpa_mm12"], kc2=ks * dia["c2_kpa_mm9"], kc1=ks * dia["c1_kpa_mm6"],
+        kc0=ks * dia["c0_kpa_mm3"],
+        v_comb_min=ch["v_comb_min_m3"], v_comp_min=ch["v_comp_min_m3"], v_sum=v_sum,
+        v_res=ch["v_res_m3"],
+        cd=va["cd"], zeta_v=va["zeta"], a_air=va["air_area_m2"], wn_air=va["air_wn_rad_s"],
+        a_fuel=va["fuel_area_m2"], wn_fuel=va["fuel_wn_rad_s"], a_exh=va["exh_area_m2"],
+        wn_exh=va["exh_wn_rad_s"], a_int=va["int_area_m2"], wn_int=va["int_wn_rad_s"],
+        int_band=va["int_open_band_pa"], a_bfv=va["bfv_area_m2"], wn_bfv=va["bfv_wn_rad_s"],
+        flap_crack=va["flap_crack_pa"], flap_full=max(va["flap_full_pa"], va["flap_crack_pa"] + 1.0),
+        ck_m=ck["mass_kg"], ck_k=ck["k_n_per_m"],
+        ck_b=2.0 * ck["zeta"] * math.sqrt(ck["k_n_per_m"] * ck["mass_kg"]),
+        ck_r=ck["face_radius_m"], ck_a=ck["piston_area_m2"], ck_av=ck["flow_area_max_m2"],
+        ck_x0=ck["preload_m"], ck_xmax=ck["x_max_m"], ck_e=ck["restitution"],
+        ck_leak=ck["leak_area_m2"],
+        comb_k=co["k_1_s"], comb_a=co["a_k"], comb_zeta=co["zeta"], c_hr=co["c_hr"],
+        wall_h=co["wall_h_w_per_k"],
+        res_h=res["heat_loss_w_per_k"], res_leak=res["leak_area_m2"],
+        buf_v=buf["v_m3"], buf_supply=buf["supply_p_pa"],
+        rtol=num["rtol"], h_max=num["h_max_s"],
+    )
+    p = np.empty(kernel.N_KPARAMS)
+    for name, i in kernel.K.items():
+        p[i] = vals[name]
+    return p
+
+
+def initial_state(cfg: Config, p: np.ndarray, p_res0: float | None = None) -> np.ndarray:
+    """At rest before the first cycle: chambers at atmosphere, piston on its stop, valves shut."""
+    y = np.zeros(N_STATES)
+    t = cfg["gas.t_amb_k"]
+    p_atm = cfg["gas.p_atm_pa"]
+    r_air = p[kernel.R_AIR]
+    vc = cfg["chambers.v_comb_init_m3"]
+    vp = p[kernel.V_SUM] - vc
+    pres = cfg["initial.p_res_pa"] if p_res0 is None else float(p_res0)
+    y[S["p_comb_pa"]] = p_atm
+    y[S["m_comb_kg"]] = p_atm * vc / (r_air * t)
+    y[S["p_comp_pa"]] = p_atm
+    y[S["m_comp_kg"]] = p_atm * vp / (r_air * t)
+    y[S["p_res_pa"]] = pres
+    y[S["m_res_kg"]] = pres * cfg["chambers.v_res_m3"] / (r_air * t)
+    y[S["p_buf_pa"]] = cfg["initial.p_buf_pa"]
+    y[S["v_comb_m3"]] = vc
+    return y
+
+
+@dataclass
+class SampleBlock:
+    """Consecutive 10 kHz samples: `k0` is the global index of the first (t = k * 1e-4 s)."""
+    k0: int
+    true: np.ndarray       # (n, N_OUTPUTS), channels.OUTPUTS, the model's own values
+    measured: np.ndarray   # (n, 4), channels.SENSORS, what the transducers report
+    commands: np.ndarray   # (n, N_COMMANDS), command levels as applied at each sample
+
+    @property
+    def n(self) -> int:
+        return self.true.shape[0]
+
+    @property
+    def t_s(self) -> np.ndarray:
+        return (self.k0 + np.arange(self.n)) * SAMPLE_DT_S
+
+    @staticmethod
+    def concat(blocks: list["SampleBlock"]) -> "SampleBlock":
+        return SampleBlock(blocks[0].k0, np.concatenate([b.true for b in blocks]),
+                           np.concatenate([b.measured for b in blocks]),
+                           np.concatenate([b.commands for b in blocks]))
+
+    def slice(self, a: int, b: int) -> "SampleBlock":
+        return SampleBlock(self.k0 + a, self.true[a:b], self.measured[a:b], self.commands[a:b])
+
+
+def sample_index(t_s: float) -> int:
+    """The sample at which a command stamped t_s takes effect (the nearest one)."""
+    return int(round(t_s / SAMPLE_DT_S))
+
+
+class Simulator:
+    """The plant in simulated time. Commands in, samples out; no clock anywhere."""
+
+    def __init__(self, cfg: Config | None = None, seed: int = 0, p_res0: float | None = None):
+        self.cfg = cfg if cfg is not None else load_config()
+        self.params = pack_params(self.cfg)
+        self.y = initial_state(self.cfg, self.params, p_res0)
+        self.u = np.zeros(kernel.N_INPUTS)
+        self.period = max(1, sample_index(self.cfg["controller.period_s"]))
+        self.k = 0                      # global index of the next sample to integrate
+        self._hstate = np.array([1e-6])
+        self.stats = np.zeros(3)        # accepted steps, rejected steps, ignitions
+        self._events: list[tuple[int, int, float]] = []  # (k, channel, value), time order
+        self._last_k = 0                # latest command sample accepted
+        self._spark_level = 0.0
+        self._ign_delay = sample_index(self.cfg["combustion.ignition_delay_s"])
+        self.sensors = SensorBank(self.cfg, seed)
+        self._buffer: list[SampleBlock] = []
+        self._buffered = 0
+
+    # --- commands --------------------------------------------------------------------------
+    @property
+    def horizon(self) -> int:
+        """The first sample not yet integrated: commands must be stamped at or after it."""
+        return self.k
+
+    def push(self, k: int, channel: str, value: float) -> None:
+        """Schedule command `channel` = `value` from sample `k` on (k * 1e-4 s)."""
+        if channel not in C:
+            raise CommandError(f"unknown command channel '{channel}' (known: {', '.join(COMMAND_NAMES)})")
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise CommandError(f"command '{channel}': value {value!r} is not a number") from None
+        if not math.isfinite(v):
+            raise CommandError(f"command '{channel}': value {v} is not finite")
+        if channel in BINARY_COMMANDS and v not in (0.0, 1.0):
+            raise CommandError(f"command '{channel}': value {v} must be 0 or 1")
+        if channel == "draw_kg_s" and not 0.0 <= v <= 1.0:
+            raise CommandError(f"command 'draw_kg_s': {v} kg/s must lie in [0, 1]")
+        k = int(k)
+        if k < self.k:
+            raise CommandError(f"command '{channel}' at t = {k * SAMPLE_DT_S:.4f} s is in the past "
+                               f"(the plant has simulated to {self.k * SAMPLE_DT_S:.4f} s)")
+        if k < self._last_k:
+            raise CommandError(f"command '{channel}' at t = {k * SAMPLE_DT_S:.4f} s is out of order "
+                               f"(a command at {self._last_k * SAMPLE_DT_S:.4f} s is already scheduled)")
+        self._last_k = k
+        ch = C[channel]
+        self._events.append((k, ch, v))
+        if channel == "spark":
+            if v > 0.0 and self._spark_level == 0.0:
+                self._events.append((k + self._ign_delay, kernel.U_IGNITE, 1.0))
+                self._events.sort(key=lambda e: e[0])  # stable: keeps push order per sample
+            self._spark_level = v
+
+    # --- integration -----------------------------------------------------------------------
+    def _run_period(self) -> SampleBlock:
+        n = self.period - (self.k % self.period)
+        end = self.k + n
+        now = [e for e in self._events if e[0] < end]
+        self._events = [e for e in self._events if e[0] >= end]
+        ev_k = np.array([e[0] - self.k for e in now], dtype=np.int64)
+        ev_ch = np.array([e[1] for e in now], dtype=np.int64)
+        ev_val = np.array([e[2] for e in now], dtype=np.float64)
+        true = np.empty((n, N_OUTPUTS))
+        cmds = np.empty((n, N_COMMANDS))
+        kernel.advance(self.y, self.u, self.params, n, ev_k, ev_ch, ev_val, true, cmds,
+                       self._hstate, self.stats)
+        block = SampleBlock(self.k, true, self.sensors.measure(true, cmds), cmds)
+        self.k = end
+        return block
+
+    def advance(self, n: int) -> SampleBlock:
+        """The next n samples (integrating whole controller periods as needed)."""
+        if n <= 0:
+            raise ValueError("advance needs a positive number of samples")
+        while self._buffered < n:
+            b = self._run_period()
+            self._buffer.append(b)
+            self._buffered += b.n
+        whole = SampleBlock.concat(self._buffer) if len(self._buffer) > 1 else self._buffer[0]
+        out = whole.slice(0, n)
+        rest = whole.slice(n, whole.n)
+        self._buffer = [rest] if rest.n else []
+        self._buffered = rest.n
+        return out
+
+    @property
+    def next_sample(self) -> int:
+        """Global index of the next sample `advance` will return."""
+        return self.k - self._buffered
+
+    def period_end(self) -> int:
+        """The sample at which the period that `advance` integrates next ends."""
+        return self.k + self.period - (self.k % self.period)
+
+    def state(self) -> dict[str, float]:
+        """The full state at the end of the integrated span, by name (channels.STATES)."""
+        return dict(zip(STATE_NAMES, self.y.tolist()))
+
+    def energy(self) -> float:
+        """Stored energy [J]: gas in the three volumes, piston KE, diaphragms.
+
+        The pump check valve is a separate mechanical subsystem (its motion displaces no gas in
+        the seed's model), so its own energy is not part of this balance.
+        """
+        p, y = self.params, self.y
+        gm1 = p[kernel.GAM] - 1.0
+        vc = y[S["v_comb_m3"]]
+        u_gas = (y[S["p_comb_pa"]] * vc + y[S["p_comp_pa"]] * (p[kernel.V_SUM] - vc)
+                 + y[S["p_res_pa"]] * p[kernel.V_RES]) / gm1
+        ke = 0.5 * p[kernel.INERT] * y[S["q_m3_s"]] ** 2
+        pe = kernel.diaphragm_energy(vc - p[kernel.V_COMB_MIN], p)
+        return u_gas + ke + pe
+
+
+__all__ = ["Simulator", "SampleBlock", "CommandError", "pack_params", "initial_state",
+           "sample_index", "O", "S"]

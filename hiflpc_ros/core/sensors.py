@@ -1,0 +1,61 @@
+"""The rig's pressure transducers (seed ch. 6): calibration, bandwidth and noise.
+
+Ideal by default. Each sensor reads one output channel (channels.SENSORS) through
+    measured = gain * lowpass(true) + offset + noise,
+a first-order low pass of bandwidth `<sensor>_bandwidth_hz` (0 = none, discretised exactly at
+10 kHz) and white noise of std `<sensor>_noise_pa`, from a generator seeded per sensor so the
+same seed gives the same noise however the samples are chunked. Extra transforms (the
+diagnosis library's sensor effects) can be appended with `add_transform`.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+from scipy.signal import lfilter
+
+from .channels import O, SAMPLE_DT_S, SENSORS
+
+# transform(sensor_index, t_s, true_rows, command_rows, measured_column) -> measured_column
+Transform = Callable[[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+class SensorBank:
+    """Turns the model's true outputs into what the four transducers report."""
+
+    def __init__(self, cfg, seed: int = 0):
+        self.columns = [O[s[1]] for s in SENSORS]
+        self.noise = np.array([cfg[f"sensors.{s[0]}_noise_pa"] for s in SENSORS])
+        self.alpha = []
+        for s in SENSORS:
+            fc = cfg[f"sensors.{s[0]}_bandwidth_hz"]
+            self.alpha.append(math.exp(-2.0 * math.pi * fc * SAMPLE_DT_S) if fc > 0 else 0.0)
+        self._zi: list[np.ndarray | None] = [None] * len(SENSORS)
+        self._rngs = [np.random.default_rng(ss) for ss in np.random.SeedSequence(seed).spawn(len(SENSORS))]
+        self.transforms: list[Transform] = []
+        self._k = 0
+
+    def add_transform(self, fn: Transform) -> None:
+        self.transforms.append(fn)
+
+    def measure(self, true: np.ndarray, commands: np.ndarray) -> np.ndarray:
+        n = true.shape[0]
+        out = np.empty((n, len(SENSORS)))
+        t_s = (self._k + np.arange(n)) * SAMPLE_DT_S
+        for i, col in enumerate(self.columns):
+            x = true[:, col]
+            a = self.alpha[i]
+            if a > 0.0:
+                if self._zi[i] is None:
+                    self._zi[i] = np.array([a * x[0]])
+                x, self._zi[i] = lfilter([1.0 - a], [1.0, -a], x, zi=self._zi[i])
+            else:
+                x = x.copy()
+            for fn in self.transforms:
+                x = fn(i, t_s, true, commands, x)
+            if self.noise[i] > 0.0:
+                x = x + self._rngs[i].normal(0.0, self.noise[i], n)
+            out[:, i] = x
+        self._k += n
+        return out
