@@ -56,9 +56,13 @@ $(DEPS_STAMP): requirements.txt constraints.txt
 	$(VPIP) install --disable-pip-version-check -q -r requirements.txt -c constraints.txt
 	@touch $@
 
-# 2. editable install: `hiflpc` in .venv/bin and `import hiflpc_ros` use the work tree
+# 2. editable install: `hiflpc` in .venv/bin and `import hiflpc_ros` use the work tree.
+# PEP 660 (not legacy `setup.py develop`, which would obey setup.cfg's
+# [develop] script_dir and put the scripts in .venv/lib/hiflpc_ros), built with
+# the venv's pinned setuptools/wheel rather than whatever the index has today.
 $(EDITABLE_STAMP): $(DEPS_STAMP) setup.py setup.cfg package.xml
-	$(VPIP) install --disable-pip-version-check -q --no-deps -e .
+	$(VPIP) install --disable-pip-version-check -q --no-deps --no-build-isolation --use-pep517 -e .
+	@test -x $(VENV)/bin/hiflpc || { echo "editable install put no hiflpc in $(VENV)/bin"; exit 1; }
 	@touch $@
 
 # List of source files; rewritten only when a file is added or removed, so
