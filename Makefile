@@ -32,6 +32,10 @@ PKG_SOURCES := $(shell find $(PKG) config resource -type f \
                  ! -path '*/__pycache__/*' ! -name '*.py[co]' 2>/dev/null | LC_ALL=C sort) \
                setup.py setup.cfg package.xml
 
+# This machine's pip config lists local indexes that warn once per package
+# ("Location 'file://...' is ignored"); drop only those lines.
+PIP_QUIET := 2>&1 | { grep -v -E "^WARNING: Location 'file://[^']*' is ignored" || true; }
+
 PYTEST_ARGS ?=
 # ROS_DOMAIN_ID for `make test`: random-ish per run (1..101) unless given.
 TEST_ROS_DOMAIN_ID ?=
@@ -53,7 +57,8 @@ setup: $(COLCON_STAMP)
 $(DEPS_STAMP): requirements.txt constraints.txt
 	@test -x $(VPY) || { echo "creating $(VENV) with $(PYTHON)"; $(PYTHON) -m venv $(VENV); }
 	@$(VPY) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "hiflpc_ros needs Python 3.11 (the ROS 2 wheels are cp311); remove $(VENV) and set PYTHON=python3.11")'
-	$(VPIP) install --disable-pip-version-check -q -r requirements.txt -c constraints.txt
+	@echo "pip install -r requirements.txt -c constraints.txt (into $(VENV))"
+	@set -o pipefail; $(VPIP) install --disable-pip-version-check -q -r requirements.txt -c constraints.txt $(PIP_QUIET)
 	@touch $@
 
 # 2. editable install: `hiflpc` in .venv/bin and `import hiflpc_ros` use the work tree.
@@ -61,7 +66,8 @@ $(DEPS_STAMP): requirements.txt constraints.txt
 # [develop] script_dir and put the scripts in .venv/lib/hiflpc_ros), built with
 # the venv's pinned setuptools/wheel rather than whatever the index has today.
 $(EDITABLE_STAMP): $(DEPS_STAMP) setup.py setup.cfg package.xml
-	$(VPIP) install --disable-pip-version-check -q --no-deps --no-build-isolation --use-pep517 -e .
+	@echo "pip install -e . (into $(VENV))"
+	@set -o pipefail; $(VPIP) install --disable-pip-version-check -q --no-deps --no-build-isolation --use-pep517 -e . $(PIP_QUIET)
 	@test -x $(VENV)/bin/hiflpc || { echo "editable install put no hiflpc in $(VENV)/bin"; exit 1; }
 	@touch $@
 
@@ -95,7 +101,7 @@ test: setup
 	  $(VPY) -m pytest -q $(PYTEST_ARGS) test
 
 demo: setup
-	$(VENV)/bin/hiflpc demo
+	ROS_AUTOMATIC_DISCOVERY_RANGE=$${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST} $(VENV)/bin/hiflpc demo
 
 bench: setup
 	$(VPY) -m hiflpc_ros.bench
@@ -103,21 +109,21 @@ bench: setup
 # Regenerate constraints.txt from a fresh throwaway venv built from
 # requirements.txt alone (needs network access to the package index).
 constraints:
-	@tmp=$$(mktemp -d); trap 'rm -rf "$$tmp"' EXIT; \
+	@set -o pipefail; tmp=$$(mktemp -d); trap 'rm -rf "$$tmp"' EXIT; \
 	$(PYTHON) -m venv "$$tmp/venv" && \
-	"$$tmp/venv/bin/python" -m pip install --disable-pip-version-check -q -r requirements.txt && \
+	"$$tmp/venv/bin/python" -m pip install --disable-pip-version-check -q -r requirements.txt $(PIP_QUIET) && \
 	{ echo "# Full freeze of a venv built with: pip install -r requirements.txt"; \
 	  echo "# (Python 3.11, x86_64 Linux). Used as: pip install -r requirements.txt -c constraints.txt"; \
 	  echo "# Regenerate: make constraints"; \
 	  "$$tmp/venv/bin/python" -m pip freeze --all --exclude pip | LC_ALL=C sort -f; } > constraints.txt.new && \
 	mv constraints.txt.new constraints.txt && echo "constraints.txt regenerated"
 
-# Keeps .venv (and the editable install's *.egg-info); `distclean` removes both.
+# Keeps .venv; `distclean` removes it too.
 clean:
-	rm -rf $(BUILD_BASE) $(INSTALL_BASE) $(LOG_BASE) .pytest_cache
+	rm -rf $(BUILD_BASE) $(INSTALL_BASE) $(LOG_BASE) .pytest_cache *.egg-info
 	find . -name __pycache__ -type d -not -path './$(VENV)/*' -prune -exec rm -rf {} +
 
 distclean: clean
-	rm -rf $(VENV) *.egg-info
+	rm -rf $(VENV)
 
 FORCE:
