@@ -80,8 +80,8 @@ $(SOURCES_LIST): FORCE
 
 # 3. colcon install space, the one `ros2 run hiflpc_ros <exe>` would use
 $(COLCON_STAMP): $(EDITABLE_STAMP) $(SOURCES_LIST) $(PKG_SOURCES)
-	@$(COLCON) list --base-paths . | grep -q "^$(PKG)[[:space:]].*(ros\.ament_python)$$" \
-	  || { echo "colcon does not identify $(PKG) as ros.ament_python:"; $(COLCON) list --base-paths .; exit 1; }
+	@$(COLCON) --log-base /dev/null list --base-paths . | grep -q "^$(PKG)[[:space:]].*(ros\.ament_python)$$" \
+	  || { echo "colcon does not identify $(PKG) as ros.ament_python:"; $(COLCON) --log-base /dev/null list --base-paths .; exit 1; }
 	rm -rf $(BUILD_BASE)/$(PKG) $(PKG_PREFIX)
 	$(COLCON) --log-base $(LOG_BASE) build --base-paths . \
 	  --build-base $(BUILD_BASE) --install-base $(INSTALL_BASE) \

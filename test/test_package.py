@@ -82,7 +82,8 @@ def test_colcon_identifies_ros_ament_python(ros_env):
     # colcon: it silently falls back to a plain 'python' package.
     colcon = _colcon_executable()
     assert colcon.exists(), f'{colcon} missing: run `make setup`'
-    out = subprocess.run([str(colcon), 'list', '--base-paths', str(REPO)],
+    out = subprocess.run([str(colcon), '--log-base', os.devnull, 'list',
+                          '--base-paths', str(REPO)],
                          env=ros_env, cwd=REPO, capture_output=True, text=True,
                          timeout=120, check=True).stdout
     assert re.search(rf'^{PACKAGE}\s+\S+\s+\(ros\.ament_python\)$', out, re.M), out
