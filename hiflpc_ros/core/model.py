@@ -233,8 +233,9 @@ class Simulator:
         return self.k - self._buffered
 
     def period_end(self) -> int:
-        """The sample at which the period that `advance` integrates next ends."""
-        return self.k + self.period - (self.k % self.period)
+        """The end of the controller period holding the next sample `advance` returns."""
+        k = self.next_sample
+        return k + self.period - (k % self.period)
 
     def state(self) -> dict[str, float]:
         """The full state at the end of the integrated span, by name (channels.STATES)."""

@@ -1,0 +1,1 @@
+"""Subcommands of the `hiflpc` command line (see hiflpc_ros.cli)."""

@@ -1,0 +1,134 @@
+"""`hiflpc simulate`: an open-loop run of plant + RTW controller without a ROS graph.
+
+Outputs are written only after the run succeeds (to a temporary name, then renamed), so a bad
+parameter or an interrupted run never leaves a half-written file behind.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+from contextlib import ExitStack
+from pathlib import Path
+
+import numpy as np
+
+from ..core.channels import C, CSV_COLUMNS, O, SENSOR_NAMES
+from ..core.config import ConfigError, load_config, parse_set_args
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--cycles", type=int, required=True, help="number of cycles to fire")
+    p.add_argument("--p-res0", type=float, default=None, metavar="PA",
+                   help="initial reservoir pressure [Pa] (default: initial.p_res_pa)")
+    p.add_argument("--config", default=None, metavar="YAML", help="parameter overrides file")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one parameter by its dotted key (repeatable)")
+    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    p.add_argument("--out", default=None, metavar="FILE.csv", help="every 10 kHz sample as CSV")
+    p.add_argument("--summary", default=None, metavar="FILE.json", help="per-cycle figures")
+    p.add_argument("--plot", default=None, metavar="FILE.png", help="pressure/volume plot")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+
+
+def config_from_args(args):
+    """The validated Config of a command line, or raise ConfigError."""
+    overrides = parse_set_args(args.set)
+    cfg = load_config(args.config, overrides)
+    if args.p_res0 is not None:
+        cfg = cfg.with_values({"initial.p_res_pa": args.p_res0})
+    return cfg
+
+
+def csv_rows(block) -> np.ndarray:
+    """The CSV columns (channels.CSV_COLUMNS) of a SampleBlock, measured pressures."""
+    m = block.measured
+    idx = {n: i for i, n in enumerate(SENSOR_NAMES)}
+    cols = [block.t_s, m[:, idx["combustion"]], m[:, idx["compression"]],
+            m[:, idx["reservoir"]], m[:, idx["buffer"]]]
+    cols += [block.commands[:, C[c]] for c in CSV_COLUMNS[5:]]
+    return np.column_stack(cols)
+
+
+CSV_FMT = ["%.4f", "%.3f", "%.3f", "%.3f", "%.3f", "%d", "%d", "%d", "%d"]
+
+
+class _Atomic:
+    """A file written under a temporary name and renamed into place on success."""
+
+    def __init__(self, path: str, mode: str = "w"):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, self.tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", dir=self.path.parent)
+        self.fh = os.fdopen(fd, mode)
+
+    def commit(self):
+        self.fh.close()
+        os.replace(self.tmp, self.path)
+
+    def abort(self):
+        self.fh.close()
+        if os.path.exists(self.tmp):
+            os.unlink(self.tmp)
+
+
+def progress_printer(label: str, quiet: bool):
+    if quiet or not sys.stderr.isatty():
+        return None
+
+    def show(done, total):
+        frac = done / total
+        bar = "#" * int(30 * frac)
+        print(f"\r{label} [{bar:<30}] {100 * frac:5.1f} %", end="" if done < total else "\n",
+              file=sys.stderr, flush=True)
+    return show
+
+
+def run(args) -> int:
+    from ..core.runner import run_open_loop
+    try:
+        if args.cycles <= 0:
+            raise ConfigError("--cycles must be a positive number")
+        cfg = config_from_args(args)
+        from ..core.controller import CycleTiming
+        CycleTiming.from_config(cfg)  # refuse an impossible timing before anything is written
+    except ConfigError as exc:
+        print(f"hiflpc simulate: {exc}", file=sys.stderr)
+        return 2
+    keep_plot = args.plot is not None
+    trace: list[np.ndarray] = []
+    with ExitStack() as stack:
+        csv = None
+        if args.out:
+            csv = _Atomic(args.out)
+            stack.callback(csv.abort)
+            csv.fh.write(",".join(CSV_COLUMNS) + "\n")
+
+        def on_block(block, _events):
+            if csv is not None:
+                np.savetxt(csv.fh, csv_rows(block), fmt=CSV_FMT, delimiter=",")
+            if keep_plot:
+                trace.append(np.column_stack([block.t_s, block.measured[:, :3],
+                                              block.true[:, O["v_comb_m3"]],
+                                              block.true[:, O["v_comp_m3"]]]))
+
+        result = run_open_loop(cfg, args.cycles, seed=args.seed, on_block=on_block,
+                               progress=progress_printer("simulate", args.quiet))
+        if csv is not None:
+            csv.commit()
+        if args.summary:
+            js = _Atomic(args.summary)
+            stack.callback(js.abort)
+            json.dump(result.summary(), js.fh, indent=1)
+            js.commit()
+        if keep_plot:
+            from ..core.plots import plot_run
+            plot_run(np.concatenate(trace), result.cycles, args.plot)
+    m = result.mean
+    print(f"{len(result.cycles)} cycles, {result.sim_s:.2f} s simulated in {result.wall_s:.2f} s "
+          f"({result.sim_s / max(result.wall_s, 1e-9):.1f}x real time); reservoir "
+          f"{result.cycles[0]['p_res_start_pa'] / 1e3:.1f} -> {result.cycles[-1]['p_res_end_pa'] / 1e3:.1f} kPa; "
+          f"mean propane {m['fuel_kg']:.3e} kg, efficiency {100 * m['eff_adb']:.2f} % adiabatic / "
+          f"{100 * m['eff_iso']:.2f} % isothermal")
+    return 0

@@ -1,0 +1,66 @@
+"""A closed-graph run without ROS: the RTW controller and the plant in lockstep.
+
+This is exactly what the ROS plant and controller nodes do in `fast` mode, period by period:
+at the start of each controller period the controller sees the last sample of the previous
+period and plans that period's commands; the plant then integrates it.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+from .channels import SAMPLE_DT_S, SENSOR_NAMES
+from .config import Config
+from .controller import RtwController
+from .model import SampleBlock, Simulator
+from .performance import CycleTracker, mean_cycle
+
+_BUF = SENSOR_NAMES.index("buffer")
+
+
+@dataclass
+class RunResult:
+    cycles: list[dict]
+    mean: dict
+    sim_s: float
+    wall_s: float
+    stats: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        return {"cycles": self.cycles, "mean": self.mean, "sim_s": self.sim_s,
+                "wall_s": self.wall_s, "solver": self.stats}
+
+
+def run_open_loop(cfg: Config, cycles: int, *, p_res0: float | None = None, seed: int = 0,
+                  sim: Simulator | None = None, controller: RtwController | None = None,
+                  on_block: Callable[[SampleBlock, list], None] | None = None,
+                  progress: Callable[[int, int], None] | None = None) -> RunResult:
+    """Run `cycles` cycles at the configured frequency; `on_block(block, events)` sees every
+    controller period's samples and the commands planned for it."""
+    t0 = time.perf_counter()
+    sim = sim or Simulator(cfg, seed=seed, p_res0=p_res0)
+    ctl = controller or RtwController(cfg, cycles=cycles)
+    tracker = CycleTracker(cfg)
+    n_total = cycles * ctl.timing.period
+    p_buf = None
+    done = 0
+    while sim.next_sample < n_total:
+        k = sim.next_sample
+        end = min(sim.period_end(), n_total)
+        events = ctl.plan(k, end, p_buf)
+        for e in events:
+            sim.push(*e)
+        block = sim.advance(end - k)
+        tracker.feed(block)
+        p_buf = float(block.measured[-1, _BUF])
+        if on_block is not None:
+            on_block(block, events)
+        if progress is not None and end * 20 // n_total > done:
+            done = end * 20 // n_total
+            progress(end, n_total)
+    tracker.finish()
+    wall = time.perf_counter() - t0
+    acc, rej, ign = (int(x) for x in sim.stats)
+    return RunResult(tracker.cycles, mean_cycle(tracker.cycles), n_total * SAMPLE_DT_S, wall,
+                     {"accepted_steps": acc, "rejected_steps": rej, "ignitions": ign})
