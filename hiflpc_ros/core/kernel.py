@@ -36,7 +36,7 @@ KPARAMS = (
     "cd", "zeta_v", "a_air", "wn_air", "a_fuel", "wn_fuel", "a_exh", "wn_exh",
     "a_int", "wn_int", "int_band", "a_bfv", "wn_bfv", "flap_crack", "flap_full",
     "ck_m", "ck_k", "ck_b", "ck_r", "ck_a", "ck_av", "ck_x0", "ck_xmax", "ck_e", "ck_leak",
-    "comb_k", "comb_a", "comb_zeta", "c_hr", "wall_h",
+    "ck_cd", "comb_k", "comb_a", "comb_zeta", "c_hr", "wall_h",
     "res_h", "res_leak", "buf_v", "buf_supply",
     "rtol", "h_max",
 )
@@ -65,9 +65,9 @@ A_AIR, WN_AIR, A_FUEL, WN_FUEL, A_EXH, WN_EXH = (K[n] for n in
 A_INT, WN_INT, INT_BAND, A_BFV, WN_BFV = (K[n] for n in
                                           ("a_int", "wn_int", "int_band", "a_bfv", "wn_bfv"))
 FLAP_CRACK, FLAP_FULL = K["flap_crack"], K["flap_full"]
-CK_M, CK_K, CK_B, CK_R, CK_A, CK_AV, CK_X0, CK_XMAX, CK_E, CK_LEAK = (
+CK_M, CK_K, CK_B, CK_R, CK_A, CK_AV, CK_X0, CK_XMAX, CK_E, CK_LEAK, CK_CD = (
     K[n] for n in ("ck_m", "ck_k", "ck_b", "ck_r", "ck_a", "ck_av", "ck_x0", "ck_xmax",
-                   "ck_e", "ck_leak"))
+                   "ck_e", "ck_leak", "ck_cd"))
 COMB_K, COMB_A, COMB_ZETA, C_HR, WALL_H = (K[n] for n in
                                            ("comb_k", "comb_a", "comb_zeta", "c_hr", "wall_h"))
 RES_H, RES_LEAK, BUF_V, BUF_SUPPLY = K["res_h"], K["res_leak"], K["buf_v"], K["buf_supply"]
@@ -253,7 +253,7 @@ def rhs(y, u, p, dy, dg):
     m_int, _, dint_p = orifice(cda, p_atm, t_amb, pp, tp, ga, gp, gc, gl, psa, rl)
     x = y[XK]
     a_ck = min(2.0 * math.pi * p[CK_R] * max(x, 0.0), p[CK_AV])
-    cda = p[CD] * (a_ck + p[CK_LEAK])
+    cda = p[CK_CD] * a_ck + p[CD] * p[CK_LEAK]
     m_pump, dpu_p, dpu_r = orifice(cda, pp, tp, pr, tr, ga, gp, gc, gl, psa, rl)
     cda = p[CD] * p[RES_LEAK]
     m_leak, dlk_r, _ = orifice(cda, pr, tr, p_atm, t_amb, ga, gp, gc, gl, psa, rl)

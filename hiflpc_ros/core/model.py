@@ -75,7 +75,7 @@ def pack_params(cfg: Config) -> np.ndarray:
         ck_b=2.0 * ck["zeta"] * math.sqrt(ck["k_n_per_m"] * ck["mass_kg"]),
         ck_r=ck["face_radius_m"], ck_a=ck["piston_area_m2"], ck_av=ck["flow_area_max_m2"],
         ck_x0=ck["preload_m"], ck_xmax=ck["x_max_m"], ck_e=ck["restitution"],
-        ck_leak=ck["leak_area_m2"],
+        ck_leak=ck["leak_area_m2"], ck_cd=ck["cd"],
         comb_k=co["k_1_s"], comb_a=co["a_k"], comb_zeta=co["zeta"], c_hr=co["c_hr"],
         wall_h=co["wall_h_w_per_k"],
         res_h=res["heat_loss_w_per_k"], res_leak=res["leak_area_m2"],
