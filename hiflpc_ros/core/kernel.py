@@ -295,17 +295,21 @@ def rhs(y, u, p, dy, dg):
     # --- liquid piston (Eq 17-18, 33) with its end stops ------------------------------------
     dv = vc - p[V_COMB_MIN]
     f = (pc - pp - diaphragm_pressure(dv, p) - p[FRIC] * abs(q) * q - p[DIA_DAMP] * q)
-    if (dv <= 0.0 and q <= 0.0 and f < 0.0) or (vp <= p[V_COMP_MIN] and q >= 0.0 and f > 0.0):
-        f = 0.0  # resting on a stop
-    dy[VC] = q
-    dy[Q] = f / p[INERT]
+    if (dv <= 0.0 and f <= 0.0) or (vp <= p[V_COMP_MIN] and f >= 0.0):
+        dy[VC] = 0.0  # resting on a stop: held there by the net force (the restitution
+        dy[Q] = 0.0   # rebound, 1e-4 of the impact speed, is not integrated)
+    else:
+        dy[VC] = q
+        dy[Q] = f / p[INERT]
 
     # --- pump check valve (Eq 37-38) ----------------------------------------------------------
     fk = (pp - pr) * p[CK_A] - p[CK_K] * (x + p[CK_X0]) - p[CK_B] * y[VK]
-    if (x <= 0.0 and fk < 0.0 and y[VK] <= 0.0) or (x >= p[CK_XMAX] and fk > 0.0 and y[VK] >= 0.0):
-        fk = 0.0
-    dy[XK] = y[VK]
-    dy[VK] = fk / p[CK_M]
+    if (x <= 0.0 and fk <= 0.0) or (x >= p[CK_XMAX] and fk >= 0.0):
+        dy[XK] = 0.0  # on its seat or its lift stop, held there
+        dy[VK] = 0.0
+    else:
+        dy[XK] = y[VK]
+        dy[VK] = fk / p[CK_M]
 
     # --- valves (Eq 32); the intake check valve is commanded by its own pressure difference ---
     z = p[ZETA_V]

@@ -1,7 +1,7 @@
 """The rig's pressure transducers (seed ch. 6): calibration, bandwidth and noise.
 
 Ideal by default. Each sensor reads one output channel (channels.SENSORS) through
-    measured = gain * lowpass(true) + offset + noise,
+    measured = lowpass(true) + noise,
 a first-order low pass of bandwidth `<sensor>_bandwidth_hz` (0 = none, discretised exactly at
 10 kHz) and white noise of std `<sensor>_noise_pa`, from a generator seeded per sensor so the
 same seed gives the same noise however the samples are chunked. Extra transforms (the
@@ -13,12 +13,24 @@ import math
 from typing import Callable
 
 import numpy as np
-from scipy.signal import lfilter
+from numba import njit
 
 from .channels import O, SAMPLE_DT_S, SENSORS
 
 # transform(sensor_index, t_s, true_rows, command_rows, measured_column) -> measured_column
 Transform = Callable[[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+@njit(cache=True)
+def lowpass(x, a, z):
+    """First-order low pass y[n] = a y[n-1] + (1 - a) x[n]; z[0] carries y across calls."""
+    y = np.empty_like(x)
+    s = z[0]
+    for i in range(x.shape[0]):
+        s = a * s + (1.0 - a) * x[i]
+        y[i] = s
+    z[0] = s
+    return y
 
 
 class SensorBank:
@@ -48,8 +60,8 @@ class SensorBank:
             a = self.alpha[i]
             if a > 0.0:
                 if self._zi[i] is None:
-                    self._zi[i] = np.array([a * x[0]])
-                x, self._zi[i] = lfilter([1.0 - a], [1.0, -a], x, zi=self._zi[i])
+                    self._zi[i] = np.array([x[0]])  # start settled on the first reading
+                x = lowpass(np.ascontiguousarray(x), a, self._zi[i])
             else:
                 x = x.copy()
             for fn in self.transforms:
