@@ -15,7 +15,7 @@ STATES = (
     ("m_comp_kg", "air mass in the compression chamber"),
     ("p_res_pa", "reservoir pressure (Eq 16)"),
     ("m_res_kg", "air mass in the reservoir"),
-    ("p_buf_pa", "propane buffer tank pressure (isothermal tank, Fig 6-8)"),
+    ("m_buf_kg", "propane in the buffer tank (isothermal tank, Fig 6-8: P = m R T / V)"),
     ("v_comb_m3", "combustion chamber volume; V_comp = V_sum - V_comb (Eq 18)"),
     ("q_m3_s", "liquid piston volume flow, dV_comb/dt (Eq 17)"),
     ("x_check_m", "pump check valve lift (Eq 37)"),

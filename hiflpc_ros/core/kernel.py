@@ -75,7 +75,7 @@ RTOL, H_MAX = K["rtol"], K["h_max"]
 
 # state indices
 PC, MC, MFC, MPC = S["p_comb_pa"], S["m_comb_kg"], S["m_fuel_comb_kg"], S["m_prod_comb_kg"]
-PP, MP, PR, MR, PB = S["p_comp_pa"], S["m_comp_kg"], S["p_res_pa"], S["m_res_kg"], S["p_buf_pa"]
+PP, MP, PR, MR, MB = S["p_comp_pa"], S["m_comp_kg"], S["p_res_pa"], S["m_res_kg"], S["m_buf_kg"]
 VC, Q, XK, VK = S["v_comb_m3"], S["q_m3_s"], S["x_check_m"], S["v_check_m_s"]
 AA, DAA, AF, DAF = S["a_air"], S["da_air_1_s"], S["a_fuel"], S["da_fuel_1_s"]
 AX, DAX, AI, DAI = S["a_exh"], S["da_exh_1_s"], S["a_int"], S["da_int_1_s"]
@@ -116,7 +116,7 @@ U_SPARK, U_AIR, U_FUEL, U_EXH, U_BFV, U_DRAW = (C["spark"], C["air_inj"], C["fue
 ATOL = np.zeros(N_STATES)
 for _name, _tol in (("p_comb_pa", 10.0), ("m_comb_kg", 1e-10), ("m_fuel_comb_kg", 1e-11),
                     ("m_prod_comb_kg", 1e-10), ("p_comp_pa", 10.0), ("m_comp_kg", 1e-10),
-                    ("p_res_pa", 10.0), ("m_res_kg", 1e-9), ("p_buf_pa", 10.0),
+                    ("p_res_pa", 10.0), ("m_res_kg", 1e-9), ("m_buf_kg", 1e-10),
                     ("v_comb_m3", 1e-9), ("q_m3_s", 1e-6), ("x_check_m", 1e-6),
                     ("v_check_m_s", 1e-4), ("a_air", 1e-4), ("da_air_1_s", 0.1),
                     ("a_fuel", 1e-4), ("da_fuel_1_s", 0.1), ("a_exh", 1e-4),
@@ -236,7 +236,8 @@ def rhs(y, u, p, dy, dg):
     vc = y[VC]
     vp = p[V_SUM] - vc
     tc, tp, tr = temperatures(y, p)
-    pc, pp, pr, pb = y[PC], y[PP], y[PR], y[PB]
+    kb = p[R_PROP] * t_amb / p[BUF_V]  # isothermal buffer: P = m R T / V
+    pc, pp, pr, pb = y[PC], y[PP], y[PR], y[MB] * kb
     q = y[Q]
     ga, gp, gc, gl = p[GAM], p[C1_AIR], p[C2_AIR], p[PCR_AIR]
     psa, rl = p[PSI_LAM_AIR], p[R_LAM]
@@ -289,8 +290,7 @@ def rhs(y, u, p, dy, dg):
     dy[MP] = m_int - m_pump
     dy[PR] = gm1 * (h_pump - h_air - h_out_res - q_res) / p[V_RES]
     dy[MR] = m_pump - m_air - m_draw - m_leak
-    kb = p[R_PROP] * t_amb / p[BUF_V]
-    dy[PB] = kb * (m_fill - m_fuel)
+    dy[MB] = m_fill - m_fuel
 
     # --- liquid piston (Eq 17-18, 33) with its end stops ------------------------------------
     dv = vc - p[V_COMB_MIN]
@@ -350,7 +350,6 @@ def rhs(y, u, p, dy, dg):
               - p[GAM] * q) / vc
     dg[PP] = (gm1 * cp * (tu_int * dint_p - tu_pump * dpu_p) + p[GAM] * q) / vp
     dg[PR] = gm1 * cp * (tu_pump * dpu_r - tu_air * dair_r - tr * dlk_r) / p[V_RES]
-    dg[PB] = kb * (dfi_b - dfu_b)
     dg[Q] = -(2.0 * p[FRIC] * abs(q) + p[DIA_DAMP]) / p[INERT]
     dg[VK] = -p[CK_B] / p[CK_M]
     dg[DAA] = -2.0 * z * p[WN_AIR]
@@ -369,7 +368,7 @@ def outputs(y, p, out):
     out[O_P_COMB_PA] = y[PC]
     out[O_P_COMP_PA] = y[PP]
     out[O_P_RES_PA] = y[PR]
-    out[O_P_BUF_PA] = y[PB]
+    out[O_P_BUF_PA] = y[MB] * p[R_PROP] * p[T_AMB] / p[BUF_V]
     out[O_V_COMB_M3] = y[VC]
     out[O_V_COMP_M3] = p[V_SUM] - y[VC]
     out[O_Q_M3_S] = y[Q]
@@ -406,6 +405,24 @@ def project_stops(y, p):
     for i in (AA, AF, AX, AI, AB, E1, E2, MFC, MPC):
         if y[i] < 0.0:
             y[i] = 0.0
+
+
+@njit(cache=True)
+def _impact_fraction(y0, y1, p):
+    """Where in a step (0..1) the piston or the check valve first crosses a stop; 1 if none."""
+    th = 1.0
+    vmin, vmax = p[V_COMB_MIN], p[V_SUM] - p[V_COMP_MIN]
+    a, b = y0[VC], y1[VC]
+    if a > vmin and b < vmin:
+        th = min(th, (a - vmin) / (a - b))
+    if a < vmax and b > vmax:
+        th = min(th, (vmax - a) / (b - a))
+    a, b = y0[XK], y1[XK]
+    if a > 0.0 and b < 0.0:
+        th = min(th, a / (a - b))
+    if a < p[CK_XMAX] and b > p[CK_XMAX]:
+        th = min(th, (p[CK_XMAX] - a) / (b - a))
+    return th
 
 
 @njit(cache=True)
@@ -510,6 +527,12 @@ def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             if h < 1e-13:
                 raise FloatingPointError("step size underflow")
             continue
+        # an end stop reached inside the step: shorten the step to land on it (secant)
+        th_hit = _impact_fraction(y, y1, p)
+        if th_hit < 1.0 and hh > 1e-6:
+            stats[1] += 1
+            h = max(hh * th_hit, 1e-6)
+            continue
         stats[0] += 1
         project_stops(y1, p)
         t_new = t_stop if last else t + hh
@@ -525,6 +548,8 @@ def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             h11 = th * th * (th - 1.0)
             for i in range(nst):
                 yi[i] = h00 * y[i] + hh * h10 * f0[i] + h01 * y1[i] + hh * h11 * f1[i]
+            yi[VC] = min(max(yi[VC], p[V_COMB_MIN]), p[V_SUM] - p[V_COMP_MIN])
+            yi[XK] = min(max(yi[XK], 0.0), p[CK_XMAX])
             outputs(yi, p, row)
             out[j, :] = row
             cmd_out[j, :] = u[:cmd_out.shape[1]]

@@ -103,7 +103,8 @@ def initial_state(cfg: Config, p: np.ndarray, p_res0: float | None = None) -> np
     y[S["m_comp_kg"]] = p_atm * vp / (r_air * t)
     y[S["p_res_pa"]] = pres
     y[S["m_res_kg"]] = pres * cfg["chambers.v_res_m3"] / (r_air * t)
-    y[S["p_buf_pa"]] = cfg["initial.p_buf_pa"]
+    y[S["m_buf_kg"]] = cfg["initial.p_buf_pa"] * cfg["buffer.v_m3"] / (
+        cfg["gas.r_propane_j_kg_k"] * t)
     y[S["v_comb_m3"]] = vc
     return y
 
