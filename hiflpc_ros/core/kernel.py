@@ -43,9 +43,13 @@ KPARAMS = (
 K = {n: i for i, n in enumerate(KPARAMS)}
 N_KPARAMS = len(KPARAMS)
 
-# Inputs seen by the kernel: the command channels plus the internal ignition trigger.
+# Inputs seen by the kernel: the command channels, then two internal ones that no controller
+# sends: the ignition trigger (the spark's rising edge after the ignition delay) and a scale on
+# the next ignitions' energy (1 = the model; synthetic data uses it for cycle-to-cycle spread).
 U_IGNITE = len(C)
-N_INPUTS = len(C) + 1
+U_ESCALE = len(C) + 1
+N_INPUTS = len(C) + 2
+INTERNAL_INPUTS = {"ignite": U_IGNITE, "energy_scale": U_ESCALE}
 
 # Named indices as module constants (numba freezes globals at compile time).
 P_ATM, T_AMB, CP, GAM, R_AIR, R_PROP, GAM_PROP, LHV, AFR = (K[n] for n in KPARAMS[:9])
@@ -434,7 +438,7 @@ def apply_event(y, u, ch, val, p):
         m_air_free = y[MC] - y[MFC] - y[MPC]
         m_b = min(y[MFC], max(m_air_free, 0.0) / p[AFR])
         if m_b > 0.0:
-            y[E1] += p[C_HR] * p[LHV] * m_b
+            y[E1] += p[C_HR] * p[LHV] * m_b * u[U_ESCALE]
             y[MFC] -= m_b
             y[MPC] += m_b * (1.0 + p[AFR])
         return 1

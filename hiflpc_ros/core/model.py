@@ -148,6 +148,7 @@ class Simulator:
         self.params = pack_params(self.cfg)
         self.y = initial_state(self.cfg, self.params, p_res0)
         self.u = np.zeros(kernel.N_INPUTS)
+        self.u[kernel.U_ESCALE] = 1.0
         self.period = max(1, sample_index(self.cfg["controller.period_s"]))
         self.k = 0                      # global index of the next sample to integrate
         self._hstate = np.array([1e-6])
@@ -195,6 +196,19 @@ class Simulator:
                 self._events.append((k + self._ign_delay, kernel.U_IGNITE, 1.0))
                 self._events.sort(key=lambda e: e[0])  # stable: keeps push order per sample
             self._spark_level = v
+
+    def push_internal(self, k: int, name: str, value: float) -> None:
+        """Schedule an internal input ('energy_scale': multiplies the combustion energy of
+        ignitions from sample k on). Not a command: no controller sends it; synthetic-data
+        harnesses use it for cycle-to-cycle variation."""
+        if name != "energy_scale":
+            raise CommandError(f"unknown internal input '{name}'")
+        if not (math.isfinite(value) and 0.0 <= value <= 10.0):
+            raise CommandError(f"energy_scale {value} must lie in [0, 10]")
+        if int(k) < self.k:
+            raise CommandError(f"internal input at sample {k} is in the past")
+        self._events.append((int(k), kernel.U_ESCALE, float(value)))
+        self._events.sort(key=lambda e: e[0])
 
     # --- integration -----------------------------------------------------------------------
     def _run_period(self) -> SampleBlock:
