@@ -19,7 +19,7 @@ piston:
   a2_m2:               {value: 2.8502e-4, min: 1.0e-5, max: 1.0e-2, source: "Table 6-1 A2 = 285.02 mm^2"}
   l2_m:                {value: 1.8288, min: 0.1, max: 10.0, source: "Table 6-1 L2 = 1828.8 mm"}
   rho_kg_m3:           {value: 996.0, min: 500.0, max: 2000.0, source: "App. B water at 30 C"}
-  friction_factor:     {value: 0.129, min: 0.0, max: 1.0, source: "tuned within the seed's spread (Table 5-2 0.15; ch. 2-4 0.02-0.025)"}
+  friction_factor:     {value: 0.134, min: 0.0, max: 1.0, source: "tuned within the seed's spread (Table 5-2 0.15; ch. 2-4 0.02-0.025)"}
   diaphragm_damping_pa_s_m3: {value: 0.0, min: 0.0, max: 1.0e9, source: "not in the seed (diagnosis candidate); 0 = the seed's model"}
   restitution:         {value: 1.0e-4, min: 0.0, max: 1.0, source: "App. B coeff_restitution1/2"}
   residual_flow_m3_s:  {value: 0.0, min: 0.0, max: 5.0e-3, source: "not in the seed: piston flow left at injection start (ch. 6.5 suspects it); 0 = the seed's model"}
@@ -30,11 +30,11 @@ diaphragm:
   c2_kpa_mm9:          {value: -3.2e-12, min: -1.0e-9, max: 1.0e-9, source: "ch. 5 Eq 33"}
   c1_kpa_mm6:          {value: 2.4e-7, min: -1.0e-4, max: 1.0e-4, source: "ch. 5 Eq 33"}
   c0_kpa_mm3:          {value: 0.0074, min: 0.0, max: 1.0, source: "ch. 5 Eq 33"}
-  stiffness_scale:     {value: 0.289, min: 0.01, max: 10.0, source: "tuned (README calibration): read literally, Eq 33 holds ~1 MPa at full stroke, Fig 5-8 about a fifth of that"}
+  stiffness_scale:     {value: 0.29, min: 0.01, max: 10.0, source: "tuned (README calibration): read literally, Eq 33 holds ~1 MPa at full stroke, Fig 5-8 about a fifth of that"}
 
 chambers:
-  v_comb_min_m3:       {value: 8.95e-06, min: 1.0e-7, max: 1.0e-4, source: "tuned: the seed's V_comb,i (App. B VC1_min = 6000 mm^3 TUNED, ch. 6: plastic deformation and residual motion)"}
-  v_comb_init_m3:      {value: 8.95e-06, min: 1.0e-7, max: 1.0e-4, source: "tuned with v_comb_min_m3 (the piston starts at rest on its stop)"}
+  v_comb_min_m3:       {value: 8.76e-06, min: 1.0e-7, max: 1.0e-4, source: "tuned: the seed's V_comb,i (App. B VC1_min = 6000 mm^3 TUNED, ch. 6: plastic deformation and residual motion)"}
+  v_comb_init_m3:      {value: 8.76e-06, min: 1.0e-7, max: 1.0e-4, source: "tuned with v_comb_min_m3 (the piston starts at rest on its stop)"}
   v_comp_init_m3:      {value: 4.9182e-5, min: 1.0e-6, max: 1.0e-3, source: "App. B VP01 = hemisphere + 9.7 mm cylinder - 0.8 VC01 (Table 6-2 prints 5.398e4 mm^3 before the 0.8 VC01)"}
   v_comp_min_m3:       {value: 2.0e-8, min: 1.0e-9, max: 1.0e-5, source: "App. B VP1_min = 20 mm^3"}
   v_res_m3:            {value: 5.17e-4, min: 1.0e-5, max: 1.0e-1, source: "Tables 5-3, 6-1 (5.17e5 mm^3)"}
@@ -67,7 +67,7 @@ check_valve:
   x_max_m:             {value: 5.9e-3, min: 1.0e-4, max: 0.1, source: "App. B max_travel_check1"}
   restitution:         {value: 1.0e-4, min: 0.0, max: 1.0, source: "App. B check1_restitution"}
   leak_area_m2:        {value: 0.0, min: 0.0, max: 1.0e-5, source: "not in the seed (diagnosis candidate)"}
-  cd:                  {value: 0.054, min: 0.01, max: 1.0, source: "tuned: the port's wire mesh (ch. 6) restricts the flow; App. B Cd2 = 0.5 is for bare orifices"}
+  cd:                  {value: 0.0535, min: 0.01, max: 1.0, source: "tuned: the port's wire mesh (ch. 6) restricts the flow; App. B Cd2 = 0.5 is for bare orifices"}
 
 combustion:
   k_1_s:               {value: 2600.0, min: 10.0, max: 1.0e6, source: "Table 6-2 K"}
@@ -93,8 +93,8 @@ controller:
   # The Real-Time Workshop blocks (App. C) as pulses in each cycle, times from cycle start.
   freq_hz:             {value: 4.0, min: 0.2, max: 20.0, source: "ch. 6.4: 4 Hz open loop"}
   fuel_start_s:        {value: 0.0, min: 0.0, max: 0.2, source: "decision (README): propane first, it cannot flow once air lifts the chamber"}
-  fuel_dur_s:          {value: 0.014, min: 0.0, max: 0.2, source: "tuned to ~1.56e-6 kg propane per cycle (ch. 6 Eq 14)"}
-  air_start_s:         {value: 0.017, min: 0.0, max: 0.2, source: "tuned (README): air follows the propane, which cannot flow once air lifts the chamber"}
+  fuel_dur_s:          {value: 0.0141, min: 0.0, max: 0.2, source: "tuned to ~1.56e-6 kg propane per cycle (ch. 6 Eq 14)"}
+  air_start_s:         {value: 0.0176, min: 0.0, max: 0.2, source: "tuned (README): air follows the propane, which cannot flow once air lifts the chamber"}
   air_dur_s:           {value: 0.0195, min: 0.0, max: 0.2, source: "App. B T_inj = 19.5 ms (TUNED)"}
   spark_delay_s:       {value: 0.002, min: 0.0, max: 0.1, source: "App. B T_delay: after the last injector closes"}
   spark_dur_s:         {value: 0.001, min: 1.0e-4, max: 0.01, source: "decision: 1 ms coil pulse"}
