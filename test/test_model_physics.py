@@ -117,9 +117,11 @@ def test_check_valve_opens_at_crack_pressure_in_a_cycle(cfg):
     tr = np.concatenate([b.true for b in blocks])
     i = int(np.argmax(tr[:, O["x_check_m"]] > 0))
     assert i > 0
-    dp = tr[i - 1, O["p_comp_pa"]] - tr[i - 1, O["p_res_pa"]]
+    dp = tr[:, O["p_comp_pa"]] - tr[:, O["p_res_pa"]]
     crack = cfg["check_valve.k_n_per_m"] * cfg["check_valve.preload_m"] / cfg["check_valve.piston_area_m2"]
-    assert dp == pytest.approx(crack, rel=0.1)
+    # it lifted between samples i-1 and i, so the pressure difference crossed the crack there
+    assert dp[i - 1] < crack <= dp[i]
+    assert (dp[:i] > 0.5 * crack).sum() < 10  # and not long before
 
 
 def test_mass_is_conserved_over_cycles(cfg):
