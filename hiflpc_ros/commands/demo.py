@@ -24,16 +24,14 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from ..core.config import load_config
-    from ..core.plots import cycle_table, plot_run
-    from ..core.runner import run_open_loop
     import numpy as np
-    from ..core.channels import O
+
+    from ..core.plots import cycle_table, plot_run, trace_rows
+    from ..core.runner import run_open_loop
 
     cfg = load_config()
     trace = []
-    res = run_open_loop(cfg, args.cycles, on_block=lambda b, _e: trace.append(
-        np.column_stack([b.t_s, b.measured[:, :3], b.true[:, O["v_comb_m3"]],
-                         b.true[:, O["v_comp_m3"]]])))
+    res = run_open_loop(cfg, args.cycles, on_block=lambda b, _e: trace.append(trace_rows(b)))
     print(cycle_table(res.cycles, res.mean))
     m = res.mean
     f = cfg["controller.freq_hz"]

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.channels import C, CSV_COLUMNS, O, SENSOR_NAMES
+from ..core.channels import C, CSV_COLUMNS, SENSOR_NAMES
 from ..core.config import ConfigError, load_config, parse_set_args
 
 
@@ -86,6 +86,7 @@ def progress_printer(label: str, quiet: bool):
 
 
 def run(args) -> int:
+    from ..core.plots import trace_rows
     from ..core.runner import run_open_loop
     try:
         if args.cycles <= 0:
@@ -109,9 +110,7 @@ def run(args) -> int:
             if csv is not None:
                 np.savetxt(csv.fh, csv_rows(block), fmt=CSV_FMT, delimiter=",")
             if keep_plot:
-                trace.append(np.column_stack([block.t_s, block.measured[:, :3],
-                                              block.true[:, O["v_comb_m3"]],
-                                              block.true[:, O["v_comp_m3"]]]))
+                trace.append(trace_rows(block))
 
         result = run_open_loop(cfg, args.cycles, seed=args.seed, on_block=on_block,
                                progress=progress_printer("simulate", args.quiet))

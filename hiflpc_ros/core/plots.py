@@ -11,6 +11,13 @@ def _pyplot():
     return plt
 
 
+def trace_rows(block) -> np.ndarray:
+    """The columns `plot_run` draws, from a SampleBlock (measured pressures, true volumes)."""
+    from .channels import O
+    return np.column_stack([block.t_s, block.measured[:, :3], block.true[:, O["v_comb_m3"]],
+                            block.true[:, O["v_comp_m3"]]])
+
+
 def plot_run(trace: np.ndarray, cycles: list[dict], path: str, cycle: int | None = None) -> None:
     """trace columns: t_s, p_comb, p_comp, p_res [Pa], v_comb, v_comp [m^3].
 
