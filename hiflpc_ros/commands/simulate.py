@@ -30,6 +30,9 @@ def add_arguments(p) -> None:
     p.add_argument("--summary", default=None, metavar="FILE.json", help="per-cycle figures")
     p.add_argument("--plot", default=None, metavar="FILE.png", help="pressure/volume plot")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--bag", default=None, metavar="DIR",
+                   help="also write the run as a rosbag2 bag (MCAP) of the ROS graph's topics "
+                        "(hiflpc_ros.bag; no ROS needed)")
 
 
 def config_from_args(args):
@@ -97,6 +100,10 @@ def run(args) -> int:
     except ConfigError as exc:
         print(f"hiflpc simulate: {exc}", file=sys.stderr)
         return 2
+    if args.bag and os.path.exists(args.bag):
+        print(f"hiflpc simulate: --bag {args.bag}: exists already (a bag is never overwritten)",
+              file=sys.stderr)
+        return 2
     keep_plot = args.plot is not None
     trace: list[np.ndarray] = []
     with ExitStack() as stack:
@@ -105,17 +112,31 @@ def run(args) -> int:
             csv = _Atomic(args.out)
             stack.callback(csv.abort)
             csv.fh.write(",".join(CSV_COLUMNS) + "\n")
+        sim = bag_rec = None
+        if args.bag:  # the graph's messages for every period (hiflpc_ros.bag)
+            from ..bag import AtomicBag, RunBagRecorder
+            from ..core.controller import CycleTiming
+            from ..core.model import Simulator
+            sim = Simulator(cfg, seed=args.seed)
+            bag = AtomicBag(args.bag)
+            stack.callback(bag.abort)
+            bag_rec = RunBagRecorder(bag, cfg, sim,
+                                     args.cycles * CycleTiming.from_config(cfg).period)
 
         def on_block(block, _events):
+            if bag_rec is not None:
+                bag_rec(block, _events)
             if csv is not None:
                 np.savetxt(csv.fh, csv_rows(block), fmt=CSV_FMT, delimiter=",")
             if keep_plot:
                 trace.append(trace_rows(block))
 
-        result = run_open_loop(cfg, args.cycles, seed=args.seed, on_block=on_block,
+        result = run_open_loop(cfg, args.cycles, seed=args.seed, on_block=on_block, sim=sim,
                                progress=progress_printer("simulate", args.quiet))
         if csv is not None:
             csv.commit()
+        if bag_rec is not None:
+            bag.close()
         if args.summary:
             js = _Atomic(args.summary)
             stack.callback(js.abort)

@@ -1,0 +1,391 @@
+"""rosbag2 bags of the hiflpc topics, written and read with rosbags (no ROS installation).
+
+Layout as `ros2 bag record -s mcap -o DIR` writes it: a directory DIR holding `metadata.yaml`
+and `DIR_0.mcap` (MCAP with ros2msg schemas, CDR messages, the rosbag2 metadata record).
+Used by the recorder node (raw CDR bytes as received), by `hiflpc simulate --bag` (messages
+built by `ros_io` with the rosbags backend and serialised here) and by `hiflpc export`.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from . import ros_io
+from .core.channels import COMMAND_NAMES, CSV_COLUMNS, SAMPLE_DT_S
+
+
+class BagError(Exception):
+    """A bag cannot be written, read, or does not hold what is asked of it."""
+
+
+# --- writing --------------------------------------------------------------------------------
+
+def _qos_profiles(kind: str | None):
+    """rosbags Qos of a ros_io.QOS kind (the offered_qos_profiles of the topic's metadata)."""
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+    if kind is None or kind not in ros_io.QOS:
+        return []
+    q = ros_io.QOS[kind]
+    inf = QosTime(9223372036, 854775807)  # rmw's "infinite" duration
+    return [Qos(QosHistory.KEEP_LAST if q["history"] == "keep_last" else QosHistory.KEEP_ALL,
+                q["depth"],
+                QosReliability.RELIABLE if q["reliability"] == "reliable" else QosReliability.BEST_EFFORT,
+                QosDurability.VOLATILE if q["durability"] == "volatile" else QosDurability.TRANSIENT_LOCAL,
+                inf, inf, QosLiveliness.AUTOMATIC, inf, False)]
+
+
+def _writer_class():
+    """rosbags' Writer whose MCAP file is named `<dir>_0.mcap`, as rosbag2 names it."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.storage_mcap import McapWriter
+
+    class Rosbag2McapWriter(McapWriter):
+        def __init__(self, path, compression):
+            super().__init__(path, compression)
+            # rename before anything but the header is written; keep the open handle
+            first = self.path
+            self.path = path / f"{path.name}_0.mcap"
+            os.replace(first, self.path)
+
+    class Rosbag2Writer(Writer):
+        STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.MCAP: Rosbag2McapWriter}
+
+    return Rosbag2Writer, StoragePlugin
+
+
+@dataclass
+class _Conn:
+    conn: object
+    topic: str
+    msgtype: str
+
+
+class BagWriter:
+    """A rosbag2 bag (MCAP storage) being written; `close()` makes it readable."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        if self.path.exists():
+            raise BagError(f"{self.path}: exists already (a bag is never overwritten)")
+        writer_cls, plugin = _writer_class()
+        self._ts = ros_io.typestore()
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._w = writer_cls(self.path, version=9, storage_plugin=plugin.MCAP)
+            self._w.open()
+        except Exception as exc:  # noqa: BLE001 - rosbags WriterError, OSError
+            raise BagError(f"{self.path}: cannot create bag: {exc}") from None
+        self._topics: dict[str, _Conn] = {}
+        self.count = 0
+        self.closed = False
+
+    def add_topic(self, topic: str, msgtype: str, qos: str | None = None) -> _Conn:
+        if topic in self._topics:
+            return self._topics[topic]
+        if msgtype not in self._ts.types:
+            raise BagError(f"{topic}: message type {msgtype} is unknown to the rosbags typestore")
+        conn = self._w.add_connection(topic, msgtype, typestore=self._ts,
+                                      offered_qos_profiles=_qos_profiles(qos))
+        c = self._topics[topic] = _Conn(conn, topic, msgtype)
+        return c
+
+    def write_raw(self, c: _Conn, t_ns: int, data: bytes | memoryview) -> None:
+        self._w.write(c.conn, int(t_ns), data)
+        self.count += 1
+
+    def write(self, c: _Conn, t_ns: int, msg) -> None:
+        """Write a rosbags message object (serialised to CDR here)."""
+        self.write_raw(c, t_ns, self._ts.serialize_cdr(msg, c.msgtype))
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self._w.close()
+
+    def abort(self) -> None:
+        if not self.closed:
+            self.closed = True
+            try:
+                self._w.close()
+            finally:
+                shutil.rmtree(self.path, ignore_errors=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+class AtomicBag(BagWriter):
+    """A BagWriter that appears at its path only when closed successfully."""
+
+    def __init__(self, path: str | os.PathLike):
+        final = Path(path)
+        if final.exists():
+            raise BagError(f"{final}: exists already (a bag is never overwritten)")
+        final.parent.mkdir(parents=True, exist_ok=True)
+        self._tmpdir = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=final.parent))
+        self.final = final
+        super().__init__(self._tmpdir / final.name)
+
+    def close(self) -> None:
+        if not self.closed:
+            super().close()
+            os.replace(self.path, self.final)
+            shutil.rmtree(self._tmpdir, ignore_errors=True)
+            self.path = self.final
+
+    def abort(self) -> None:
+        super().abort()
+        shutil.rmtree(self._tmpdir, ignore_errors=True)
+
+
+# --- the plant's and the controller's messages, written without a graph --------------------
+
+class PlantBagSink:
+    """Writes what the plant and the controller would publish for each lockstep period.
+
+    Fed with `lockstep.Step`s (and the period's commands), this gives the same topics and
+    messages as a recorded graph run; log times are the simulated publication times.
+    """
+
+    def __init__(self, bag: BagWriter, cfg, namespace: str = ""):
+        self.bag = bag
+        self.B = ros_io.rosbags_backend()
+        self.ns = "/" + namespace.strip("/") + "/" if namespace.strip("/") else "/"
+        self.noise = {s: cfg[f"sensors.{s}_noise_pa"] for s in ros_io.PRESSURE_SENSORS}
+        self.conn = {t.name: bag.add_topic(self.full(t.name), t.msgtype, t.qos)
+                     for t in ros_io.TOPICS if t.publisher in ("plant", "controller")
+                     and t.name != "plant_status"}
+
+    def full(self, name: str) -> str:
+        return name if name.startswith("/") else self.ns + name
+
+    def _w(self, topic: str, k: int, msg) -> None:
+        self.bag.write(self.conn[topic], k * ros_io.SAMPLE_NS, msg)
+
+    def request(self, k_from: int, k_until: int, measured) -> None:
+        self._w("sample_hold", k_from, ros_io.encode_sample_hold(self.B, k_from, k_until, measured))
+
+    def commands(self, k_from: int, k_until: int, events) -> None:
+        self._w("commands", k_from, ros_io.encode_commands(self.B, k_from, k_until, events))
+
+    def batch(self, b) -> None:
+        B, k = self.B, b.k_end
+        self._w("pressures", k, ros_io.encode_pressures(B, b.t_s, b.measured))
+        last = b.measured[-1]
+        for s in ros_io.PRESSURE_SENSORS:
+            v = last[ros_io._SENSOR_INDEX[s]]
+            self._w(f"{s}/pressure", k,
+                    ros_io.encode_fluid_pressure(B, s, b.k_end - 1, v, self.noise[s]))
+        rows = ros_io.state_rows(b.t_s, b.true, b.commands, b.measured, b.flows)
+        self._w("state", k, ros_io.encode_state(B, rows))
+
+    def clock(self, k: int) -> None:
+        self._w("/clock", k, ros_io.encode_clock(self.B, k))
+
+    def cycle(self, k: int, cycle: dict) -> None:
+        self._w("cycle_report", k, ros_io.encode_cycle(self.B, cycle))
+
+    def step(self, step, next_request) -> None:
+        """One lockstep period: the request for the next one, the batches, the cycles."""
+        if next_request is not None:
+            self.request(*next_request)
+        for b in step.batches:
+            self.batch(b)
+        k_end = step.block.k0 + step.block.n
+        for c in step.cycles:
+            self.cycle(k_end, c)
+        for b in step.batches:
+            self.clock(b.k_end)
+
+
+class RunBagRecorder:
+    """`on_block` for core.runner.run_open_loop (given `sim=`): writes the run's messages as
+    the plant and the controller publish them on the graph (`hiflpc simulate --bag`)."""
+
+    def __init__(self, bag: BagWriter, cfg, sim, end_k: int, batch_samples: int = 100):
+        from .lockstep import PlantOutputs, accumulators
+        self._acc = accumulators
+        self.sink = PlantBagSink(bag, cfg)
+        self.sim = sim
+        self.end_k = int(end_k)
+        self.outputs = PlantOutputs(cfg, batch_samples, accumulators(sim), sim.k)
+        self.sink.request(sim.next_sample, min(sim.period_end(), self.end_k), None)
+
+    def __call__(self, block, events) -> None:
+        k_from, k_until = block.k0, block.k0 + block.n
+        self.sink.commands(k_from, k_until, events)
+        final = k_until >= self.end_k
+        step = self.outputs.feed(block, self._acc(self.sim), self.sim.k, final)
+        nxt = None
+        if not final:
+            nxt = (k_until, min(self.sim.period_end(), self.end_k),
+                   tuple(float(x) for x in block.measured[-1]))
+        self.sink.step(step, nxt)
+
+
+# --- reading --------------------------------------------------------------------------------
+
+def _open_reader(path: Path):
+    from rosbags.rosbag2 import Reader
+    if not path.exists():
+        raise BagError(f"{path}: no such bag")
+    if path.is_file():
+        raise BagError(f"{path}: a rosbag2 bag is a directory (with metadata.yaml)")
+    try:
+        reader = Reader(path)
+        reader.open()
+    except Exception as exc:  # noqa: BLE001 - ReaderError, FileNotFoundError, struct errors
+        raise BagError(f"{path}: not a readable rosbag2 bag: {exc}") from None
+    return reader
+
+
+def bag_topics(path: str | os.PathLike) -> dict[str, tuple[str, int]]:
+    """{topic: (msgtype, message count)} of a bag."""
+    reader = _open_reader(Path(path))
+    try:
+        return {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
+    finally:
+        reader.close()
+
+
+def read_messages(path: str | os.PathLike, topics: Sequence[str] | None = None
+                  ) -> Iterator[tuple[str, int, object]]:
+    """(topic, log time ns, deserialised rosbags message) in log-time order."""
+    path = Path(path)
+    reader = _open_reader(path)
+    ts = ros_io.typestore()
+    try:
+        conns = [c for c in reader.connections if topics is None or c.topic in topics]
+        try:
+            for conn, t_ns, raw in reader.messages(connections=conns):
+                yield conn.topic, t_ns, ts.deserialize_cdr(raw, conn.msgtype)
+        except BagError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - truncated chunk, bad CDR
+            raise BagError(f"{path}: damaged bag: {exc}") from None
+    finally:
+        reader.close()
+
+
+def _pick(topics: dict, leaf: str, msgtype: str, namespace: str | None) -> str:
+    want = "/" + leaf if not namespace else "/" + namespace.strip("/") + "/" + leaf
+    if namespace is not None or want in topics:
+        if want in topics and topics[want][0] == msgtype:
+            return want
+        if namespace is not None:
+            raise BagError(f"the bag has no {want} ({msgtype})")
+    cands = [t for t, (mt, _) in topics.items() if t.endswith("/" + leaf) and mt == msgtype]
+    if not cands:
+        raise BagError(f"the bag has no '{leaf}' topic ({msgtype}); it holds: "
+                       f"{', '.join(sorted(topics)) or 'nothing'}")
+    if len(cands) > 1:
+        raise BagError(f"several '{leaf}' topics ({', '.join(cands)}): choose one with --namespace")
+    return cands[0]
+
+
+def _assemble(blocks: list[tuple[int, np.ndarray]], what: str, path) -> tuple[int, np.ndarray]:
+    """Concatenate (k0, rows) blocks into one contiguous run; BagError on a gap or overlap."""
+    if not blocks:
+        raise BagError(f"{path}: the bag holds no {what} messages")
+    blocks.sort(key=lambda b: b[0])
+    out, k0 = [], blocks[0][0]
+    k = k0
+    for kb, rows in blocks:
+        if kb < k:
+            if kb + rows.shape[0] <= k:
+                continue  # a repeat
+            raise BagError(f"{path}: {what} samples overlap at t = {kb * SAMPLE_DT_S:.4f} s")
+        if kb > k:
+            raise BagError(f"{path}: {what} samples missing from t = {k * SAMPLE_DT_S:.4f} s "
+                           f"to {kb * SAMPLE_DT_S:.4f} s")
+        out.append(rows)
+        k = kb + rows.shape[0]
+    return k0, np.concatenate(out)
+
+
+def _k0(t_s: np.ndarray, what: str, path) -> int:
+    k = np.rint(t_s / SAMPLE_DT_S).astype(np.int64)
+    if k.size and np.any(np.diff(k) != 1):
+        raise BagError(f"{path}: a {what} message's samples are not consecutive")
+    return int(k[0])
+
+
+def bag_samples(path: str | os.PathLike, namespace: str | None = None) -> dict[str, np.ndarray]:
+    """Every sample of a bag as columns by name: PRESSURE_CHANNELS and STATE_CHANNELS
+    (the state's t_s is dropped), over the span both topics cover."""
+    path = Path(path)
+    topics = bag_topics(path)
+    t_p = _pick(topics, "pressures", ros_io.FLOAT64_MULTI_ARRAY, namespace)
+    t_s = _pick(topics, "state", ros_io.FLOAT64_MULTI_ARRAY, namespace)
+    pb, sb, names = [], [], None
+    for topic, _, msg in read_messages(path, [t_p, t_s]):
+        try:
+            if topic == t_p:
+                rows = ros_io.decode_pressures(msg)
+                if rows.shape[0]:
+                    pb.append((_k0(rows[:, 0], "pressures", path), rows))
+            else:
+                nm, rows = ros_io.decode_state(msg)
+                if names is None:
+                    names = nm
+                elif nm != names:
+                    raise BagError(f"{path}: the state channels change within the bag")
+                if rows.shape[0]:
+                    sb.append((_k0(rows[:, 0], "state", path), rows))
+        except ros_io.MessageError as exc:
+            raise BagError(f"{path}: {topic}: {exc}") from None
+    kp, P = _assemble(pb, "pressures", path)
+    ks, S = _assemble(sb, "state", path)
+    a, b = max(kp, ks), min(kp + P.shape[0], ks + S.shape[0])
+    if b <= a:
+        raise BagError(f"{path}: the pressures and state messages cover no common samples")
+    P, S = P[a - kp:b - kp], S[a - ks:b - ks]
+    cols = {n: P[:, i] for i, n in enumerate(ros_io.PRESSURE_CHANNELS)}
+    for i, n in enumerate(names):
+        if n != "t_s":
+            cols[n] = S[:, i]
+    return cols
+
+
+def csv_columns_from(cols: dict[str, np.ndarray]) -> np.ndarray:
+    """The simulate CSV's columns (channels.CSV_COLUMNS) from bag_samples() columns."""
+    out = []
+    for c in CSV_COLUMNS:
+        if c in ros_io.PRESSURE_CHANNELS:
+            out.append(cols[c])
+        elif c == "p_buf_pa":
+            out.append(cols["p_buf_measured_pa"])
+        elif c in COMMAND_NAMES:
+            out.append(cols[c])
+        else:
+            raise BagError(f"the CSV column '{c}' has no source in the bag")
+    return np.column_stack(out)
+
+
+def export_csv(bag: str | os.PathLike, out: str | os.PathLike,
+               namespace: str | None = None) -> int:
+    """Write the simulate CSV of a bag; returns the number of rows."""
+    from .commands.simulate import CSV_FMT, _Atomic
+    rows = csv_columns_from(bag_samples(bag, namespace))
+    f = _Atomic(str(out))
+    try:
+        f.fh.write(",".join(CSV_COLUMNS) + "\n")
+        np.savetxt(f.fh, rows, fmt=CSV_FMT, delimiter=",")
+        f.commit()
+    except BaseException:
+        f.abort()
+        raise
+    return rows.shape[0]

@@ -1,0 +1,496 @@
+"""The ROS 2 interface of hiflpc_ros: topic table, message layouts, encoders and decoders.
+
+ROS-free: nothing here imports rclpy. Every encoder takes a message *backend* (`MsgBackend`),
+which is either the rclpy message classes (`rclpy_backend()`, used by the nodes) or the
+rosbags typestore classes (`rosbags_backend()`, used by `hiflpc simulate --bag` and the bag
+reader), so the graph and the bag writer build byte-identical messages from the same code.
+Decoders accept a message of either kind (they only read attributes).
+
+Topics (relative names, so a namespace applies; /clock is absolute) are listed once, in
+`TOPICS`. All times are simulated time; sample k is at t = k * 1e-4 s. All pressures in Pa.
+
+pressures (std_msgs/Float64MultiArray), one message per batch of `batch_samples` samples:
+    layout.dim[0] = (label "channel", size 4, stride 4 n)
+    layout.dim[1] = (label "sample",  size n, stride n)
+    data = [t_s[0..n), p_comb_pa[0..n), p_comp_pa[0..n), p_res_pa[0..n)]   (row-major)
+    The three pressures are what the sensors report (channels.SENSORS); consecutive t_s differ
+    by exactly one sample (1e-4 s), across messages too.
+
+state (std_msgs/Float64MultiArray), one message per batch, the same samples as `pressures`:
+    layout.dim[0] = (label "channel:" + ",".join(STATE_CHANNELS), size len(STATE_CHANNELS))
+    layout.dim[1] = (label "sample", size n); data row-major as for pressures.
+    Channels (`STATE_CHANNELS`, units in the names): t_s; every kernel output (channels.OUTPUTS:
+    true pressures, chamber volumes, piston flow, check-valve lift, temperatures, heat-release
+    rate, valve openings, injected propane, released heat); the command levels as applied at
+    each sample (channels.COMMANDS); the buffer-tank sensor reading (p_buf_measured_pa); and
+    mass flows `mdot_*_kg_s`, each the mean over the controller period holding the sample,
+    from the model's mass accumulators (channels.STATES `acc_m_*`).
+
+<sensor>/pressure (sensor_msgs/FluidPressure) for combustion, compression, reservoir: one per
+    batch, the batch's last sample; header.stamp = that sample's time, frame_id =
+    channels.SENSORS frame, variance = the configured noise std squared.
+
+/clock (rosgraph_msgs/Clock): one per batch, published after the batch's other messages;
+    clock = (last sample index + 1) * 1e-4 s, the simulated time the plant has reached.
+
+cycle_report (std_msgs/String): JSON object per completed cycle, keys channels.CYCLE_FIELDS
+    plus t_start_s and fuel_method (see core/performance.py), SI units.
+
+commands (std_msgs/Float64MultiArray), controller -> plant, one per controller period:
+    layout.data_offset = 2; data[0] = t_from_s, data[1] = t_until_s: the message holds every
+    command taking effect in [t_from_s, t_until_s), i.e. commands are complete through the
+    sample before t_until_s. Then n rows (t_s, channel_index, value) in time order;
+    channel_index indexes channels.COMMAND_NAMES (0 spark, 1 air_inj, 2 fuel_inj, 3 exhaust,
+    4 buf_valve, 5 draw_kg_s). layout.dim[0] = ("event", n, 3 n), dim[1] =
+    ("t_s,channel,value", 3, 3). A message with no events is valid (nothing changes).
+    The plant applies each event at sample round(t_s / 1e-4) and never integrates a sample
+    at or after t_until_s before the next message arrives (lockstep).
+
+sample_hold (std_msgs/Float64MultiArray), plant -> controller, one per controller period:
+    data = [t_from_s, t_until_s, t_last_s, p_comb_pa, p_comp_pa, p_res_pa, p_buf_pa]:
+    the plant holds commands through t_from_s and asks for those in [t_from_s, t_until_s);
+    the rest is what the four sensors read at the last sample before t_from_s (t_last_s and
+    the pressures are NaN before the first sample). layout.dim[0] = ("field:" + names, 7, 1).
+
+reservoir/draw (std_msgs/Float64): the robot's air consumption, kg/s, in [0, 1].
+fire (std_msgs/Int32) -> controller: n > 0 fire n cycles, 0 stop (the cycle under way
+    completes), n < 0 fire until stopped.
+plant_status (std_msgs/String): JSON, about once a second: mode, simulated time, realtime
+    anchor and lag, refused-message counts.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from .core.channels import (BINARY_COMMANDS, COMMAND_NAMES, COMMANDS, CYCLE_FIELDS,
+                            N_COMMANDS, OUTPUT_NAMES, OUTPUTS, SAMPLE_DT_S, SENSOR_NAMES,
+                            SENSORS, STATES)
+
+SAMPLE_NS = int(round(SAMPLE_DT_S * 1e9))  # 100000 ns
+
+# --- topics -------------------------------------------------------------------------------
+
+FLOAT64_MULTI_ARRAY = "std_msgs/msg/Float64MultiArray"
+FLUID_PRESSURE = "sensor_msgs/msg/FluidPressure"
+CLOCK = "rosgraph_msgs/msg/Clock"
+STRING = "std_msgs/msg/String"
+FLOAT64 = "std_msgs/msg/Float64"
+INT32 = "std_msgs/msg/Int32"
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str          # relative (namespaced) unless it starts with '/'
+    msgtype: str       # rosbag2 / ROS 2 type name
+    publisher: str     # node that publishes it ("plant", "controller", "robot")
+    qos: str           # "data" | "lockstep" | "control"
+    doc: str
+
+
+# The sensors with a FluidPressure topic and a column in `pressures` (the buffer tank's sensor
+# is read by the controller through sample_hold and recorded in `state`).
+PRESSURE_SENSORS = ("combustion", "compression", "reservoir")
+_SENSOR_OUTPUT = {s[0]: s[1] for s in SENSORS}
+PRESSURE_CHANNELS = ("t_s",) + tuple(_SENSOR_OUTPUT[s] for s in PRESSURE_SENSORS)
+_SENSOR_INDEX = {s: i for i, s in enumerate(SENSOR_NAMES)}
+SENSOR_FRAME = {s[0]: s[3] for s in SENSORS}
+
+TOPICS: tuple[Topic, ...] = (
+    Topic("pressures", FLOAT64_MULTI_ARRAY, "plant", "data",
+          "every 10 kHz sensor sample, batched: t_s, p_comb_pa, p_comp_pa, p_res_pa"),
+    *(Topic(f"{s}/pressure", FLUID_PRESSURE, "plant", "data",
+            f"{s} sensor, last sample of each batch, Pa") for s in PRESSURE_SENSORS),
+    Topic("/clock", CLOCK, "plant", "data", "simulated time reached, once per batch"),
+    Topic("state", FLOAT64_MULTI_ARRAY, "plant", "data",
+          "model quantities a rig cannot measure, every sample (STATE_CHANNELS)"),
+    Topic("cycle_report", STRING, "plant", "data", "per-cycle performance figures, JSON"),
+    Topic("sample_hold", FLOAT64_MULTI_ARRAY, "plant", "lockstep",
+          "lockstep request: span needing commands + sensor sample for the controller"),
+    Topic("plant_status", STRING, "plant", "control", "plant diagnostics, JSON, ~1 Hz"),
+    Topic("commands", FLOAT64_MULTI_ARRAY, "controller", "lockstep",
+          "actuation events stamped in simulated time, complete through t_until_s"),
+    Topic("reservoir/draw", FLOAT64, "robot", "control", "air drawn from the reservoir, kg/s"),
+    Topic("fire", INT32, "robot", "control", "fire n cycles (n>0), stop (0), run (n<0)"),
+)
+TOPIC = {t.name: t for t in TOPICS}
+MSGTYPES = sorted({t.msgtype for t in TOPICS})
+
+# QoS of each kind (plain data; the nodes turn it into rclpy QoSProfile). Everything is
+# reliable: a lost `commands` or `sample_hold` would stall the lockstep, a lost batch is a gap.
+QOS = {
+    "data": {"reliability": "reliable", "history": "keep_last", "depth": 1000,
+             "durability": "volatile"},
+    "lockstep": {"reliability": "reliable", "history": "keep_last", "depth": 100,
+                 "durability": "volatile"},
+    "control": {"reliability": "reliable", "history": "keep_last", "depth": 10,
+                "durability": "volatile"},
+}
+
+# --- the state channels -------------------------------------------------------------------
+
+# mass accumulators of the integrated state -> period-mean mass flows
+FLOW_SOURCES = tuple((n, d) for n, d in STATES if n.startswith("acc_m_") and n.endswith("_kg"))
+FLOW_CHANNELS = tuple("mdot_" + n[len("acc_m_"):-len("_kg")] + "_kg_s" for n, _ in FLOW_SOURCES)
+STATE_CHANNELS = (("t_s",) + OUTPUT_NAMES + COMMAND_NAMES + ("p_buf_measured_pa",)
+                  + FLOW_CHANNELS)
+STATE_INDEX = {n: i for i, n in enumerate(STATE_CHANNELS)}
+STATE_DOC = (
+    ("t_s", "simulated time of the sample"),
+    *((n, f"{d} (model, not a sensor)") for n, d in OUTPUTS),
+    *((n, f"command level as applied: {d}") for n, d in COMMANDS),
+    ("p_buf_measured_pa", "propane buffer tank sensor (Festo SDE-16-10V) reading"),
+    *((c, f"mean over the controller period: {d} (from {n})")
+      for c, (n, d) in zip(FLOW_CHANNELS, FLOW_SOURCES)),
+)
+SAMPLE_HOLD_FIELDS = ("t_from_s", "t_until_s", "t_last_s", "p_comb_pa", "p_comp_pa",
+                      "p_res_pa", "p_buf_pa")
+COMMAND_FIELDS_LABEL = "t_s,channel,value"
+
+
+class MessageError(ValueError):
+    """A message is malformed (wrong layout, sizes, non-finite or out-of-range values)."""
+
+
+# --- backends -----------------------------------------------------------------------------
+
+class MsgBackend:
+    """Message classes by type name plus the float-array conversion their `data` field wants."""
+
+    def __init__(self, classes: Mapping[str, type], farray: Callable[[np.ndarray], Any],
+                 name: str):
+        self.cls = dict(classes)
+        self.farray = farray
+        self.name = name
+
+    def __getitem__(self, msgtype: str) -> type:
+        return self.cls[msgtype]
+
+
+_HELPER_TYPES = ("std_msgs/msg/MultiArrayDimension", "std_msgs/msg/MultiArrayLayout",
+                 "std_msgs/msg/Header", "builtin_interfaces/msg/Time")
+
+
+def rclpy_backend() -> MsgBackend:
+    """The rclpy (rosidl-generated) message classes."""
+    import array
+    from builtin_interfaces.msg import Time
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import FluidPressure
+    from std_msgs.msg import (Float64, Float64MultiArray, Header, Int32, MultiArrayDimension,
+                              MultiArrayLayout, String)
+    classes = {FLOAT64_MULTI_ARRAY: Float64MultiArray, FLUID_PRESSURE: FluidPressure,
+               CLOCK: Clock, STRING: String, FLOAT64: Float64, INT32: Int32,
+               "std_msgs/msg/MultiArrayDimension": MultiArrayDimension,
+               "std_msgs/msg/MultiArrayLayout": MultiArrayLayout,
+               "std_msgs/msg/Header": Header, "builtin_interfaces/msg/Time": Time}
+
+    def farray(x: np.ndarray):
+        a = array.array("d")
+        a.frombytes(np.ascontiguousarray(x, dtype=np.float64).tobytes())
+        return a
+    return MsgBackend(classes, farray, "rclpy")
+
+
+_TYPESTORE = None
+
+
+def typestore():
+    """The rosbags typestore for ROS 2 kilted (cached)."""
+    global _TYPESTORE
+    if _TYPESTORE is None:
+        from rosbags.typesys import Stores, get_typestore
+        _TYPESTORE = get_typestore(Stores.ROS2_KILTED)
+    return _TYPESTORE
+
+
+def rosbags_backend() -> MsgBackend:
+    """The rosbags typestore dataclasses (no ROS installation needed)."""
+    ts = typestore()
+    classes = {t: ts.types[t] for t in list(MSGTYPES) + list(_HELPER_TYPES)}
+    return MsgBackend(classes, lambda x: np.ascontiguousarray(x, dtype=np.float64), "rosbags")
+
+
+# --- helpers ------------------------------------------------------------------------------
+
+def k_to_stamp(k: int) -> tuple[int, int]:
+    """(sec, nanosec) of sample k, exact."""
+    ns = int(k) * SAMPLE_NS
+    return ns // 1_000_000_000, ns % 1_000_000_000
+
+
+def stamp_to_ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def t_to_k(t_s: float, what: str = "time") -> int:
+    """The sample index of a stamped time; refuses times that are not on the 10 kHz grid."""
+    if not math.isfinite(t_s):
+        raise MessageError(f"{what} {t_s} is not finite")
+    x = t_s / SAMPLE_DT_S
+    k = int(round(x))
+    if abs(x - k) > 1e-3 or k < 0:
+        raise MessageError(f"{what} {t_s!r} s is not a sample time (a multiple of 1e-4 s >= 0)")
+    return k
+
+
+def _time(B: MsgBackend, k: int):
+    sec, nsec = k_to_stamp(k)
+    return B["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
+
+
+def _dim(B, label: str, size: int, stride: int):
+    return B["std_msgs/msg/MultiArrayDimension"](label=label, size=int(size), stride=int(stride))
+
+
+def _matrix_msg(B: MsgBackend, label0: str, rows: np.ndarray, label1: str = "sample",
+                offset_data: Sequence[float] = ()):
+    """Float64MultiArray of a (channels x samples) matrix, row-major, optional leading data."""
+    c, n = rows.shape
+    layout = B["std_msgs/msg/MultiArrayLayout"](
+        dim=[_dim(B, label0, c, c * n), _dim(B, label1, n, n)], data_offset=len(offset_data))
+    data = np.concatenate([np.asarray(offset_data, dtype=np.float64), rows.ravel()]) \
+        if len(offset_data) else rows.ravel()
+    return B[FLOAT64_MULTI_ARRAY](layout=layout, data=B.farray(data))
+
+
+def _as_array(data) -> np.ndarray:
+    if isinstance(data, np.ndarray):
+        return data.astype(np.float64, copy=False)
+    try:
+        return np.frombuffer(memoryview(data), dtype=np.float64)  # array.array('d')
+    except (TypeError, ValueError):
+        return np.asarray(list(data), dtype=np.float64)
+
+
+def _matrix_from(msg, label0: str | None, label1: str = "sample",
+                 prefix: bool = False) -> tuple[str, np.ndarray, np.ndarray]:
+    """(label0, header data, matrix) of a Float64MultiArray written by _matrix_msg."""
+    dims = list(msg.layout.dim)
+    if len(dims) != 2:
+        raise MessageError(f"expected 2 layout dimensions, got {len(dims)}")
+    l0 = str(dims[0].label)
+    if label0 is not None and not (l0.startswith(label0) if prefix else l0 == label0):
+        raise MessageError(f"dim[0] label {l0!r}, expected {label0!r}")
+    if str(dims[1].label) != label1:
+        raise MessageError(f"dim[1] label {dims[1].label!r}, expected {label1!r}")
+    c, n = int(dims[0].size), int(dims[1].size)
+    off = int(msg.layout.data_offset)
+    data = _as_array(msg.data)
+    if data.size != off + c * n:
+        raise MessageError(f"data holds {data.size} values, layout says {off} + {c} x {n}")
+    return l0, data[:off], data[off:].reshape(c, n)
+
+
+# --- pressures, sensors, clock ------------------------------------------------------------
+
+def pressure_rows(t_s: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """(4, n) rows of the pressures message from sample times and the (n, 4) sensor block."""
+    cols = [_SENSOR_INDEX[s] for s in PRESSURE_SENSORS]
+    return np.vstack([t_s, measured[:, cols].T])
+
+
+def encode_pressures(B: MsgBackend, t_s: np.ndarray, measured: np.ndarray):
+    return _matrix_msg(B, "channel", pressure_rows(t_s, measured))
+
+
+def decode_pressures(msg) -> np.ndarray:
+    """(n, 4) array: t_s, p_comb_pa, p_comp_pa, p_res_pa."""
+    _, _, m = _matrix_from(msg, "channel")
+    if m.shape[0] != len(PRESSURE_CHANNELS):
+        raise MessageError(f"pressures: {m.shape[0]} channels, expected {len(PRESSURE_CHANNELS)}")
+    return m.T
+
+
+def encode_fluid_pressure(B: MsgBackend, sensor: str, k: int, value: float, noise_pa: float):
+    header = B["std_msgs/msg/Header"](stamp=_time(B, k), frame_id=SENSOR_FRAME[sensor])
+    return B[FLUID_PRESSURE](header=header, fluid_pressure=float(value),
+                             variance=float(noise_pa) ** 2)
+
+
+def encode_clock(B: MsgBackend, k: int):
+    return B[CLOCK](clock=_time(B, k))
+
+
+# --- state --------------------------------------------------------------------------------
+
+STATE_LABEL = "channel:" + ",".join(STATE_CHANNELS)
+
+
+def state_rows(t_s, true, commands, measured, flows) -> np.ndarray:
+    """(len(STATE_CHANNELS), n) rows; flows is (len(FLOW_CHANNELS),) or (n, ...)."""
+    n = true.shape[0]
+    fl = np.broadcast_to(np.asarray(flows, dtype=np.float64), (n, len(FLOW_CHANNELS)))
+    return np.vstack([t_s[None, :], true.T, commands.T,
+                      measured[:, _SENSOR_INDEX["buffer"]][None, :], fl.T])
+
+
+def encode_state(B: MsgBackend, rows: np.ndarray):
+    return _matrix_msg(B, STATE_LABEL, rows)
+
+
+def decode_state(msg) -> tuple[tuple[str, ...], np.ndarray]:
+    """(channel names, (n, channels) array)."""
+    label, _, m = _matrix_from(msg, "channel:", prefix=True)
+    names = tuple(label[len("channel:"):].split(","))
+    if len(names) != m.shape[0]:
+        raise MessageError(f"state: label names {len(names)} channels, layout {m.shape[0]}")
+    return names, m.T
+
+
+# --- cycle report -------------------------------------------------------------------------
+
+def _jsonable(v):
+    if isinstance(v, (np.floating, np.integer)):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def encode_cycle(B: MsgBackend, cycle: Mapping[str, Any]):
+    fields = list(CYCLE_FIELDS) + [k for k in cycle if k not in CYCLE_FIELDS]
+    return B[STRING](data=json.dumps({k: _jsonable(cycle[k]) for k in fields if k in cycle}))
+
+
+def decode_cycle(msg) -> dict:
+    try:
+        d = json.loads(msg.data)
+    except (TypeError, ValueError) as exc:
+        raise MessageError(f"cycle_report is not JSON: {exc}") from None
+    if not isinstance(d, dict) or not set(CYCLE_FIELDS) <= set(d):
+        raise MessageError("cycle_report lacks the cycle fields")
+    return d
+
+
+# --- commands -----------------------------------------------------------------------------
+
+Event = tuple[int, str, float]
+
+
+@dataclass(frozen=True)
+class CommandBatch:
+    """Decoded `commands`: every event in [k_from, k_until), in time order."""
+    k_from: int
+    k_until: int
+    events: tuple[Event, ...]
+
+
+def check_event(channel: str, value: float) -> None:
+    """The plant's value rules (core Simulator.push), checked before anything is applied."""
+    if channel not in COMMAND_NAMES:
+        raise MessageError(f"unknown command channel {channel!r}")
+    if not math.isfinite(value):
+        raise MessageError(f"command {channel!r}: value {value} is not finite")
+    if channel in BINARY_COMMANDS and value not in (0.0, 1.0):
+        raise MessageError(f"command {channel!r}: value {value} must be 0 or 1")
+    if channel == "draw_kg_s" and not 0.0 <= value <= 1.0:
+        raise MessageError(f"command 'draw_kg_s': {value} kg/s must lie in [0, 1]")
+
+
+def encode_commands(B: MsgBackend, k_from: int, k_until: int, events: Iterable[Event]):
+    ev = list(events)
+    rows = np.array([[k * SAMPLE_DT_S, COMMAND_NAMES.index(ch), float(v)] for k, ch, v in ev],
+                    dtype=np.float64).reshape(len(ev), 3)
+    return _matrix_msg(B, "event", rows, COMMAND_FIELDS_LABEL,
+                       offset_data=(k_from * SAMPLE_DT_S, k_until * SAMPLE_DT_S))
+
+
+def decode_commands(msg) -> CommandBatch:
+    """Validated events; raises MessageError naming the first problem."""
+    _, head, rows = _matrix_from(msg, "event", COMMAND_FIELDS_LABEL)
+    if head.size != 2:
+        raise MessageError(f"commands: data_offset must be 2 (t_from_s, t_until_s), got {head.size}")
+    if rows.shape[1] != 3:
+        raise MessageError(f"commands: rows must have 3 fields, got {rows.shape[1]}")
+    k_from = t_to_k(float(head[0]), "t_from_s")
+    k_until = t_to_k(float(head[1]), "t_until_s")
+    if k_until <= k_from:
+        raise MessageError(f"commands: t_until_s {head[1]} is not after t_from_s {head[0]}")
+    events = []
+    last = k_from
+    for i, (t, ch, v) in enumerate(rows):
+        k = t_to_k(float(t), f"event {i} t_s")
+        if not k_from <= k < k_until:
+            raise MessageError(f"event {i} at {t} s lies outside [{head[0]}, {head[1]})")
+        if k < last:
+            raise MessageError(f"event {i} at {t} s is out of order")
+        last = k
+        if not (math.isfinite(ch) and ch == int(ch) and 0 <= ch < N_COMMANDS):
+            raise MessageError(f"event {i}: channel index {ch} is not one of 0..{N_COMMANDS - 1}")
+        name = COMMAND_NAMES[int(ch)]
+        check_event(name, float(v))
+        events.append((k, name, float(v)))
+    return CommandBatch(k_from, k_until, tuple(events))
+
+
+# --- sample hold --------------------------------------------------------------------------
+
+SAMPLE_HOLD_LABEL = "field:" + ",".join(SAMPLE_HOLD_FIELDS)
+
+
+@dataclass(frozen=True)
+class Request:
+    """Decoded `sample_hold`: the plant needs commands for [k_from, k_until)."""
+    k_from: int
+    k_until: int
+    measured: tuple[float, ...] | None   # the 4 sensors (SENSOR_NAMES) at k_from - 1
+
+    def sensor(self, name: str) -> float | None:
+        return None if self.measured is None else self.measured[_SENSOR_INDEX[name]]
+
+
+def encode_sample_hold(B: MsgBackend, k_from: int, k_until: int, measured) -> Any:
+    if measured is None:
+        last = [math.nan] * (1 + len(SENSOR_NAMES))
+    else:
+        last = [(k_from - 1) * SAMPLE_DT_S] + [float(x) for x in measured]
+    data = np.array([k_from * SAMPLE_DT_S, k_until * SAMPLE_DT_S] + last, dtype=np.float64)
+    layout = B["std_msgs/msg/MultiArrayLayout"](
+        dim=[_dim(B, SAMPLE_HOLD_LABEL, data.size, 1)], data_offset=0)
+    return B[FLOAT64_MULTI_ARRAY](layout=layout, data=B.farray(data))
+
+
+def decode_sample_hold(msg) -> Request:
+    data = _as_array(msg.data)
+    if data.size != len(SAMPLE_HOLD_FIELDS):
+        raise MessageError(f"sample_hold: {data.size} values, expected {len(SAMPLE_HOLD_FIELDS)}")
+    k_from = t_to_k(float(data[0]), "t_from_s")
+    k_until = t_to_k(float(data[1]), "t_until_s")
+    if k_until <= k_from:
+        raise MessageError("sample_hold: t_until_s is not after t_from_s")
+    meas = data[3:]
+    measured = None if np.isnan(data[2]) else tuple(float(x) for x in meas)
+    if measured is not None and not all(math.isfinite(x) for x in measured):
+        raise MessageError("sample_hold: non-finite sensor value")
+    return Request(k_from, k_until, measured)
+
+
+# --- inputs from the robot ----------------------------------------------------------------
+
+def decode_draw(msg, max_kg_s: float = 1.0) -> float:
+    """The draw of a reservoir/draw message, kg/s, or MessageError (NaN, negative, too large)."""
+    v = float(msg.data)
+    if not math.isfinite(v):
+        raise MessageError(f"reservoir/draw {v} is not finite")
+    if v < 0.0:
+        raise MessageError(f"reservoir/draw {v} kg/s is negative")
+    if v > max_kg_s:
+        raise MessageError(f"reservoir/draw {v} kg/s exceeds {max_kg_s} kg/s")
+    return v
+
+
+def encode_float(B: MsgBackend, value: float):
+    return B[FLOAT64](data=float(value))
+
+
+def encode_string(B: MsgBackend, text: str):
+    return B[STRING](data=text)
+
+
+def encode_int(B: MsgBackend, value: int):
+    return B[INT32](data=int(value))
