@@ -33,6 +33,10 @@ def add_arguments(p) -> None:
     p.add_argument("--bag", default=None, metavar="DIR",
                    help="also write the run as a rosbag2 bag (MCAP) of the ROS graph's topics "
                         "(hiflpc_ros.bag; no ROS needed)")
+    p.add_argument("--effect", action="append", default=[], metavar="ID[:SENSOR]=PARAMS",
+                   help="switch on a candidate effect of the gap diagnosis for a what-if run, "
+                        "e.g. sensor_gain:compression=gain=1.05,offset_pa=2000 or "
+                        "reservoir_leak=area_m2=2e-7 (repeatable; hiflpc_ros.diagnosis.effects)")
 
 
 def config_from_args(args):
@@ -95,6 +99,12 @@ def run(args) -> int:
         if args.cycles <= 0:
             raise ConfigError("--cycles must be a positive number")
         cfg = config_from_args(args)
+        effects = []
+        if args.effect:  # diagnosis candidate effects: plant ones are config values
+            from ..diagnosis.effects import parse_effect_arg
+            effects = [parse_effect_arg(e, cfg) for e in args.effect]
+            for e in effects:
+                cfg = cfg.with_values(e.overrides(cfg))
         from ..core.controller import CycleTiming
         CycleTiming.from_config(cfg)  # refuse an impossible timing before anything is written
     except ConfigError as exc:
@@ -122,6 +132,12 @@ def run(args) -> int:
             stack.callback(bag.abort)
             bag_rec = RunBagRecorder(bag, cfg, sim,
                                      args.cycles * CycleTiming.from_config(cfg).period)
+        if any(e.effect.kind == "sensor" for e in effects):  # SensorBank transforms
+            if sim is None:
+                from ..core.model import Simulator
+                sim = Simulator(cfg, seed=args.seed)
+            for e in effects:
+                e.install(sim)
 
         def on_block(block, _events):
             if bag_rec is not None:

@@ -1,0 +1,210 @@
+"""Fitting one candidate effect on the fit cycles, and its uncertainty.
+
+Parameters are mapped onto the unit box (linearly, or logarithmically for parameters declared
+`log` with a positive lower bound). A coarse grid over the box finds the basin (candidate
+effects are not convex: a sensor recess that never seals, an offset at the wrong time), then
+`scipy.optimize.least_squares` (trust-region reflective, bounds = the box) refines it on the
+weighted cycle-mean residual of the fit cycles (gap.GapModel.fit_vector). A quantised parameter
+(ignition delay, 1e-4 s) is searched on its grid, coarse then fine.
+
+Uncertainty: the fit cycles are the independent units (noise and cycle-to-cycle scatter make
+the samples within a cycle strongly correlated), so the covariance is the cycle-clustered
+sandwich (the linearised jackknife over fit cycles):
+
+    cov = B^-1 (sum_c g_c g_c^T / (N (N - 1))) B^-1,   B = J^T J,  g_c = J^T (e_c - e_mean)
+
+with J the Jacobian of the cycle-mean residual at the optimum (central differences, parameter
+units) and e_c cycle c's residual vector. sigma = sqrt(diag(cov)); None where the data do not
+constrain a parameter (a zero Jacobian column).
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .effects import Param
+
+
+@dataclass
+class FitResult:
+    values: dict
+    sigma: dict
+    cost: float           # sum of squares of the fit vector at the optimum
+    cost_nominal: float
+    nfev: int
+    ok: bool = True
+    message: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+class _Map:
+    """Unit box <-> parameter values."""
+
+    def __init__(self, specs: tuple[Param, ...]):
+        self.specs = specs
+        self.log = [p.log and p.lo > 0 for p in specs]
+
+    def value(self, u: np.ndarray) -> dict:
+        out = {}
+        for p, lg, x in zip(self.specs, self.log, np.clip(u, 0.0, 1.0)):
+            v = math.exp(math.log(p.lo) + x * (math.log(p.hi) - math.log(p.lo))) if lg \
+                else p.lo + x * (p.hi - p.lo)
+            out[p.name] = p.clip(v)
+        return out
+
+    def unit(self, values: dict) -> np.ndarray:
+        u = []
+        for p, lg in zip(self.specs, self.log):
+            v = min(max(values[p.name], p.lo), p.hi)
+            if p.hi == p.lo:
+                u.append(0.0)
+            elif lg:
+                u.append((math.log(v) - math.log(p.lo)) / (math.log(p.hi) - math.log(p.lo)))
+            else:
+                u.append((v - p.lo) / (p.hi - p.lo))
+        return np.array(u)
+
+    def dvalue_du(self, u: np.ndarray) -> np.ndarray:
+        d = []
+        for p, lg, x in zip(self.specs, self.log, u):
+            if lg:
+                v = math.exp(math.log(p.lo) + x * (math.log(p.hi) - math.log(p.lo)))
+                d.append(v * (math.log(p.hi) - math.log(p.lo)))
+            else:
+                d.append(p.hi - p.lo)
+        return np.array(d)
+
+
+def fit(specs: tuple[Param, ...], nominal: dict, residual: Callable[[dict], np.ndarray],
+        grid: int = 7, max_nfev: int = 40) -> FitResult:
+    """Minimise |mean_c E_c(values)|^2 over the parameter box; `residual(values)` returns the
+    per-fit-cycle residual matrix E (N, n)."""
+    mp = _Map(specs)
+    cache: dict[tuple, np.ndarray | None] = {}
+    nfev = [0]
+
+    def mat_of(values: dict):
+        key = tuple(values[p.name] for p in specs)
+        if key not in cache:
+            nfev[0] += 1
+            try:
+                E = residual(values)
+                if not np.all(np.isfinite(E)):
+                    E = None
+            except (FloatingPointError, ZeroDivisionError, ValueError, OverflowError):
+                E = None   # the model cannot run there: treated as a very poor fit
+            cache[key] = E
+        return cache[key]
+
+    E0 = mat_of(dict(nominal))
+    if E0 is None:
+        raise RuntimeError("the nominal model could not be evaluated")
+    r0 = E0.mean(axis=0)
+    bad = np.full_like(r0, 10.0 * (np.sqrt(np.mean(r0 ** 2)) + 1.0))
+
+    def res_of(values: dict) -> np.ndarray:
+        E = mat_of(values)
+        return bad if E is None else E.mean(axis=0)
+
+    cost0 = float(r0 @ r0)
+    quant = [i for i, p in enumerate(specs) if p.step > 0]
+    cont = [i for i, p in enumerate(specs) if p.step <= 0]
+
+    # 1. coarse grid (quantised parameters: their own grid)
+    axes = []
+    for i, p in enumerate(specs):
+        if p.step > 0:
+            nstep = int(round((p.hi - p.lo) / p.step))
+            stride = max(1, nstep // 12)
+            axes.append([mp.unit({**nominal, p.name: p.lo + k * p.step})[i]
+                         for k in range(0, nstep + 1, stride)])
+        else:
+            g = grid if len(specs) == 1 else max(3, int(round(grid ** (2.0 / (len(specs) + 1)))))
+            axes.append(list(np.linspace(0.0, 1.0, g)))
+    best_u, best_c = mp.unit(nominal), cost0
+    for u in itertools.product(*axes):
+        r = res_of(mp.value(np.array(u)))
+        c = float(r @ r)
+        if c < best_c:
+            best_u, best_c = np.array(u), c
+
+    # 2. quantised parameters: fine search around the best coarse point
+    for i in quant:
+        p = specs[i]
+        v0 = mp.value(best_u)[p.name]
+        nstep = int(round((p.hi - p.lo) / p.step))
+        stride = max(1, nstep // 12)
+        for k in range(-stride, stride + 1):
+            u = best_u.copy()
+            u[i] = mp.unit({**nominal, p.name: p.clip(v0 + k * p.step)})[i]
+            r = res_of(mp.value(u))
+            c = float(r @ r)
+            if c < best_c:
+                best_u, best_c = u, c
+
+    # 3. least squares on the continuous parameters
+    message = "grid"
+    if cont:
+        fixed = best_u.copy()
+
+        def f(x):
+            u = fixed.copy()
+            u[cont] = x
+            return res_of(mp.value(u))
+        try:
+            sol = least_squares(f, best_u[cont], bounds=(0.0, 1.0), x_scale=1.0,
+                                diff_step=1e-3, max_nfev=max_nfev, method="trf")
+            c = float(sol.fun @ sol.fun)
+            if c <= best_c:
+                best_u[cont], best_c = sol.x, c
+            message = sol.message
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            message = f"least_squares failed: {exc}"
+
+    values = mp.value(best_u)
+    r = res_of(values)
+    sigma = _sigma(specs, mp, best_u, mat_of, res_of)
+    return FitResult(values, sigma, float(r @ r), cost0, nfev[0], True, str(message))
+
+
+def _sigma(specs, mp, best_u, mat_of, res_of) -> dict:
+    """Cycle-clustered sandwich standard errors at the optimum (module docstring)."""
+    sigma = {p.name: None for p in specs}
+    E = mat_of(mp.value(best_u))
+    if E is None or E.shape[0] < 2:
+        return sigma
+    k = len(specs)
+    J = np.zeros((E.shape[1], k))
+    ok = np.zeros(k, bool)
+    du = mp.dvalue_du(best_u)
+    for i, p in enumerate(specs):
+        h = (p.step / du[i]) if p.step > 0 else 2e-3
+        up, dn = best_u.copy(), best_u.copy()
+        up[i] = min(1.0, best_u[i] + h)
+        dn[i] = max(0.0, best_u[i] - h)
+        vp, vn = mp.value(up)[p.name], mp.value(dn)[p.name]
+        if vp == vn:
+            continue
+        J[:, i] = (res_of(mp.value(up)) - res_of(mp.value(dn))) / (vp - vn)
+        ok[i] = bool(np.any(J[:, i]))
+    if not ok.any():
+        return sigma
+    Jk = J[:, ok]
+    N = E.shape[0]
+    D = E - E.mean(axis=0)
+    G = D @ Jk                                       # (N, k') rows g_c^T
+    meat = G.T @ G / (N * (N - 1))
+    try:
+        Binv = np.linalg.pinv(Jk.T @ Jk)
+    except np.linalg.LinAlgError:
+        return sigma
+    cov = Binv @ meat @ Binv
+    d = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    for j, i in enumerate(np.flatnonzero(ok)):
+        sigma[specs[i].name] = float(d[j])
+    return sigma

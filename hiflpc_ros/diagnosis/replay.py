@@ -1,0 +1,139 @@
+"""The model driven by a recorded run's own commands and initial state.
+
+- Commands: every change of spark, air injector, propane injector and exhaust in the record is
+  pushed at its sample (the record's first row is sample 0 of the replay; the run is assumed to
+  start from rest, as `hiflpc simulate` and the rig's runs do).
+- Reservoir: the replay starts at the mean of the record's first 5 ms of reservoir samples
+  (before the first air injection it is flat); the buffer likewise.
+- Buffer regulating valve: recorded in a bag of the graph, not in the CSV. Without it, the
+  replay runs the controller's own on/off rule (`controller.buf_on_pa` / `buf_off_pa`, decided
+  at each controller period from the last recorded buffer sample of the previous period),
+  which is exactly what the RTW controller saw and did; recorded buffer rises that the rule does
+  not explain are listed in `warnings`.
+- Draw: recorded in a bag; zero otherwise.
+- Sensors: the model's sensor prediction is the noise-free SensorBank output (the configured
+  bandwidth, no noise), so noise never enters the model side of a residual.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..core.channels import C, SAMPLE_DT_S, SENSOR_NAMES
+from ..core.config import Config
+from ..core.controller import BufferRegulator
+from ..core.model import SampleBlock, Simulator
+from .data import RunData
+
+_BUF = SENSOR_NAMES.index("buffer")
+_RES = SENSOR_NAMES.index("reservoir")
+_LOGGED = ("spark", "air_inj", "fuel_inj", "exhaust")
+
+
+def command_events(cmds: np.ndarray, channels) -> list[tuple[int, str, float]]:
+    """(sample, channel, value) for every change of the given command columns (and any
+    non-zero level at sample 0)."""
+    ev = []
+    for ch in channels:
+        x = cmds[:, C[ch]]
+        if x[0] != 0.0:
+            ev.append((0, ch, float(x[0])))
+        for k in np.flatnonzero(np.diff(x) != 0.0) + 1:
+            ev.append((int(k), ch, float(x[k])))
+    return ev
+
+
+def reconstruct_buffer_valve(p_buf: np.ndarray, cfg: Config) -> list[tuple[int, str, float]]:
+    """The regulator's decisions on the recorded buffer pressure, as the controller made them."""
+    reg = BufferRegulator(cfg["controller.buf_on_pa"], cfg["controller.buf_off_pa"])
+    period = max(1, int(round(cfg["controller.period_s"] / SAMPLE_DT_S)))
+    ev = []
+    for k in range(period, p_buf.shape[0], period):
+        v = reg.decide(float(p_buf[k - 1]))
+        if v is not None:
+            ev.append((k, "buf_valve", v))
+    return ev
+
+
+def unexplained_buffer_rises(p_buf: np.ndarray, valve_open: np.ndarray, rise_pa: float = 3000.0,
+                             window: int = 200) -> list[int]:
+    """Samples where the recorded buffer pressure rose by more than `rise_pa` within `window`
+    samples although the (reconstructed) valve was shut for the whole window before."""
+    if p_buf.shape[0] <= window:
+        return []
+    rise = p_buf[window:] - p_buf[:-window]
+    cand = np.flatnonzero(rise > rise_pa)
+    out = []
+    for i in cand:
+        if not valve_open[i:i + window + 1].any() and (not out or i - out[-1] > window):
+            out.append(int(i))
+    return out
+
+
+def keep_events_sorted(sim: Simulator) -> None:
+    """Workaround for a core bug (reported): Simulator.push appends the ignition event at
+    spark + ignition delay, and a later push stamped before it (the spark's falling edge when
+    the delay exceeds the spark pulse) leaves the schedule out of order, which the kernel turns
+    into a 'step size underflow'. A stable sort by sample restores the documented semantics."""
+    ev = getattr(sim, "_events", None)
+    if isinstance(ev, list):
+        ev.sort(key=lambda e: e[0])
+
+
+class Replay:
+    """A recorded run's commands and initial state, ready to drive the model many times."""
+
+    def __init__(self, run: RunData, cfg: Config):
+        self.run = run
+        self.n = run.n
+        head = max(1, min(50, run.n))
+        self.p_res0 = float(np.mean(run.measured[:head, _RES]))
+        p_buf0 = float(np.mean(run.measured[:head, _BUF]))
+        spec = cfg.specs["initial.p_buf_pa"]
+        quiet = {f"sensors.{s}_noise_pa": 0.0 for s in SENSOR_NAMES}
+        quiet["initial.p_buf_pa"] = min(max(p_buf0, spec.min), spec.max)
+        spec = cfg.specs["initial.p_res_pa"]
+        self.p_res0 = min(max(self.p_res0, spec.min), spec.max)
+        quiet["initial.p_res_pa"] = self.p_res0
+        self.cfg = cfg.with_values(quiet)
+        self.warnings: list[str] = []
+        ev = command_events(run.commands, _LOGGED)
+        if run.has_draw:
+            ev += command_events(run.commands, ("draw_kg_s",))
+        if run.has_buf_valve:
+            ev += command_events(run.commands, ("buf_valve",))
+            self.buf_valve_source = "recorded"
+        else:
+            bv = reconstruct_buffer_valve(run.measured[:, _BUF], self.cfg)
+            ev += bv
+            self.buf_valve_source = "reconstructed (controller on/off rule on the recorded buffer)"
+            level = np.zeros(run.n, bool)
+            state, last = 0.0, 0
+            for k, _, v in bv:
+                level[last:k] = state > 0
+                state, last = v, k
+            level[last:] = state > 0
+            odd = unexplained_buffer_rises(run.measured[:, _BUF], level)
+            if odd:
+                self.warnings.append(
+                    f"the recorded buffer pressure rises at t = "
+                    f"{', '.join(f'{run.t_s[i]:.3f}' for i in odd[:5])} s where the controller's "
+                    f"rule keeps the regulating valve shut: the replay's propane supply may differ")
+        self.events = sorted(ev, key=lambda e: e[0])
+
+    def simulator(self, overrides: dict | None = None, p_res0: float | None = None) -> Simulator:
+        cfg = self.cfg.with_values(overrides) if overrides else self.cfg
+        sim = Simulator(cfg, seed=0, p_res0=self.p_res0 if p_res0 is None else p_res0)
+        for e in self.events:
+            sim.push(*e)
+        keep_events_sorted(sim)
+        return sim
+
+    def simulate(self, overrides: dict | None = None, p_res0: float | None = None) -> SampleBlock:
+        """The whole run through the model (with config overrides: a plant effect; with
+        another initial reservoir pressure: a reservoir sensor effect's reading of it)."""
+        return self.simulator(overrides, p_res0).advance(self.n)
+
+    def describe(self) -> dict:
+        return {"p_res0_pa": self.p_res0, "p_buf0_pa": self.cfg["initial.p_buf_pa"],
+                "buf_valve": self.buf_valve_source, "events": len(self.events),
+                "warnings": list(self.warnings)}
