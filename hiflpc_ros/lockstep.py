@@ -31,7 +31,8 @@ from .core.config import Config, ConfigError
 from .core.controller import BufferRegulator, CycleTiming
 from .core.model import CommandError, SampleBlock, Simulator, pack_params, sample_index
 from .core.performance import CycleTracker
-from .ros_io import FLOW_SOURCES, CommandBatch, Event, MessageError, Request, check_event
+from .ros_io import (FLOW_SOURCES, CommandBatch, Event, Guard, MessageError, Request,
+                     check_event)
 
 _SI = {n: i for i, n in enumerate(SENSOR_NAMES)}
 
@@ -161,6 +162,9 @@ class PlantLogic:
         self.end_k = end_k if end_k and end_k > 0 else None
         self.finished = False
         self.last_measured: np.ndarray | None = None
+        self._spec = None              # look-ahead: (k_spec, events, guards)
+        self.lookahead_used = 0        # look-ahead periods taken
+        self.lookahead_dropped = 0     # look-aheads ended by a guard
 
     @property
     def batch_samples(self) -> int:
@@ -180,10 +184,41 @@ class PlantLogic:
         return k, end
 
     def can_step(self) -> bool:
+        """Whether the next period's commands are held (taking the next period of a
+        look-ahead if its guards hold: then its commands are applied)."""
         if self.finished:
             return False
         k, end = self.request()
-        return end > k and self.horizon >= end
+        if end <= k:
+            return False
+        if self.horizon >= end:
+            return True
+        if self._spec is not None and k == self.horizon:
+            self._take_lookahead(k, end)
+        return self.horizon >= end
+
+    def _take_lookahead(self, k: int, end: int) -> None:
+        spec_end, events, guards = self._spec
+        ok = spec_end >= end and self.last_measured is not None
+        if ok:
+            for kg, sensor, lo, hi in guards:
+                if k < kg < end:
+                    ok = False  # a guard inside this period: the grids do not match
+                    break
+                if kg == k and not lo <= self.last_measured[_SI[sensor]] <= hi:
+                    ok = False
+                    break
+        if not ok:
+            self._spec = None
+            self.lookahead_dropped += 1
+            return
+        now = [e for e in events if e[0] < end]
+        for kk, ch, v in now:
+            self.sim.push(kk, ch, v)
+        self.horizon = end
+        rest = [e for e in events if e[0] >= end]
+        self._spec = (spec_end, rest, [g for g in guards if g[0] >= end]) if spec_end > end else None
+        self.lookahead_used += 1
 
     def accept(self, batch: CommandBatch) -> bool:
         """Take a validated `commands` message. False: a repeat of commands already held;
@@ -194,7 +229,7 @@ class PlantLogic:
             raise MessageError(
                 f"commands for [{batch.k_from * SAMPLE_DT_S:.4f}, {batch.k_until * SAMPLE_DT_S:.4f}) s "
                 f"do not continue the commands held through {self.horizon * SAMPLE_DT_S:.4f} s")
-        for k, ch, v in batch.events:
+        for k, ch, v in batch.events + batch.spec_events:
             check_event(ch, v)
         try:
             for k, ch, v in batch.events:
@@ -202,6 +237,9 @@ class PlantLogic:
         except CommandError as exc:  # pre-checked above; would mean a core rule changed
             raise MessageError(str(exc)) from None
         self.horizon = batch.k_until
+        self._spec = None
+        if batch.k_spec is not None and batch.k_spec > batch.k_until:
+            self._spec = (batch.k_spec, list(batch.spec_events), list(batch.guards))
         return True
 
     def push_draw(self, kg_s: float) -> int:
@@ -211,8 +249,9 @@ class PlantLogic:
         self.sim.push(k, "draw_kg_s", float(kg_s))
         return k
 
-    def step(self) -> Step:
-        """Integrate the next period (only when `can_step()`)."""
+    def integrate(self) -> SampleBlock:
+        """Integrate the next period (only when `can_step()`); `outputs_of` it next. Split
+        from `step` so that the next request can go out before the output is assembled."""
         k, end = self.request()
         if not self.can_step():
             raise RuntimeError("the plant holds no commands for the next period")
@@ -220,7 +259,16 @@ class PlantLogic:
         self.last_measured = block.measured[-1].copy()
         if self.end_k is not None and self.sim.next_sample >= self.end_k:
             self.finished = True
-        return self.outputs.feed(block, accumulators(self.sim), self.sim.k, self.finished)
+        self._acc_now = accumulators(self.sim), self.sim.k
+        return block
+
+    def outputs_of(self, block: SampleBlock) -> Step:
+        acc, acc_k = self._acc_now
+        return self.outputs.feed(block, acc, acc_k, self.finished)
+
+    def step(self) -> Step:
+        """Integrate the next period and assemble what it publishes."""
+        return self.outputs_of(self.integrate())
 
     # run-time parameters ------------------------------------------------------------------
     def apply_config(self, new: Config, changed: Iterable[str]) -> None:
@@ -335,32 +383,48 @@ class ControllerLogic:
         self.next_slot: int | None = k if autostart else None
         self.busy_until = k            # the running cycle's slot ends here
         self.pending: list[Event] = []
-        self._draws: list[Event] = []
         self._fire: list[int] = []
         self.next_k = k
-        self._cache: OrderedDict[tuple[int, int], list[Event]] = OrderedDict()
+        self._cache: OrderedDict[tuple[int, int], CommandBatch] = OrderedDict()
+        self._snapshots: dict[int, tuple] = {}
         self.fired = 0
         self.decisions: list[tuple[int, float | None, float]] = []  # (k0, p_res, scale)
 
+    def _snapshot(self) -> tuple:
+        return (self.regulator.open, self.remaining, self.next_slot, self.busy_until,
+                list(self.pending), self.fired, len(self.decisions))
+
+    def _restore(self, snap: tuple, k: int) -> None:
+        (self.regulator.open, self.remaining, self.next_slot, self.busy_until, pending,
+         self.fired, n_dec) = snap
+        self.pending = list(pending)
+        del self.decisions[n_dec:]
+        self.next_k = k
+
     # requests from the robot -------------------------------------------------------------------
     def fire(self, n: int) -> None:
-        """n > 0: fire n cycles; 0: stop; n < 0: fire until stopped (from the next period)."""
+        """n > 0: fire n cycles; 0: stop; n < 0: fire until stopped (from the next period
+        planned)."""
         self._fire.append(int(n))
 
-    def set_draw(self, k: int, kg_s: float) -> None:
-        check_event("draw_kg_s", float(kg_s))
-        self._draws.append((int(k), "draw_kg_s", float(kg_s)))
-
     # the lockstep ----------------------------------------------------------------------------
-    def respond(self, req: Request) -> tuple[list[Event], str]:
-        """Commands for the plant's request and how it was handled: 'new', 'repeat' (the
-        plant asked again: the same answer), 'jump' (the plant is ahead of this controller)
-        or 'restart' (the plant went back: the controller starts over)."""
+    def respond(self, req: Request, lookahead: int = 0) -> tuple[CommandBatch, str]:
+        """The commands answering a plant request, and how it was handled: 'new', 'repeat'
+        (asked again: the same answer), 'guard' (the plant stopped a look-ahead at a failed
+        guard: re-planned from there), 'jump' (the plant is ahead of this controller) or
+        'restart' (the plant went back: the controller starts over).
+
+        With lookahead = n > 0 the answer also holds the next n periods (of the request's
+        length) as planned with no sensor news, each guarded by the readings under which the
+        controller's decision at its start would be exactly that (see ros_io commands)."""
         key = (req.k_from, req.k_until)
         if key in self._cache:
-            return list(self._cache[key]), "repeat"
+            return self._cache[key], "repeat"
         status = "new"
-        if req.k_from < self.next_k:
+        if req.k_from != self.next_k and req.k_from in self._snapshots:
+            self._restore(self._snapshots[req.k_from], req.k_from)
+            status = "guard"
+        elif req.k_from < self.next_k:
             self.reset(req.k_from)
             status = "restart"
         elif req.k_from > self.next_k:
@@ -372,23 +436,45 @@ class ControllerLogic:
                     self.next_slot += -(-(req.k_from - self.next_slot) // T) * T
                 else:
                     self.next_slot = req.k_from
-        events = self.plan(req.k_from, req.k_until, req.sensor("buffer"), req.sensor("reservoir"))
-        self.next_k = req.k_until
-        self._cache[key] = events
+        self._snapshots = {}
+        events, _ = self._plan(req.k_from, req.k_until, req.sensor("buffer"),
+                               req.sensor("reservoir"), speculative=False)
+        k, n = req.k_until, req.k_until - req.k_from
+        spec: list[Event] = []
+        guards: list[Guard] = []
+        for _ in range(max(0, int(lookahead))):
+            self._snapshots[k] = self._snapshot()
+            ev, g = self._plan(k, k + n, None, None, speculative=True)
+            spec += ev
+            guards += g
+            k += n
+        self.next_k = k
+        batch = CommandBatch(req.k_from, req.k_until, tuple(events),
+                             k if k > req.k_until else None, tuple(spec), tuple(guards))
+        self._cache[key] = batch
         while len(self._cache) > 32:
             self._cache.popitem(last=False)
-        return list(events), status
+        return batch, status
 
     def plan(self, k_from: int, k_to: int, p_buf: float | None,
              p_res: float | None) -> list[Event]:
         """Commands taking effect in [k_from, k_to), in time order (cf. RtwController.plan)."""
+        return self._plan(k_from, k_to, p_buf, p_res, speculative=False)[0]
+
+    def _plan(self, k_from: int, k_to: int, p_buf: float | None, p_res: float | None,
+              speculative: bool) -> tuple[list[Event], list[Guard]]:
+        """One period. Speculative: as planned without the readings at k_from, plus the
+        guards under which the decisions with them would be the same."""
         ev: list[Event] = []
-        if p_buf is not None:
+        guards: list[Guard] = []
+        if speculative:  # the regulator leaves the valve as it is iff ...
+            r = self.regulator
+            guards.append((k_from, "buffer", -math.inf, r.p_off) if r.open
+                          else (k_from, "buffer", r.p_on, math.inf))
+        elif p_buf is not None:
             v = self.regulator.decide(p_buf)
             if v is not None:
                 ev.append((k_from, "buf_valve", v))
-        ev += [e for e in self._draws if k_from <= e[0] < k_to]
-        self._draws = [e for e in self._draws if e[0] >= k_to]
         for n in self._fire:
             if n == 0:
                 self.next_slot = None
@@ -400,10 +486,12 @@ class ControllerLogic:
         if self.mode == "open_loop":
             self._slots_open_loop(k_to)
         else:
-            self._slot_closed_loop(k_from, k_to, p_res)
+            g = self._slot_closed_loop(k_from, k_to, p_res, speculative)
+            if g is not None:
+                guards.append(g)
         ev += [e for e in self.pending if k_from <= e[0] < k_to]
         self.pending = [e for e in self.pending if e[0] >= k_to]
-        return sorted(ev, key=lambda e: e[0])
+        return sorted(ev, key=lambda e: e[0]), guards
 
     def _start_cycle(self, k0: int, timing: CycleTiming) -> None:
         self.pending += timing.events(k0)
@@ -421,18 +509,23 @@ class ControllerLogic:
             self._start_cycle(k0, self.timing)
             self.next_slot = k0 + self.timing.period
 
-    def _slot_closed_loop(self, k_from: int, k_to: int, p_res: float | None) -> None:
+    def _slot_closed_loop(self, k_from: int, k_to: int, p_res: float | None,
+                          speculative: bool) -> Guard | None:
+        """Fire a cycle in this period if the reservoir reads below the setpoint. Speculative:
+        no cycle, guarded by the reservoir staying at or above the setpoint."""
         if self.next_slot is None:
-            return
+            return None
         if self.remaining is not None and self.remaining <= 0:
             self.next_slot = None
-            return
+            return None
         k0 = max(self.next_slot, k_from)
         if k0 >= k_to:
-            return
+            return None
         sp = self.closed.setpoint_pa
+        if speculative:
+            return (k_from, "reservoir", sp, math.inf)
         if p_res is not None and p_res >= sp:
-            return  # above the setpoint: no cycle this period; look again next period
+            return None  # above the setpoint: no cycle this period; look again next period
         if p_res is None:
             scale = 1.0
         else:
@@ -446,6 +539,7 @@ class ControllerLogic:
         self.decisions.append((k0, p_res, scale))
         self._start_cycle(k0, timing)
         self.next_slot = k0 + timing.period
+        return None
 
 
 # --- both sides in one process ------------------------------------------------------------
@@ -456,12 +550,13 @@ class LockstepResult:
     blocks: list[SampleBlock] = field(default_factory=list)
     fired: int = 0
     decisions: list = field(default_factory=list)
+    requests: int = 0
 
 
 def run_lockstep(cfg: Config, end_k: int, controller: ControllerLogic | None = None, *,
-                 seed: int = 0, batch_samples: int = 100,
+                 seed: int = 0, batch_samples: int = 100, lookahead: int = 0,
                  draws: Sequence[tuple[float, float]] = (),
-                 on_step: Callable[[Step, list[Event]], None] | None = None,
+                 on_step: Callable[[Step], None] | None = None,
                  keep_blocks: bool = False) -> LockstepResult:
     """PlantLogic + ControllerLogic exchanging requests and commands as the graph does.
 
@@ -472,20 +567,24 @@ def run_lockstep(cfg: Config, end_k: int, controller: ControllerLogic | None = N
     ctl = controller or ControllerLogic(cfg)
     pending_draws = sorted(draws)
     res = LockstepResult([])
+    res.requests = 0
     while not plant.finished:
         while pending_draws and sample_index(pending_draws[0][0]) <= plant.sim.next_sample:
             plant.push_draw(pending_draws.pop(0)[1])
-        k_from, k_until = plant.request()
-        m = plant.last_measured
-        req = Request(k_from, k_until, None if m is None else tuple(float(x) for x in m))
-        events, _ = ctl.respond(req)
-        plant.accept(CommandBatch(k_from, k_until, tuple(events)))
+        if not plant.can_step():
+            k_from, k_until = plant.request()
+            m = plant.last_measured
+            req = Request(k_from, k_until, None if m is None else tuple(float(x) for x in m))
+            batch, _ = ctl.respond(req, lookahead)
+            plant.accept(batch)
+            res.requests += 1
+            continue
         step = plant.step()
         res.cycles += step.cycles
         if keep_blocks:
             res.blocks.append(step.block)
         if on_step is not None:
-            on_step(step, events)
+            on_step(step)
     res.fired = ctl.fired
     res.decisions = ctl.decisions
     return res

@@ -36,15 +36,23 @@ state (std_msgs/Float64MultiArray), one message per batch, the same samples as `
 cycle_report (std_msgs/String): JSON object per completed cycle, keys channels.CYCLE_FIELDS
     plus t_start_s and fuel_method (see core/performance.py), SI units.
 
-commands (std_msgs/Float64MultiArray), controller -> plant, one per controller period:
-    layout.data_offset = 2; data[0] = t_from_s, data[1] = t_until_s: the message holds every
-    command taking effect in [t_from_s, t_until_s), i.e. commands are complete through the
-    sample before t_until_s. Then n rows (t_s, channel_index, value) in time order;
-    channel_index indexes channels.COMMAND_NAMES (0 spark, 1 air_inj, 2 fuel_inj, 3 exhaust,
-    4 buf_valve, 5 draw_kg_s). layout.dim[0] = ("event", n, 3 n), dim[1] =
-    ("t_s,channel,value", 3, 3). A message with no events is valid (nothing changes).
-    The plant applies each event at sample round(t_s / 1e-4) and never integrates a sample
-    at or after t_until_s before the next message arrives (lockstep).
+commands (std_msgs/Float64MultiArray), controller -> plant, the answer to each sample_hold:
+    layout.data_offset = 3; data[0..3) = t_from_s, t_until_s, t_spec_s; then n rows of four
+    (t_s, kind, a, b) in time order; layout.dim[0] = ("row", n, 4 n),
+    dim[1] = ("t_s,kind,a,b", 4, 4).
+    kind >= 0: a command: channels.COMMAND_NAMES[kind] (0 spark, 1 air_inj, 2 fuel_inj,
+      3 exhaust, 4 buf_valve, 5 draw_kg_s) takes value a from sample round(t_s / 1e-4)
+      (b unused, 0).
+    kind < 0: a guard on sensor SENSOR_NAMES[-1 - kind] (-1 combustion, -2 compression,
+      -3 reservoir, -4 buffer) at the period boundary t_s: the commands from t_s on hold only
+      if that sensor read a value in [a, b] (inclusive, +-inf allowed) at the sample before t_s.
+    Every command in [t_from_s, t_until_s) is there unconditionally ("complete through
+    t_until_s"): the plant never integrates a sample at or after t_until_s on this message
+    alone. Rows in [t_until_s, t_spec_s) are the controller's look-ahead: the commands it
+    would send for those periods if the readings stay inside the guards; the plant uses them
+    period by period while every guard at the period's start holds, and otherwise drops the
+    rest and asks again from that boundary. t_spec_s = t_until_s: no look-ahead. A message
+    with no rows is valid (nothing changes).
 
 sample_hold (std_msgs/Float64MultiArray), plant -> controller, one per controller period:
     data = [t_from_s, t_until_s, t_last_s, p_comb_pa, p_comp_pa, p_res_pa, p_buf_pa]:
@@ -149,7 +157,6 @@ STATE_DOC = (
 )
 SAMPLE_HOLD_FIELDS = ("t_from_s", "t_until_s", "t_last_s", "p_comb_pa", "p_comp_pa",
                       "p_res_pa", "p_buf_pa")
-COMMAND_FIELDS_LABEL = "t_s,channel,value"
 
 
 class MessageError(ValueError):
@@ -370,14 +377,28 @@ def decode_cycle(msg) -> dict:
 # --- commands -----------------------------------------------------------------------------
 
 Event = tuple[int, str, float]
+Guard = tuple[int, str, float, float]   # (boundary sample, sensor, lo, hi)
 
 
 @dataclass(frozen=True)
 class CommandBatch:
-    """Decoded `commands`: every event in [k_from, k_until), in time order."""
+    """Decoded `commands`.
+
+    `events`: every command in [k_from, k_until), unconditionally, in time order.
+    Look-ahead (k_spec > k_until): `spec_events` in [k_until, k_spec), valid period by period:
+    the part from a boundary k on holds only if, for every guard (k, sensor, lo, hi) at that
+    boundary, the sensor's reading at sample k - 1 lies in [lo, hi].
+    """
     k_from: int
     k_until: int
     events: tuple[Event, ...]
+    k_spec: int | None = None
+    spec_events: tuple[Event, ...] = ()
+    guards: tuple[Guard, ...] = ()
+
+    @property
+    def k_end(self) -> int:
+        return self.k_spec if self.k_spec is not None else self.k_until
 
 
 def check_event(channel: str, value: float) -> None:
@@ -392,40 +413,69 @@ def check_event(channel: str, value: float) -> None:
         raise MessageError(f"command 'draw_kg_s': {value} kg/s must lie in [0, 1]")
 
 
-def encode_commands(B: MsgBackend, k_from: int, k_until: int, events: Iterable[Event]):
-    ev = list(events)
-    rows = np.array([[k * SAMPLE_DT_S, COMMAND_NAMES.index(ch), float(v)] for k, ch, v in ev],
-                    dtype=np.float64).reshape(len(ev), 3)
-    return _matrix_msg(B, "event", rows, COMMAND_FIELDS_LABEL,
-                       offset_data=(k_from * SAMPLE_DT_S, k_until * SAMPLE_DT_S))
+COMMAND_FIELDS_LABEL = "t_s,kind,a,b"
+
+
+def encode_commands(B: MsgBackend, k_from: int, k_until: int, events: Iterable[Event],
+                    k_spec: int | None = None, spec_events: Iterable[Event] = (),
+                    guards: Iterable[Guard] = ()):
+    rows = [(k * SAMPLE_DT_S, float(COMMAND_NAMES.index(ch)), float(v), 0.0)
+            for k, ch, v in list(events) + list(spec_events)]
+    rows += [(k * SAMPLE_DT_S, float(-1 - _SENSOR_INDEX[s]), float(lo), float(hi))
+             for k, s, lo, hi in guards]
+    rows.sort(key=lambda r: (r[0], r[1] >= 0))   # by time; a boundary's guards first (stable)
+    arr = np.array(rows, dtype=np.float64).reshape(len(rows), 4)
+    k_spec = k_until if k_spec is None else k_spec
+    return _matrix_msg(B, "row", arr, COMMAND_FIELDS_LABEL,
+                       offset_data=(k_from * SAMPLE_DT_S, k_until * SAMPLE_DT_S,
+                                    k_spec * SAMPLE_DT_S))
+
+
+def encode_command_batch(B: MsgBackend, batch: CommandBatch):
+    return encode_commands(B, batch.k_from, batch.k_until, batch.events, batch.k_spec,
+                           batch.spec_events, batch.guards)
 
 
 def decode_commands(msg) -> CommandBatch:
-    """Validated events; raises MessageError naming the first problem."""
-    _, head, rows = _matrix_from(msg, "event", COMMAND_FIELDS_LABEL)
-    if head.size != 2:
-        raise MessageError(f"commands: data_offset must be 2 (t_from_s, t_until_s), got {head.size}")
-    if rows.shape[1] != 3:
-        raise MessageError(f"commands: rows must have 3 fields, got {rows.shape[1]}")
+    """Validated commands; raises MessageError naming the first problem."""
+    _, head, rows = _matrix_from(msg, "row", COMMAND_FIELDS_LABEL)
+    if head.size != 3:
+        raise MessageError("commands: data_offset must be 3 (t_from_s, t_until_s, t_spec_s), "
+                           f"got {head.size}")
+    if rows.shape[1] != 4:
+        raise MessageError(f"commands: rows must have 4 fields, got {rows.shape[1]}")
     k_from = t_to_k(float(head[0]), "t_from_s")
     k_until = t_to_k(float(head[1]), "t_until_s")
+    k_spec = t_to_k(float(head[2]), "t_spec_s")
     if k_until <= k_from:
         raise MessageError(f"commands: t_until_s {head[1]} is not after t_from_s {head[0]}")
-    events = []
+    if k_spec < k_until:
+        raise MessageError(f"commands: t_spec_s {head[2]} is before t_until_s {head[1]}")
+    events, spec, guards = [], [], []
     last = k_from
-    for i, (t, ch, v) in enumerate(rows):
-        k = t_to_k(float(t), f"event {i} t_s")
-        if not k_from <= k < k_until:
-            raise MessageError(f"event {i} at {t} s lies outside [{head[0]}, {head[1]})")
+    for i, (t, kind, a, b) in enumerate(rows):
+        k = t_to_k(float(t), f"row {i} t_s")
+        if not k_from <= k < k_spec:
+            raise MessageError(f"row {i} at {t} s lies outside [{head[0]}, {head[2]})")
         if k < last:
-            raise MessageError(f"event {i} at {t} s is out of order")
+            raise MessageError(f"row {i} at {t} s is out of order")
         last = k
-        if not (math.isfinite(ch) and ch == int(ch) and 0 <= ch < N_COMMANDS):
-            raise MessageError(f"event {i}: channel index {ch} is not one of 0..{N_COMMANDS - 1}")
-        name = COMMAND_NAMES[int(ch)]
-        check_event(name, float(v))
-        events.append((k, name, float(v)))
-    return CommandBatch(k_from, k_until, tuple(events))
+        if not (math.isfinite(kind) and kind == int(kind)
+                and -len(SENSOR_NAMES) <= kind < N_COMMANDS):
+            raise MessageError(f"row {i}: kind {kind} is neither a command channel "
+                               f"0..{N_COMMANDS - 1} nor a guard -1..-{len(SENSOR_NAMES)}")
+        if kind < 0:
+            if not k_until <= k:
+                raise MessageError(f"row {i}: a guard at {t} s lies before t_until_s {head[1]}")
+            if math.isnan(a) or math.isnan(b) or a > b:
+                raise MessageError(f"row {i}: guard interval [{a}, {b}] is empty or NaN")
+            guards.append((k, SENSOR_NAMES[-1 - int(kind)], float(a), float(b)))
+            continue
+        name = COMMAND_NAMES[int(kind)]
+        check_event(name, float(a))
+        (events if k < k_until else spec).append((k, name, float(a)))
+    return CommandBatch(k_from, k_until, tuple(events),
+                        k_spec if k_spec > k_until else None, tuple(spec), tuple(guards))
 
 
 # --- sample hold --------------------------------------------------------------------------

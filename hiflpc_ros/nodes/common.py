@@ -1,0 +1,237 @@
+"""rclpy helpers shared by the hiflpc nodes: QoS, config parameters, executors, main()."""
+from __future__ import annotations
+
+import os
+import sys
+from typing import Callable, Iterable
+
+import rclpy
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from .. import ros_io
+from ..core.config import Config, ConfigError, load_config
+
+
+class StartupError(Exception):
+    """A node cannot start (bad parameter, unreadable config): logged, exit status 2."""
+
+
+def qos(kind: str) -> QoSProfile:
+    """The rclpy QoSProfile of a ros_io.QOS kind."""
+    q = ros_io.QOS[kind]
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST if q["history"] == "keep_last" else HistoryPolicy.KEEP_ALL,
+        depth=q["depth"],
+        reliability=(ReliabilityPolicy.RELIABLE if q["reliability"] == "reliable"
+                     else ReliabilityPolicy.BEST_EFFORT),
+        durability=(DurabilityPolicy.VOLATILE if q["durability"] == "volatile"
+                    else DurabilityPolicy.TRANSIENT_LOCAL))
+
+
+def topic_qos(name: str) -> QoSProfile:
+    return qos(ros_io.TOPIC[name].qos)
+
+
+def make_executor():
+    # rclpy's experimental EventsExecutor busy-loops in these wheels; the standard one it is.
+    return SingleThreadedExecutor()
+
+
+class LeanSpinner:
+    """Spins a node with its high-rate subscriptions on a wait set of their own.
+
+    rclpy's executor rebuilds a wait set over every entity of the node (parameter services,
+    QoS event handlers of every publisher, ...) on each spin_once: ~0.1-0.3 ms of Python per
+    message. For the lockstep and the recorder that is the bottleneck, so the subscriptions
+    given here are waited on alone and drained (every queued message taken) in one go; the
+    executor still runs every `slow_period_s` for everything else (parameters, timers, other
+    subscriptions). rclpy's SIGINT guard condition wakes the wait, as in rclpy.wait_for_message.
+    """
+
+    def __init__(self, node: Node, executor, subscriptions, slow_period_s: float = 0.02):
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        from rclpy.signals import SignalHandlerGuardCondition
+        self.node, self.executor = node, executor
+        self.ctx = node.context
+        self.subs = list(subscriptions)          # (subscription, handler(msg))
+        self.slow = slow_period_s
+        self.next_slow = 0.0
+        self.gc = SignalHandlerGuardCondition(context=self.ctx)
+        self.ws = _rclpy.WaitSet(len(self.subs), 1, 0, 0, 0, 0, self.ctx.handle)
+        self.taken = 0
+
+    def _take_all(self, ready) -> int:
+        n = 0
+        for sub, handler in self.subs:
+            if ready is not None and sub.handle.pointer not in ready:
+                continue
+            while True:
+                with sub.handle:
+                    info = sub.handle.take_message(sub.msg_type, sub.raw)
+                if info is None:
+                    break
+                handler(info[0])
+                n += 1
+        self.taken += n
+        return n
+
+    def spin_once(self, timeout_s: float | None) -> int:
+        """Wait up to timeout_s (None: the slow period) for the subscriptions; run handlers
+        of every message taken; returns their number."""
+        import time
+        now = time.monotonic()
+        if now >= self.next_slow:
+            # The executor may run any callback, one of ours included: return without waiting
+            # so that the caller sees its effect at once.
+            self.next_slow = now + self.slow
+            self.executor.spin_once(timeout_sec=0.0)
+            if not self.ctx.ok():
+                raise ExternalShutdownException()
+            return self._take_all(None)
+        wait = self.next_slow - time.monotonic()
+        if timeout_s is not None:
+            wait = min(wait, timeout_s)
+        with ExitStackOf([s.handle for s, _ in self.subs] + [self.gc.handle, self.ctx.handle]):
+            self.ws.clear_entities()
+            for sub, _ in self.subs:
+                self.ws.add_subscription(sub.handle)
+            self.ws.add_guard_condition(self.gc.handle)
+            self.ws.wait(max(0, int(wait * 1e9)))
+            ready = self.ws.get_ready_entities("subscription")
+        if not self.ctx.ok():
+            raise ExternalShutdownException()
+        return self._take_all(set(ready)) if ready else 0
+
+
+class ExitStackOf:
+    """Enter several rclpy handles (as the executor does while it uses them)."""
+
+    def __init__(self, handles):
+        from contextlib import ExitStack
+        self.handles = handles
+        self.stack = ExitStack()
+
+    def __enter__(self):
+        for h in self.handles:
+            self.stack.enter_context(h)
+        return self
+
+    def __exit__(self, *exc):
+        return self.stack.__exit__(*exc)
+
+
+def describe(text: str, *, read_only: bool = False, lo=None, hi=None, integer=False,
+             dynamic=False) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=text, read_only=read_only, dynamic_typing=dynamic)
+    if lo is not None:
+        if integer:
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=0)]
+        else:
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo),
+                                                         to_value=float(hi), step=0.0)]
+    return d
+
+
+def declare(node: Node, name: str, default, desc: ParameterDescriptor):
+    """declare_parameter; a float parameter also takes an integer value (`-p end_s:=20`);
+    a refused override becomes a StartupError naming the parameter."""
+    if isinstance(default, float):
+        desc.dynamic_typing = True
+    try:
+        value = node.declare_parameter(name, default, desc).value
+    except Exception as exc:  # noqa: BLE001 - rclpy's Invalid/ParameterType exceptions
+        raise StartupError(f"parameter '{name}': {exc}") from None
+    if isinstance(default, float):
+        try:
+            value = float(value)
+        except (TypeError, ValueError):
+            raise StartupError(f"parameter '{name}': {value!r} is not a number") from None
+        r = desc.floating_point_range
+        if r and not r[0].from_value <= value <= r[0].to_value:
+            raise StartupError(f"parameter '{name}' = {value} is outside "
+                               f"[{r[0].from_value:g}, {r[0].to_value:g}]")
+    return value
+
+
+def declare_config(node: Node, keys: Iterable[str],
+                   restart_only: Callable[[str], bool]) -> Config:
+    """Declare `config_file` and the config keys as ROS parameters (dotted names, ranges
+    from the packaged specs, defaults from the config file); returns the validated Config.
+
+    A key that needs a restart is read-only. Values may be given as integers too
+    (dynamic typing); the on-set callback validates them with Config.with_values.
+    """
+    node.declare_parameter("config_file", "", describe(
+        "YAML file of parameter overrides (section: {key: value}); '' = packaged defaults",
+        read_only=True))
+    path = node.get_parameter("config_file").value or None
+    try:
+        cfg = load_config(path)
+    except ConfigError as exc:
+        raise StartupError(str(exc)) from None
+    keys = list(keys)
+    for k in keys:
+        spec = cfg.specs[k]
+        text = (f"{spec.source}; range [{spec.min:g}, {spec.max:g}]"
+                + ("; set at start-up only" if restart_only(k) else "; can change at run time"))
+        try:
+            node.declare_parameter(k, cfg[k], describe(text, read_only=restart_only(k),
+                                                       lo=spec.min, hi=spec.max, dynamic=True))
+        except Exception as exc:  # noqa: BLE001 - InvalidParameterValueException & co.
+            raise StartupError(f"parameter '{k}': {exc}") from None
+    try:
+        return cfg.with_values({k: node.get_parameter(k).value for k in keys})
+    except ConfigError as exc:
+        raise StartupError(str(exc)) from None
+
+
+def refuse(node: Node, reason: str) -> SetParametersResult:
+    node.get_logger().warning(f"parameter change refused: {reason}")
+    return SetParametersResult(successful=False, reason=reason)
+
+
+def accept() -> SetParametersResult:
+    return SetParametersResult(successful=True)
+
+
+def run_main(name: str, factory: Callable[[], Node], loop: Callable | None = None,
+             args=None, **init_kw) -> int:
+    """init / build the node / spin (or `loop(node, executor)`) / shutdown, like the ros2
+    demos' talker: Ctrl-C and an external shutdown end the node quietly; a StartupError is
+    logged and gives exit status 2."""
+    try:
+        with rclpy.init(args=args, **init_kw):
+            try:
+                node = factory()
+            except StartupError as exc:
+                rclpy.logging.get_logger(name).error(f"cannot start: {exc}")
+                return 2
+            executor = make_executor()
+            executor.add_node(node)
+            try:
+                if loop is not None:
+                    rc = loop(node, executor)
+                else:
+                    executor.spin()
+                    rc = 0
+            finally:
+                close = getattr(node, "close", None)
+                if close is not None:
+                    close()
+                executor.remove_node(node)
+                node.destroy_node()
+            return int(rc or 0)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+
+
+def final_log(node: Node, text: str) -> None:
+    """Log at shutdown: through rclpy while the context lives, else straight to stderr."""
+    if node.context.ok():
+        node.get_logger().info(text)
+    else:
+        print(f"[INFO] [{node.get_name()}]: {text}", file=sys.stderr, flush=True)

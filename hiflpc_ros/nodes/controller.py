@@ -1,0 +1,165 @@
+"""`ros2 run hiflpc_ros controller`: the seed's Real-Time Workshop control, on the graph.
+
+A thin rclpy wrapper around `hiflpc_ros.lockstep.ControllerLogic`. For every `sample_hold`
+request of the plant it plans that controller period (Spark, Air Injector, Propane Injector
+and Exhaust pulses of each cycle, the buffer tank's on/off regulator) and publishes it on
+`commands` as actuation events stamped in simulated time (layout: hiflpc_ros.ros_io).
+
+Parameters: every `controller.*` key of config/hiflpc.yaml (frequency and pulse timings,
+buffer thresholds; they apply from the next cycle on) except `controller.period_s` (the
+plant's), `config_file`; `mode` (open_loop | closed_loop), `setpoint_pa`, `injection_gain`,
+`injection_scale_min`, `injection_scale_max` (closed loop, at run time too); `cycles` (fire
+this many, 0 = until stopped) and `autostart` (fire from t = 0, or wait for `fire`);
+`wait_for_subscribers` (answer only once `commands` has that many subscribers).
+Topic `fire` (std_msgs/Int32): n > 0 fire n cycles, 0 stop, n < 0 fire until stopped.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+from rclpy.node import Node
+
+from .. import ros_io
+from ..core.channels import SAMPLE_DT_S
+from ..core.config import ConfigError, load_config
+from ..lockstep import MODES, ClosedLoopSettings, ControllerLogic, controller_keys
+from .common import declare, final_log, LeanSpinner, StartupError, accept, declare_config, describe, refuse, run_main, topic_qos
+
+CLOSED = ("setpoint_pa", "injection_gain", "injection_scale_min", "injection_scale_max")
+
+
+class ControllerNode(Node):
+    def __init__(self):
+        super().__init__("controller")
+        B = self.B = ros_io.rclpy_backend()
+        keys = controller_keys(load_config())
+        self.cfg_keys = set(keys)
+        self.cfg = declare_config(self, keys, lambda k: False)
+        d = ClosedLoopSettings()
+        declare(self, "mode", "open_loop", describe(
+            "open_loop: the seed's fixed-frequency firing; closed_loop: hold setpoint_pa"))
+        declare(self, "setpoint_pa", d.setpoint_pa, describe(
+            "closed loop: reservoir pressure to hold [Pa]", lo=1e5, hi=1.5e6))
+        declare(self, "injection_gain", d.gain, describe(
+            "closed loop: injection scale per relative pressure error", lo=0.0, hi=100.0))
+        declare(self, "injection_scale_min", d.scale_min, describe(
+            "closed loop: smallest injection-duration scale", lo=0.1, hi=3.0))
+        declare(self, "injection_scale_max", d.scale_max, describe(
+            "closed loop: largest injection-duration scale (lowered to fit the cycle)",
+            lo=0.1, hi=3.0))
+        declare(self, "cycles", 0, describe(
+            "cycles to fire (0: until stopped)", read_only=True, lo=0, hi=10**9, integer=True))
+        declare(self, "autostart", True, describe(
+            "fire from the first sample (false: wait for a `fire` message)", read_only=True))
+        declare(self, "lookahead_periods", 9, describe(
+            "periods of guarded look-ahead sent with each answer (0: strict one-period "
+            "lockstep); fewer round trips, same samples", lo=0, hi=1000, integer=True))
+        declare(self, "wait_for_subscribers", 0, describe(
+            "answer the plant only once `commands` has this many subscribers", read_only=True,
+            lo=0, hi=100, integer=True))
+        p = lambda n: self.get_parameter(n).value  # noqa: E731
+        try:
+            self.closed = self._closed({})
+            self.logic = ControllerLogic(self.cfg, mode=p("mode"), cycles=int(p("cycles")) or None,
+                                         autostart=bool(p("autostart")), closed=self.closed)
+        except ConfigError as exc:
+            raise StartupError(str(exc)) from None
+        self.wait_for = int(p("wait_for_subscribers"))
+        self.lookahead = int(p("lookahead_periods"))
+        self.pub = self.create_publisher(B[ros_io.FLOAT64_MULTI_ARRAY], "commands",
+                                         topic_qos("commands"))
+        self.sub_request = self.create_subscription(
+            B[ros_io.FLOAT64_MULTI_ARRAY], "sample_hold", self.on_request, topic_qos("sample_hold"))
+        self.sub_fire = self.create_subscription(B[ros_io.INT32], "fire", self.on_fire,
+                                                 topic_qos("fire"))
+        self.add_on_set_parameters_callback(self.on_parameters)
+        self.deferred = None
+        self.timer = self.create_timer(0.02, self.on_timer)
+        self.counts = {"new": 0, "repeat": 0, "guard": 0, "jump": 0, "restart": 0, "refused": 0}
+        self.busy = 0.0
+        self.get_logger().info(
+            f"controller ready: {self.logic.mode}, {self.cfg['controller.freq_hz']:g} Hz, "
+            f"cycle {self.logic.timing.period} samples")
+
+    def _closed(self, changes: dict) -> ClosedLoopSettings:
+        v = {n: changes.get(n, self.get_parameter(n).value) for n in CLOSED}
+        s = ClosedLoopSettings(float(v["setpoint_pa"]), float(v["injection_gain"]),
+                               float(v["injection_scale_min"]), float(v["injection_scale_max"]))
+        s.check()
+        return s
+
+    def on_request(self, msg) -> None:
+        try:
+            req = ros_io.decode_sample_hold(msg)
+        except ros_io.MessageError as exc:
+            self.counts["refused"] += 1
+            self.get_logger().warning(f"sample_hold refused: {exc}", throttle_duration_sec=1.0)
+            return
+        if self.wait_for > 0 and self.pub.get_subscription_count() < self.wait_for:
+            self.deferred = req
+            return
+        self.answer(req)
+
+    def answer(self, req) -> None:
+        t0 = time.perf_counter()
+        batch, status = self.logic.respond(req, self.lookahead)
+        self.counts[status] += 1
+        if status in ("jump", "restart"):  # 'guard' is routine: a look-ahead ended
+            self.get_logger().warning(
+                f"plant request at t = {req.k_from * SAMPLE_DT_S:.4f} s: {status} "
+                "(the plant and this controller were not in step)")
+        self.pub.publish(ros_io.encode_command_batch(self.B, batch))
+        self.busy += time.perf_counter() - t0
+
+    def on_timer(self) -> None:
+        if self.deferred is not None and self.pub.get_subscription_count() >= self.wait_for:
+            req, self.deferred = self.deferred, None
+            self.answer(req)
+
+    def on_fire(self, msg) -> None:
+        n = int(msg.data)
+        self.logic.fire(n)
+        self.get_logger().info("fire: " + ("stop" if n == 0 else "until stopped" if n < 0
+                                           else f"{n} cycles"))
+
+    def on_parameters(self, params):
+        cfg_changes = {p.name: p.value for p in params if p.name in self.cfg_keys}
+        other = {p.name: p.value for p in params if p.name not in self.cfg_keys}
+        try:
+            new = self.cfg.with_values(cfg_changes) if cfg_changes else self.cfg
+            closed = self._closed(other) if set(other) & set(CLOSED) else self.closed
+            mode = other.get("mode", self.logic.mode)
+            if mode not in MODES:
+                raise ConfigError(f"'mode' = {mode!r} must be one of {', '.join(MODES)}", "mode")
+            if "lookahead_periods" in other and not 0 <= int(other["lookahead_periods"]) <= 1000:
+                raise ConfigError("'lookahead_periods' must lie in [0, 1000]", "lookahead_periods")
+            if cfg_changes:
+                self.logic.set_config(new)
+            self.logic.set_mode(mode, closed)
+            if "lookahead_periods" in other:
+                self.lookahead = int(other["lookahead_periods"])
+        except (ConfigError, TypeError, ValueError) as exc:
+            return refuse(self, str(exc))
+        self.cfg, self.closed = new, closed
+        self.get_logger().info(f"parameters set: {', '.join(sorted({**cfg_changes, **other}))}")
+        return accept()
+
+
+def loop(node: ControllerNode, executor) -> int:
+    spinner = LeanSpinner(node, executor, [(node.sub_request, node.on_request),
+                                           (node.sub_fire, node.on_fire)])
+    try:
+        while True:
+            spinner.spin_once(None)
+    finally:
+        final_log(node, f"answered {sum(node.counts.values())} requests ({node.counts}); "
+                        f"busy {node.busy:.3f} s")
+
+
+def main(args=None) -> int:
+    return run_main("controller", ControllerNode, loop, args=args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,347 @@
+"""`ros2 run hiflpc_ros plant`: the HIFLPC model publishing its 10 kHz samples.
+
+A thin rclpy wrapper around `hiflpc_ros.lockstep.PlantLogic`; messages are built by
+`hiflpc_ros.ros_io` (see its docstring for every topic's layout).
+
+Lockstep: the plant publishes `sample_hold` (the span it needs commands for next and the
+sensors' last sample), the controller answers with `commands` complete through the end of that
+span, and only then does the plant integrate it. In `fast` mode it does so at once, so the run
+goes as fast as plant and controller allow; in `realtime` mode each batch is published when
+wall time reaches its simulated end (simulated time follows wall time) and the plant still
+never passes the commands it holds: if the controller lags, the plant waits and says so.
+
+Parameters: `mode` (fast|realtime), `batch_samples` (samples per `pressures`/`state`
+message), `seed` (sensor noise), `end_s` (stop at this simulated time, publish the last
+cycle's report and exit; 0 = run until shut down), `wait_for_subscribers` (hold the first
+sample until every data topic has that many subscribers, e.g. a recorder),
+`request_timeout_s`; `config_file` and every model key of config/hiflpc.yaml by its dotted name.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections import deque
+
+import numpy as np
+from rclpy.duration import Duration
+from rclpy.node import Node
+
+from .. import ros_io
+from ..core.channels import SAMPLE_DT_S
+from ..core.config import ConfigError
+from ..core.model import CommandError, sample_index
+from ..lockstep import PlantLogic, plant_keys, plant_restart_only
+from ..core.config import load_config
+from .common import declare, LeanSpinner, StartupError, accept, declare_config, describe, refuse, run_main, topic_qos
+
+MODES = ("fast", "realtime")
+_SI = ros_io._SENSOR_INDEX
+
+
+class PlantNode(Node):
+    def __init__(self):
+        super().__init__("plant")
+        B = self.B = ros_io.rclpy_backend()
+        keys = plant_keys(load_config())
+        self.cfg_keys = set(keys)
+        self.cfg = declare_config(self, keys, plant_restart_only)
+        declare(self, "mode", "fast", describe(
+            "fast: as fast as the lockstep allows; realtime: simulated time follows wall time"))
+        declare(self, "batch_samples", 100, describe(
+            "10 kHz samples per pressures/state message", lo=1, hi=100000, integer=True))
+        declare(self, "seed", 0, describe("sensor-noise seed", read_only=True))
+        declare(self, "end_s", 0.0, describe(
+            "stop at this simulated time and exit (0: run until shut down)", read_only=True,
+            lo=0.0, hi=1e7))
+        declare(self, "wait_for_subscribers", 0, describe(
+            "before the first sample, wait until every data topic has this many subscribers",
+            read_only=True, lo=0, hi=100, integer=True))
+        declare(self, "request_timeout_s", 1.0, describe(
+            "repeat sample_hold when no commands arrived for this long (wall)", lo=0.01, hi=60.0))
+        p = self.get_parameter
+        self.mode = p("mode").value
+        if self.mode not in MODES:
+            raise StartupError(f"'mode' = {self.mode!r} must be one of {', '.join(MODES)}")
+        end_s = float(p("end_s").value)
+        self.logic = PlantLogic(self.cfg, seed=int(p("seed").value),
+                                batch_samples=int(p("batch_samples").value),
+                                end_k=sample_index(end_s) if end_s > 0 else None)
+        self.wait_for = int(p("wait_for_subscribers").value)
+        self.request_timeout = float(p("request_timeout_s").value)
+        self.noise = {s: self.cfg[f"sensors.{s}_noise_pa"] for s in ros_io.PRESSURE_SENSORS}
+        self._warm_up()
+
+        pub = lambda name: self.create_publisher(  # noqa: E731
+            B[ros_io.TOPIC[name].msgtype], name, topic_qos(name))
+        self.pub_pressures = pub("pressures")
+        self.pub_fluid = {s: pub(f"{s}/pressure") for s in ros_io.PRESSURE_SENSORS}
+        self.pub_clock = pub("/clock")
+        self.pub_state = pub("state")
+        self.pub_cycle = pub("cycle_report")
+        self.pub_request = pub("sample_hold")
+        self.pub_status = pub("plant_status")
+        self.data_pubs = [self.pub_pressures, *self.pub_fluid.values(), self.pub_clock,
+                          self.pub_state, self.pub_cycle]
+        self.sub_commands = self.create_subscription(
+            B[ros_io.FLOAT64_MULTI_ARRAY], "commands", self.on_commands, topic_qos("commands"))
+        self.sub_draw = self.create_subscription(
+            B[ros_io.FLOAT64], "reservoir/draw", self.on_draw, topic_qos("reservoir/draw"))
+        self.add_on_set_parameters_callback(self.on_parameters)
+
+        self.started = False
+        self.done = False
+        self.queue: deque = deque()     # (due sample, publish thunk) in due order
+        self.anchor: float | None = None  # realtime: monotonic time of sample 0
+        self.anchor_unix_ns: int | None = None
+        self.last_request = None        # (k_from, k_until, measured) last sent
+        self.last_request_wall = 0.0
+        self.last_status_wall = 0.0
+        self.published_k = 0            # samples published so far
+        self.t_first = None             # wall time the first commands arrived
+        self.busy = {"integrate": 0.0, "outputs": 0.0, "publish": 0.0}  # CPU seconds
+        self.latency_ms: deque = deque(maxlen=200000)
+        self.counts = {"commands": 0, "commands_refused": 0, "repeats": 0, "draws": 0,
+                       "draws_refused": 0, "requests": 0, "requests_repeated": 0}
+        self.get_logger().info(
+            f"plant ready: mode {self.mode}, {self.logic.batch_samples} samples a batch, "
+            f"period {self.logic.sim.period} samples"
+            + (f", ends at {end_s:g} s" if end_s > 0 else ""))
+
+    def _warm_up(self) -> None:
+        """Load the compiled kernel now (~0.3 s on its first call), not in the first period."""
+        from ..core.model import Simulator
+        Simulator(self.cfg).advance(1)
+
+    # --- inputs ------------------------------------------------------------------------------
+    def on_commands(self, msg) -> None:
+        try:
+            batch = ros_io.decode_commands(msg)
+            if self.logic.accept(batch):
+                self.counts["commands"] += 1
+                if self.t_first is None:
+                    self.t_first = time.monotonic()
+                if self.anchor is None and self.mode == "realtime":
+                    self._anchor(0)
+            else:
+                self.counts["repeats"] += 1
+        except ros_io.MessageError as exc:
+            self.counts["commands_refused"] += 1
+            self.get_logger().warning(f"commands refused: {exc}", throttle_duration_sec=1.0)
+
+    def on_draw(self, msg) -> None:
+        try:
+            v = ros_io.decode_draw(msg)
+            k = self.logic.push_draw(v)
+            self.counts["draws"] += 1
+            self.get_logger().info(f"reservoir draw {v:g} kg/s from t = {k * SAMPLE_DT_S:.4f} s")
+        except (ros_io.MessageError, CommandError, ValueError) as exc:
+            self.counts["draws_refused"] += 1
+            self.get_logger().warning(f"reservoir/draw refused: {exc}", throttle_duration_sec=1.0)
+
+    def on_parameters(self, params):
+        cfg_changes = {p.name: p.value for p in params if p.name in self.cfg_keys}
+        other = {p.name: p.value for p in params if p.name not in self.cfg_keys}
+        try:
+            new = self.cfg.with_values(cfg_changes) if cfg_changes else self.cfg
+            if "mode" in other and other["mode"] not in MODES:
+                raise ConfigError(f"'mode' = {other['mode']!r} must be one of "
+                                  f"{', '.join(MODES)}", "mode")
+            if "batch_samples" in other and not 1 <= int(other["batch_samples"]) <= 100000:
+                raise ConfigError("'batch_samples' must lie in [1, 100000]", "batch_samples")
+            if "request_timeout_s" in other and not 0.01 <= float(other["request_timeout_s"]) <= 60:
+                raise ConfigError("'request_timeout_s' must lie in [0.01, 60]", "request_timeout_s")
+            if cfg_changes:
+                self.logic.apply_config(new, cfg_changes)
+        except (ConfigError, TypeError, ValueError) as exc:
+            return refuse(self, str(exc))
+        self.cfg = new
+        self.noise = {s: new[f"sensors.{s}_noise_pa"] for s in ros_io.PRESSURE_SENSORS}
+        if "batch_samples" in other:
+            self.logic.batch_samples = int(other["batch_samples"])
+        if "mode" in other and other["mode"] != self.mode:
+            self.mode = other["mode"]
+            self.anchor = None
+            if self.mode == "realtime" and self.started:
+                self._anchor(self.published_k)
+        if "request_timeout_s" in other:
+            self.request_timeout = float(other["request_timeout_s"])
+        if cfg_changes or other:
+            self.get_logger().info(f"parameters set: {', '.join(sorted({**cfg_changes, **other}))}")
+        return accept()
+
+    # --- the loop -------------------------------------------------------------------------------
+    def _anchor(self, k: int) -> None:
+        now = time.monotonic()
+        self.anchor = now - k * SAMPLE_DT_S
+        self.anchor_unix_ns = time.time_ns() - int(k * SAMPLE_DT_S * 1e9)
+        self.publish_status()
+
+    def _due(self, k: int) -> float:
+        return self.anchor + k * SAMPLE_DT_S
+
+    def _send_request(self, repeat: bool = False) -> None:
+        k_from, k_until = self.logic.request()
+        m = self.logic.last_measured
+        self.last_request = (k_from, k_until)
+        self.pub_request.publish(ros_io.encode_sample_hold(self.B, k_from, k_until, m))
+        self.last_request_wall = time.monotonic()
+        self.counts["requests"] += 1
+        if repeat:
+            self.counts["requests_repeated"] += 1
+
+    def ready(self) -> bool:
+        """A controller listens to sample_hold, and enough subscribers to the data topics."""
+        if self.pub_request.get_subscription_count() < 1:
+            return False
+        return self.wait_for <= 0 or all(p.get_subscription_count() >= self.wait_for
+                                         for p in self.data_pubs)
+
+    def work(self) -> float | None:
+        """Integrate and publish what is allowed now; the seconds to wait for more."""
+        now = time.monotonic()
+        if now - self.last_status_wall >= 1.0:
+            self.publish_status()
+        if not self.started:
+            if not self.ready():
+                self.get_logger().info(
+                    "waiting for a controller on sample_hold"
+                    + (f" and {self.wait_for} subscriber(s) on every data topic"
+                       if self.wait_for else ""), throttle_duration_sec=5.0)
+                return 0.02
+            self.started = True
+            self._send_request()
+        while self.logic.can_step() and (self.mode == "fast" or self._integrate_now()):
+            self._step()
+        if self.mode == "fast" or self.anchor is None:
+            while self.queue:
+                self.queue.popleft()[1]()
+        else:
+            while self.queue and self._due(self.queue[0][0]) <= time.monotonic():
+                due_k, fn = self.queue.popleft()
+                fn()
+        if self.logic.finished and not self.queue:
+            self.done = True
+            return 0.0
+        if self.queue:
+            return max(0.0, self._due(self.queue[0][0]) - time.monotonic())
+        timeout = self.request_timeout if self.t_first is not None else min(
+            0.2, self.request_timeout)  # the very first request may race discovery
+        wait = self.last_request_wall + timeout - time.monotonic()
+        if wait <= 0 and not self.logic.finished:
+            k_from, k_until = self.last_request
+            self.get_logger().warning(
+                f"waiting for commands for [{k_from * SAMPLE_DT_S:.4f}, "
+                f"{k_until * SAMPLE_DT_S:.4f}) s from the controller", throttle_duration_sec=5.0)
+            self._send_request(repeat=True)
+            wait = timeout
+        return wait
+
+    def _integrate_now(self) -> bool:
+        """Realtime: integrate a period at most one period ahead of wall time (so that a
+        reservoir draw takes effect promptly)."""
+        if self.anchor is None:
+            return True
+        k, _ = self.logic.request()
+        return self._due(k) - time.monotonic() <= self.logic.sim.period * SAMPLE_DT_S
+
+    def _step(self) -> None:
+        t0 = time.perf_counter()
+        block = self.logic.integrate()
+        self.busy["integrate"] += time.perf_counter() - t0
+        rt = self.mode == "realtime" and self.anchor is not None
+        k_end = block.k0 + block.n
+        if rt and time.monotonic() > self._due(k_end) + 0.005:
+            self.get_logger().warning(
+                f"controller lags: the samples up to t = {k_end * SAMPLE_DT_S:.4f} s are "
+                f"{1e3 * (time.monotonic() - self._due(k_end)):.1f} ms late",
+                throttle_duration_sec=2.0)
+        q = self.queue
+        if not self.logic.finished and not self.logic.can_step():
+            if rt:
+                q.append((k_end, self._send_request))
+            else:  # at once: the controller plans while the batch is published
+                self._send_request()
+        t1 = time.perf_counter()
+        step = self.logic.outputs_of(block)
+        self.busy["outputs"] += time.perf_counter() - t1
+        for b in step.batches:
+            q.append((b.k_end, lambda b=b: self._publish_batch(b)))
+        for c in step.cycles:
+            q.append((k_end, lambda c=c: self.pub_cycle.publish(ros_io.encode_cycle(self.B, c))))
+        for b in step.batches:
+            q.append((b.k_end, lambda k=b.k_end: self._publish_clock(k)))
+
+    def _publish_batch(self, b) -> None:
+        t0 = time.perf_counter()
+        B = self.B
+        self.pub_pressures.publish(ros_io.encode_pressures(B, b.t_s, b.measured))
+        last = b.measured[-1]
+        for s, pub in self.pub_fluid.items():
+            pub.publish(ros_io.encode_fluid_pressure(B, s, b.k_end - 1, last[_SI[s]],
+                                                     self.noise[s]))
+        rows = ros_io.state_rows(b.t_s, b.true, b.commands, b.measured, b.flows)
+        self.pub_state.publish(ros_io.encode_state(B, rows))
+        if self.anchor is not None and self.mode == "realtime":
+            self.latency_ms.append(1e3 * (time.monotonic() - self._due(b.k_end)))
+        self.published_k = b.k_end
+        self.busy["publish"] += time.perf_counter() - t0
+
+    def _publish_clock(self, k: int) -> None:
+        self.pub_clock.publish(ros_io.encode_clock(self.B, k))
+
+    def publish_status(self) -> None:
+        self.last_status_wall = time.monotonic()
+        lat = np.array(self.latency_ms) if self.latency_ms else None
+        status = {
+            "mode": self.mode, "t_s": self.published_k * SAMPLE_DT_S,
+            "samples": self.published_k, "started": self.started,
+            "finished": self.logic.finished,
+            "holds_commands_until_s": self.logic.horizon * SAMPLE_DT_S,
+            "anchor_unix_ns": self.anchor_unix_ns if self.mode == "realtime" else None,
+            "lag_s": (max(0.0, time.monotonic() - self._due(self.published_k))
+                      if self.anchor is not None and self.mode == "realtime" else None),
+            "publish_latency_ms": None if lat is None else {
+                "n": int(lat.size), "p50": float(np.percentile(lat, 50)),
+                "p99": float(np.percentile(lat, 99)), "max": float(lat.max())},
+            "busy_s": {k: round(v, 4) for k, v in self.busy.items()},
+            "lookahead_periods_used": self.logic.lookahead_used,
+            "lookaheads_ended_by_guard": self.logic.lookahead_dropped,
+            **self.counts,
+        }
+        self.pub_status.publish(ros_io.encode_string(self.B, json.dumps(status)))
+
+    def linger(self, timeout_s: float = 3.0) -> None:
+        """At the end of a run: until every subscriber has acknowledged everything."""
+        self.publish_status()
+        deadline = Duration(seconds=timeout_s)
+        for p in self.data_pubs + [self.pub_status]:
+            p.wait_for_all_acked(deadline)
+
+
+def loop(node: PlantNode, executor) -> int:
+    spinner = LeanSpinner(node, executor, [(node.sub_commands, node.on_commands),
+                                           (node.sub_draw, node.on_draw)])
+    while not node.done:
+        wait = node.work()
+        if node.done:
+            break
+        spinner.spin_once(wait)
+    wall = time.monotonic() - (node.t_first or time.monotonic())
+    sim = node.published_k * SAMPLE_DT_S
+    node.get_logger().info(
+        f"run complete at t = {sim:.4f} s: {wall:.2f} s wall since the first commands "
+        f"({sim / max(wall, 1e-9):.1f}x real time); {node.counts['commands']} command "
+        f"messages, {node.counts['commands_refused']} refused; busy "
+        + ", ".join(f"{k} {v:.2f} s" for k, v in node.busy.items()))
+    node.linger()
+    return 0
+
+
+def main(args=None) -> int:
+    return run_main("plant", PlantNode, loop, args=args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
