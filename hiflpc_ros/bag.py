@@ -244,11 +244,19 @@ def _open_reader(path: Path):
         raise BagError(f"{path}: no such bag")
     if path.is_file():
         raise BagError(f"{path}: a rosbag2 bag is a directory (with metadata.yaml)")
+    if not (path / "metadata.yaml").exists():
+        files = sorted(p.name for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+        hint = (f" (it holds {', '.join(files)}: was the recorder killed before it could "
+                "close the bag?)") if files else ""
+        raise BagError(f"{path}: not a rosbag2 bag: no metadata.yaml{hint}")
     try:
         reader = Reader(path)
         reader.open()
     except Exception as exc:  # noqa: BLE001 - ReaderError, FileNotFoundError, struct errors
-        raise BagError(f"{path}: not a readable rosbag2 bag: {exc}") from None
+        files = sorted(str(p) for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+        where = " or ".join(files) if files else str(path / "metadata.yaml")
+        raise BagError(f"{where}: damaged or truncated rosbag2 storage file, cannot be read "
+                       f"({exc})") from None
     return reader
 
 
@@ -275,7 +283,8 @@ def read_messages(path: str | os.PathLike, topics: Sequence[str] | None = None
         except BagError:
             raise
         except Exception as exc:  # noqa: BLE001 - truncated chunk, bad CDR
-            raise BagError(f"{path}: damaged bag: {exc}") from None
+            files = ", ".join(sorted(str(p) for p in path.iterdir() if p.suffix == ".mcap"))
+            raise BagError(f"{files or path}: damaged bag: {exc}") from None
     finally:
         reader.close()
 

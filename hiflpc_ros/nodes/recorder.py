@@ -50,7 +50,11 @@ class RecorderNode(Node):
         declare(self, "idle_timeout_s", 0.0, describe(
             "stop once nothing arrived for this long, after the first message (0: never)",
             read_only=True, lo=0.0, hi=1e7))
+        declare(self, "queue_depth", 20000, describe(
+            "messages each subscription may hold while the recorder lags (reliable, keep last)",
+            read_only=True, lo=1, hi=1000000, integer=True))
         p = lambda n: self.get_parameter(n).value  # noqa: E731
+        self.queue_depth = int(p("queue_depth"))
         out = p("output") or datetime.now().strftime("hiflpc_%Y%m%d-%H%M%S")
         try:
             self.bag = BagWriter(out)
@@ -88,7 +92,9 @@ class RecorderNode(Node):
             bag.write_raw(conn, clock.now().nanoseconds, raw)
             counts[full] += 1
             self.last_msg = time.monotonic()
-        sub = self.create_subscription(_msg_class(msgtype), full, cb, qos(qos_kind), raw=True)
+        q = qos(qos_kind)
+        q.depth = max(q.depth, self.queue_depth)  # a lagging recorder must not lose samples
+        sub = self.create_subscription(_msg_class(msgtype), full, cb, q, raw=True)
         self.subs.append((sub, cb))
 
     def _discover(self) -> None:

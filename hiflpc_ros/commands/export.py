@@ -1,0 +1,28 @@
+"""`hiflpc export BAG --out FILE.csv`: the simulate CSV (channels.CSV_COLUMNS) from a bag.
+
+Works on any bag holding the plant's `pressures` and `state` topics: one recorded from the
+graph (`hiflpc record`, the recorder node) or written by `hiflpc simulate --bag`. The samples
+are joined by their simulated time; a gap, an overlap or a damaged bag is an error (exit 2,
+nothing written). No ROS installation is needed (rosbags).
+"""
+from __future__ import annotations
+
+import sys
+
+
+def add_arguments(p) -> None:
+    p.add_argument("bag", metavar="BAG", help="rosbag2 bag directory")
+    p.add_argument("--out", required=True, metavar="FILE.csv", help="CSV to write")
+    p.add_argument("--namespace", default=None, metavar="NS",
+                   help="which plant, if the bag holds several namespaces")
+
+
+def run(args) -> int:
+    from ..bag import BagError, export_csv
+    try:
+        n = export_csv(args.bag, args.out, args.namespace)
+    except BagError as exc:
+        print(f"hiflpc export: {exc}", file=sys.stderr)
+        return 2
+    print(f"{n} samples ({n * 1e-4:.4f} s) from {args.bag} -> {args.out}")
+    return 0
