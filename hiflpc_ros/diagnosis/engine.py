@@ -38,8 +38,6 @@ EXPLAIN_CONFIDENT = 0.8    # and called confident if it explains >= 80 %,
 MARGIN = 2.0               # the runner-up (another effect or sensor) leaves >= 2x its misfit,
                            # and no cell of its misfit is significant (RESIDUAL_Z x floor)
 RESIDUAL_Z = 3.0
-RANK_BY = "explained"
-
 _GAP_IDX = [SENSOR_NAMES.index(s) for s in GAP_SENSORS]
 
 
@@ -54,19 +52,30 @@ class Context:
     nominal_cols: np.ndarray     # (n, 3): the model's noise-free sensor readings
     gm: GapModel
 
+    P0_STEP = 500.0   # Pa: node spacing of the initial-reservoir-pressure interpolation
+
     def _base(self, p_res0: float):
         """(true, sensor columns) of the nominal plant from another initial reservoir
-        pressure (a reservoir sensor effect reads the recorded one differently)."""
+        pressure (a reservoir sensor effect reads the recorded one differently): linear
+        interpolation between replays on a 500 Pa grid (0.1 % of the reservoir pressure)."""
         if abs(p_res0 - self.replay.p_res0) < 1.0:
             return self.true, self.nominal_cols
         cache = self.__dict__.setdefault("_p0_cache", {})
-        key = round(p_res0, 0)
-        if key not in cache:
-            if len(cache) > 64:
-                cache.clear()
-            b = self.replay.simulate(p_res0=key)
-            cache[key] = (b.true, np.ascontiguousarray(b.measured[:, _GAP_IDX]))
-        return cache[key]
+        if len(cache) > 48:
+            cache.clear()
+        spec = self.cfg.specs["initial.p_res_pa"]
+        p0 = min(max(p_res0, spec.min), spec.max)
+        i = math.floor((p0 - self.replay.p_res0) / self.P0_STEP)
+        w = (p0 - self.replay.p_res0) / self.P0_STEP - i
+        nodes = []
+        for j in (i, i + 1):
+            if j not in cache:
+                b = self.replay.simulate(p_res0=self.replay.p_res0 + j * self.P0_STEP) if j else None
+                cache[j] = (self.true, self.nominal_cols) if j == 0 else (
+                    b.true, np.ascontiguousarray(b.measured[:, _GAP_IDX]))
+            nodes.append(cache[j])
+        (t0, c0), (t1, c1) = nodes
+        return (1 - w) * t0 + w * t1, (1 - w) * c0 + w * c1
 
     def cols(self, cand: fx.Candidate, values: dict) -> np.ndarray:
         eff = cand.effect
@@ -124,7 +133,7 @@ def _fit_one(ctx: Context, cand: fx.Candidate) -> dict:
         def residual(values, fold=fold):
             return gm.fit_matrix(cols_of(values), fold, sensors)
         if eff.kind == "sensor":
-            res = fit(specs, nominal, residual, grid=9, max_nfev=60)
+            res = fit(specs, nominal, residual, grid=9, max_nfev=120, tol=1e-12)
         else:
             res = fit(specs, nominal, residual, grid=7, max_nfev=25)
         fits.append(res)
@@ -207,8 +216,9 @@ def decide(before: dict, ranked: list[dict]) -> dict:
     out["runner_up"] = runner["label"] if runner else None
     out["margin"] = min(margin, 1e3)
     out["reason"] = "; ".join(reasons) if reasons else (
-        f"explains {100 * e:.0f} % of the held-out gap, the runner-up leaves "
-        f"{'over 1000' if margin > 1e3 else f'{margin:.1f}'}x more, and what is left is noise")
+        f"explains {100 * e:.0f} % of the held-out gap (the runner-up, {runner['label']}, "
+        f"{100 * max(runner['explained'], 0):.0f} %), and what is left is noise"
+        if runner else f"explains {100 * e:.0f} % of the held-out gap, and what is left is noise")
     return out
 
 
@@ -240,8 +250,12 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
     before = gm.gap_map(ctx.nominal_cols)
     ws, wp = locate(before)
     wv = before["gap"][ws][wp]
+    cells = sorted(({"sensor": s, "phase": p, "nrmse": before["gap"][s][p],
+                     "z": before["gap"][s][p] / max(before["floor"][s][p], 1e-12)}
+                    for s in GAP_SENSORS for p in PHASES if significant(before, s, p)),
+                   key=lambda c: -c["nrmse"])
     where = {"sensor": ws, "phase": wp, "nrmse": wv, "floor": before["floor"][ws][wp],
-             "significant": significant(before, ws, wp)}
+             "significant": significant(before, ws, wp), "significant_cells": cells}
     cands = fx.candidates(effect_ids)
     show = _progress(progress)
     results = []
@@ -300,11 +314,15 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
             "_after": after, "_cols": r["cols"],
         })
         rows.append(row)
-    rows.sort(key=lambda r: (-r[RANK_BY], r["label"]))
+    # best first: least misfit (the signed mean square, so that candidates which both leave
+    # only noise are still ordered by how far below the noise they get), then least gap_after
+    rows.sort(key=lambda r: (r["_after"]["signed_ms"]["misfit"], r["_after"]["signed_ms"]["gap"],
+                             r["label"]))
     verdict = decide(before, rows)
     if verdict["effect"] == "none":
         where = {"sensor": None, "phase": None, "nrmse": wv, "floor": where["floor"],
-                 "significant": False, "largest": {"sensor": ws, "phase": wp}}
+                 "significant": False, "significant_cells": [],
+                 "largest": {"sensor": ws, "phase": wp}}
 
     crack = cfg_crack(ctx.cfg)
     best = rows[0] if rows else None

@@ -81,7 +81,7 @@ class _Map:
 
 
 def fit(specs: tuple[Param, ...], nominal: dict, residual: Callable[[dict], np.ndarray],
-        grid: int = 7, max_nfev: int = 40) -> FitResult:
+        grid: int = 7, max_nfev: int = 40, tol: float = 1e-8) -> FitResult:
     """Minimise |mean_c E_c(values)|^2 over the parameter box; `residual(values)` returns the
     per-fit-cycle residual matrix E (N, n)."""
     mp = _Map(specs)
@@ -158,7 +158,8 @@ def fit(specs: tuple[Param, ...], nominal: dict, residual: Callable[[dict], np.n
             return res_of(mp.value(u))
         try:
             sol = least_squares(f, best_u[cont], bounds=(0.0, 1.0), x_scale=1.0,
-                                diff_step=1e-3, max_nfev=max_nfev, method="trf")
+                                diff_step=1e-3, max_nfev=max_nfev, method="trf",
+                                ftol=tol, xtol=tol, gtol=tol)
             c = float(sol.fun @ sol.fun)
             if c <= best_c:
                 best_u[cont], best_c = sol.x, c

@@ -179,9 +179,12 @@ class GapModel:
                for k in keys}
         # totals from the signed cell values: clipping each cell first would bias a total
         # made of noise-only cells upwards
+        out["signed_ms"] = {}     # the totals' signed mean squares (ranking ties below noise)
         for k in ("gap", "floor", "misfit", "estimation"):
             vals = [v for row in sq[k].values() for v in row.values()]
-            out["total" if k == "gap" else f"total_{k}"] = math.sqrt(max(sum(vals) / len(vals), 0.0))
+            ms = sum(vals) / len(vals)
+            out["signed_ms"][k] = ms
+            out["total" if k == "gap" else f"total_{k}"] = math.sqrt(max(ms, 0.0))
         return out
 
 

@@ -70,7 +70,7 @@ def _nonlinearity(sensor, k, p_atm):
 
 def _ool_nonlinear(rng, cfg):
     sensor = str(rng.choice(["combustion", "compression"]))
-    k = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.05, 0.15))
+    k = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.15, 0.3))
     return {"transforms": [_nonlinearity(sensor, k, cfg["gas.p_atm_pa"])],
             "params": {"sensor": sensor, "k": k}}
 
@@ -78,8 +78,9 @@ def _ool_nonlinear(rng, cfg):
 OUT_OF_LIBRARY = {
     "exhaust_restriction": (_ool_exhaust, "exhaust valve area 10-30 % of nominal"),
     "intake_restriction": (_ool_intake, "intake check valve area 4-15 % of nominal"),
-    "sensor_nonlinearity": (_ool_nonlinear, "quadratic transducer nonlinearity, 5-15 % of the "
-                            "reference pressure at (p - p_atm) = reference"),
+    "sensor_nonlinearity": (_ool_nonlinear, "quadratic transducer nonlinearity, 15-30 % of the "
+                            "reference pressure at (p - p_atm) = reference (weaker ones are "
+                            "within the noise of a calibration gain: README)"),
 }
 
 
@@ -108,6 +109,24 @@ def plan(runs_per_effect: int, null_runs: int, ool_runs: int, seed: int = 0,
     for j, r in enumerate(out):
         r["seed"] = seed * 100003 + j + 1
     return out
+
+
+def small_plan() -> list[dict]:
+    """The CI-sized study: one plant effect, one sensor effect, a null run, an out-of-library
+    run, and the two seed cases (residual piston motion; the compression sensor's recess)."""
+    L = "library"
+    return [
+        {"kind": L, "effect": "reservoir_leak", "sensor": None, "params": {"area_m2": 8e-8}, "seed": 9001},
+        {"kind": L, "effect": "sensor_lag", "sensor": "combustion", "params": {"tau_s": 1e-3}, "seed": 9002},
+        {"kind": "null", "effect": "none", "sensor": None, "params": {}, "seed": 9003},
+        {"kind": "out_of_library", "effect": "intake_restriction", "sensor": None,
+         "params": {"draw_seed": 5}, "seed": 9004},
+        {"kind": L, "effect": "residual_piston_motion", "sensor": None, "params": {"flow_m3_s": 2e-4},
+         "seed": 9005, "seed_case": "injection-phase combustion pressure"},
+        {"kind": L, "effect": "sensor_dead_volume", "sensor": "compression",
+         "params": {"v_seal_m3": 9e-6, "squeeze_per_ml": 0.12}, "seed": 9006,
+         "seed_case": "late-stroke compression spike"},
+    ]
 
 
 def _build(spec: dict, cfg, noise, c2c):
@@ -153,6 +172,7 @@ def run_one(spec: dict, cycles: int = 16, workdir: str | None = None) -> dict:
     rec["confident"] = bool(v.get("confident"))
     rec["shrink"] = v.get("shrink")
     rec["where"] = [res["where"]["sensor"], res["where"]["phase"]]
+    rec["significant_cells"] = [(c["sensor"], c["phase"], c["z"]) for c in res["where"]["significant_cells"]]
     rec["gap_total"] = res["gap_total"]
     rec["diagnose_s"] = t2 - t1
     rec["generate_s"] = t1 - t0
@@ -349,10 +369,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cycles", type=int, default=16)
+    ap.add_argument("--small", action="store_true", help="the CI-sized study (small_plan)")
     ap.add_argument("--out", default="docs/diagnosis_validation", help="output stem (.md, .json)")
     args = ap.parse_args(argv)
-    specs = plan(args.runs, 2 * args.runs if args.null is None else args.null,
-                 args.runs if args.ool is None else args.ool, args.seed)
+    if args.small:
+        specs = small_plan()
+    else:
+        specs = plan(args.runs, 2 * args.runs if args.null is None else args.null,
+                     args.runs if args.ool is None else args.ool, args.seed)
     t0 = time.perf_counter()
     recs = study(specs, args.cycles, args.workers)
     wall = time.perf_counter() - t0

@@ -3,8 +3,10 @@
 - Commands: every change of spark, air injector, propane injector and exhaust in the record is
   pushed at its sample (the record's first row is sample 0 of the replay; the run is assumed to
   start from rest, as `hiflpc simulate` and the rig's runs do).
-- Reservoir: the replay starts at the mean of the record's first 5 ms of reservoir samples
-  (before the first air injection it is flat); the buffer likewise.
+- Reservoir and buffer: the replay starts them at the record's own initial pressures: the mean
+  of the samples before the valve that drains the tank first opens (air injector, propane
+  injector), or, when it opens at once (the propane injector at t = 0), the intercept of a
+  quadratic through the first 2 ms.
 - Buffer regulating valve: recorded in a bag of the graph, not in the CSV. Without it, the
   replay runs the controller's own on/off rule (`controller.buf_on_pa` / `buf_off_pa`, decided
   at each controller period from the last recorded buffer sample of the previous period),
@@ -69,6 +71,21 @@ def unexplained_buffer_rises(p_buf: np.ndarray, valve_open: np.ndarray, rise_pa:
     return out
 
 
+def initial_level(x: np.ndarray, draining: np.ndarray, most: int) -> float:
+    """A tank's pressure at sample 0: the mean of its samples before the valve that drains it
+    first opens (at most `most` of them), or, if it opens at once, the intercept at sample 0 of
+    a quadratic through the first 2 ms (the valve opens as a second-order lag, so the drain
+    starts quadratically)."""
+    opens = np.flatnonzero(draining > 0)
+    n_quiet = int(opens[0]) if opens.size else x.shape[0]
+    if n_quiet >= 5:
+        return float(np.mean(x[:min(n_quiet, most)]))
+    m = min(20, x.shape[0])
+    if m < 4:
+        return float(x[0])
+    return float(np.polyval(np.polyfit(np.arange(m, dtype=float), x[:m], 2), 0.0))
+
+
 def keep_events_sorted(sim: Simulator) -> None:
     """Workaround for a core bug (reported): Simulator.push appends the ignition event at
     spark + ignition delay, and a later push stamped before it (the spark's falling edge when
@@ -85,9 +102,8 @@ class Replay:
     def __init__(self, run: RunData, cfg: Config):
         self.run = run
         self.n = run.n
-        head = max(1, min(50, run.n))
-        self.p_res0 = float(np.mean(run.measured[:head, _RES]))
-        p_buf0 = float(np.mean(run.measured[:head, _BUF]))
+        self.p_res0 = initial_level(run.measured[:, _RES], run.commands[:, C["air_inj"]], 100)
+        p_buf0 = initial_level(run.measured[:, _BUF], run.commands[:, C["fuel_inj"]], 50)
         spec = cfg.specs["initial.p_buf_pa"]
         quiet = {f"sensors.{s}_noise_pa": 0.0 for s in SENSOR_NAMES}
         quiet["initial.p_buf_pa"] = min(max(p_buf0, spec.min), spec.max)

@@ -34,12 +34,14 @@ def gap_map_png(before: dict, after: dict | None, where: dict, title_after: str)
     import matplotlib.pyplot as plt
     maps = [("nominal model", before)] + ([(title_after, after)] if after else [])
     vmax = max(max(v for row in m.values() for v in row.values()) for _, m in maps) or 1.0
-    fig, axes = plt.subplots(1, len(maps), figsize=(4.6 * len(maps), 2.8), squeeze=False)
-    for ax, (title, m) in zip(axes[0], maps):
+    fig, axes = plt.subplots(1, len(maps), figsize=(5.4 * len(maps), 3.0), squeeze=False,
+                             constrained_layout=True)
+    for k, (ax, (title, m)) in enumerate(zip(axes[0], maps)):
         a = np.array([[m[s][p] for p in PHASES] for s in GAP_SENSORS])
         im = ax.imshow(a, cmap="Reds", vmin=0.0, vmax=vmax, aspect="auto")
-        ax.set_xticks(range(len(PHASES)), PHASES)
-        ax.set_yticks(range(len(GAP_SENSORS)), GAP_SENSORS)
+        ax.set_xticks(range(len(PHASES)), PHASES, fontsize=8)
+        ax.set_yticks(range(len(GAP_SENSORS)), GAP_SENSORS if k == 0 else [""] * len(GAP_SENSORS),
+                      fontsize=8)
         for i in range(a.shape[0]):
             for j in range(a.shape[1]):
                 ax.text(j, i, f"{a[i, j]:.3f}", ha="center", va="center", fontsize=8,
