@@ -54,6 +54,12 @@ def main() -> int:
         print(f"graph: not measured ({exc})")
     else:
         results["graph"] = bench_graph.run()
+    try:
+        from .diagnosis import bench as bench_diagnosis
+    except ImportError as exc:
+        print(f"diagnose: not measured ({exc})")
+    else:
+        results["diagnose"] = bench_diagnosis.run()
     out = Path("out")
     out.mkdir(exist_ok=True)
     (out / "bench.json").write_text(json.dumps(results, indent=1))
