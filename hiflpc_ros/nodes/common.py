@@ -189,6 +189,45 @@ def declare_config(node: Node, keys: Iterable[str],
         raise StartupError(str(exc)) from None
 
 
+def check_overrides(node: Node, cfg: Config | None = None) -> None:
+    """A `-p` / params-file value for a parameter no hiflpc node has is an error (rclpy
+    would silently ignore it): StartupError naming it, with a hint."""
+    overrides = getattr(node, "_parameter_overrides", {}) or {}
+    # a config key the other node owns (e.g. from a shared /** params file) is not an error
+    unknown = sorted(n for n in overrides if not node.has_parameter(n)
+                     and not n.startswith("qos_overrides.") and n not in (cfg or {}))
+    if unknown:
+        hints = []
+        for n in unknown:
+            close = [k for k in (cfg or {}) if k.split(".")[-1] == n.split(".")[-1]]
+            hints.append(f"'{n}'" + (f" (did you mean {', '.join(close)}?)" if close else ""))
+        raise StartupError(f"unknown parameter{'s' if len(unknown) > 1 else ''} "
+                           f"{', '.join(hints)} for node '{node.get_name()}'")
+
+
+def log_refusals(node: Node, cfg_keys) -> None:
+    """Log parameter changes rclpy itself refuses (undeclared, read-only, outside the
+    descriptor's range) with the reason; the node's on-set callback logs its own refusals."""
+    def pre(params):
+        for p in params:
+            if not node.has_parameter(p.name):
+                node.get_logger().warning(f"parameter change refused: unknown parameter "
+                                          f"'{p.name}'")
+                continue
+            d = node.describe_parameter(p.name)
+            if d.read_only:
+                node.get_logger().warning(f"parameter change refused: '{p.name}' can only be "
+                                          "set at start-up (restart the node)")
+            elif d.floating_point_range and isinstance(p.value, float):
+                r = d.floating_point_range[0]
+                if not r.from_value <= p.value <= r.to_value:
+                    node.get_logger().warning(
+                        f"parameter change refused: '{p.name}' = {p.value} is outside its "
+                        f"allowed range [{r.from_value:g}, {r.to_value:g}]")
+        return params
+    node.add_pre_set_parameters_callback(pre)
+
+
 def refuse(node: Node, reason: str) -> SetParametersResult:
     node.get_logger().warning(f"parameter change refused: {reason}")
     return SetParametersResult(successful=False, reason=reason)

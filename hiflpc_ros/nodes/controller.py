@@ -24,7 +24,7 @@ from .. import ros_io
 from ..core.channels import SAMPLE_DT_S
 from ..core.config import ConfigError, load_config
 from ..lockstep import MODES, ClosedLoopSettings, ControllerLogic, controller_keys
-from .common import declare, final_log, LeanSpinner, StartupError, accept, declare_config, describe, refuse, run_main, topic_qos
+from .common import check_overrides, declare, log_refusals, final_log, LeanSpinner, StartupError, accept, declare_config, describe, refuse, run_main, topic_qos
 
 CLOSED = ("setpoint_pa", "injection_gain", "injection_scale_min", "injection_scale_max")
 
@@ -73,6 +73,8 @@ class ControllerNode(Node):
             B[ros_io.FLOAT64_MULTI_ARRAY], "sample_hold", self.on_request, topic_qos("sample_hold"))
         self.sub_fire = self.create_subscription(B[ros_io.INT32], "fire", self.on_fire,
                                                  topic_qos("fire"))
+        check_overrides(self, self.cfg)
+        log_refusals(self, self.cfg_keys)
         self.add_on_set_parameters_callback(self.on_parameters)
         self.deferred = None
         self.timer = self.create_timer(0.02, self.on_timer)

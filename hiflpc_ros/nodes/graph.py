@@ -77,7 +77,8 @@ class NodeProcess:
         return self.popen.returncode
 
     def log(self) -> str:
-        self._fh.flush()
+        if not self._fh.closed:
+            self._fh.flush()
         try:
             return self.log_path.read_text(errors="replace")
         except OSError:

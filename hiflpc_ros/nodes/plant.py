@@ -13,7 +13,8 @@ never passes the commands it holds: if the controller lags, the plant waits and 
 Parameters: `mode` (fast|realtime), `batch_samples` (samples per `pressures`/`state`
 message), `seed` (sensor noise), `end_s` (stop at this simulated time, publish the last
 cycle's report and exit; 0 = run until shut down), `wait_for_subscribers` (hold the first
-sample until every data topic has that many subscribers, e.g. a recorder),
+sample until `pressures` has that many subscribers, e.g. a recorder, then 0.5 s for their
+other subscriptions to match),
 `request_timeout_s`; `config_file` and every model key of config/hiflpc.yaml by its dotted name.
 """
 from __future__ import annotations
@@ -34,7 +35,7 @@ from ..core.config import ConfigError
 from ..core.model import CommandError, sample_index
 from ..lockstep import PlantLogic, plant_keys, plant_restart_only
 from ..core.config import load_config
-from .common import declare, LeanSpinner, StartupError, accept, declare_config, describe, refuse, run_main, topic_qos
+from .common import check_overrides, declare, log_refusals, LeanSpinner, StartupError, accept, declare_config, describe, refuse, run_main, topic_qos
 
 MODES = ("fast", "realtime")
 _SI = ros_io._SENSOR_INDEX
@@ -56,7 +57,8 @@ class PlantNode(Node):
             "stop at this simulated time and exit (0: run until shut down)", read_only=True,
             lo=0.0, hi=1e7))
         declare(self, "wait_for_subscribers", 0, describe(
-            "before the first sample, wait until every data topic has this many subscribers",
+            "before the first sample, wait until `pressures` has this many subscribers "
+            "(and every data topic one)",
             read_only=True, lo=0, hi=100, integer=True))
         declare(self, "request_timeout_s", 1.0, describe(
             "repeat sample_hold when no commands arrived for this long (wall)", lo=0.01, hi=60.0))
@@ -88,9 +90,12 @@ class PlantNode(Node):
             B[ros_io.FLOAT64_MULTI_ARRAY], "commands", self.on_commands, topic_qos("commands"))
         self.sub_draw = self.create_subscription(
             B[ros_io.FLOAT64], "reservoir/draw", self.on_draw, topic_qos("reservoir/draw"))
+        check_overrides(self, self.cfg)
+        log_refusals(self, self.cfg_keys)
         self.add_on_set_parameters_callback(self.on_parameters)
 
         self.started = False
+        self._ready_since = None
         self.done = False
         self.queue: deque = deque()     # (due sample, publish thunk) in due order
         self.anchor: float | None = None  # realtime: monotonic time of sample 0
@@ -100,6 +105,7 @@ class PlantNode(Node):
         self.last_status_wall = 0.0
         self.published_k = 0            # samples published so far
         self.t_first = None             # wall time the first commands arrived
+        self.t_first_unix_ns = None
         self.busy = {"integrate": 0.0, "outputs": 0.0, "publish": 0.0}  # CPU seconds
         self.latency_ms: deque = deque(maxlen=200000)
         self.counts = {"commands": 0, "commands_refused": 0, "repeats": 0, "draws": 0,
@@ -122,6 +128,7 @@ class PlantNode(Node):
                 self.counts["commands"] += 1
                 if self.t_first is None:
                     self.t_first = time.monotonic()
+                    self.t_first_unix_ns = time.time_ns()
                 if self.anchor is None and self.mode == "realtime":
                     self._anchor(0)
             else:
@@ -192,11 +199,19 @@ class PlantNode(Node):
             self.counts["requests_repeated"] += 1
 
     def ready(self) -> bool:
-        """A controller listens to sample_hold, and enough subscribers to the data topics."""
+        """A controller listens to sample_hold, and `pressures` has wait_for subscribers
+        (then a short settle, for their other subscriptions to match as well)."""
         if self.pub_request.get_subscription_count() < 1:
             return False
-        return self.wait_for <= 0 or all(p.get_subscription_count() >= self.wait_for
-                                         for p in self.data_pubs)
+        if self.wait_for > 0 and self.pub_pressures.get_subscription_count() < self.wait_for:
+            return False
+        if self.wait_for > 0:
+            if self._ready_since is None:
+                self._ready_since = time.monotonic()
+            if time.monotonic() - self._ready_since < 0.5 or not all(
+                    p.get_subscription_count() >= 1 for p in self.data_pubs):
+                return False
+        return True
 
     def work(self) -> float | None:
         """Integrate and publish what is allowed now; the seconds to wait for more."""
@@ -207,25 +222,25 @@ class PlantNode(Node):
             if not self.ready():
                 self.get_logger().info(
                     "waiting for a controller on sample_hold"
-                    + (f" and {self.wait_for} subscriber(s) on every data topic"
+                    + (f" and {self.wait_for} subscriber(s) on pressures"
                        if self.wait_for else ""), throttle_duration_sec=5.0)
                 return 0.02
             self.started = True
             self._send_request()
+        self._publish_due()
         while self.logic.can_step() and (self.mode == "fast" or self._integrate_now()):
             self._step()
-        if self.mode == "fast" or self.anchor is None:
-            while self.queue:
-                self.queue.popleft()[1]()
-        else:
-            while self.queue and self._due(self.queue[0][0]) <= time.monotonic():
-                due_k, fn = self.queue.popleft()
-                fn()
+            self._publish_due()
         if self.logic.finished and not self.queue:
             self.done = True
             return 0.0
         if self.queue:
-            return max(0.0, self._due(self.queue[0][0]) - time.monotonic())
+            wait = self._due(self.queue[0][0]) - time.monotonic()
+            if self.anchor is not None and self.logic.can_step():
+                k, _ = self.logic.request()
+                wait = min(wait, self._due(k) - 1.5 * self.logic.sim.period * SAMPLE_DT_S
+                           - time.monotonic())
+            return max(0.0, wait)
         timeout = self.request_timeout if self.t_first is not None else min(
             0.2, self.request_timeout)  # the very first request may race discovery
         wait = self.last_request_wall + timeout - time.monotonic()
@@ -238,13 +253,21 @@ class PlantNode(Node):
             wait = timeout
         return wait
 
+    def _publish_due(self) -> None:
+        if self.mode == "fast" or self.anchor is None:
+            while self.queue:
+                self.queue.popleft()[1]()
+        else:
+            while self.queue and self._due(self.queue[0][0]) <= time.monotonic():
+                self.queue.popleft()[1]()
+
     def _integrate_now(self) -> bool:
-        """Realtime: integrate a period at most one period ahead of wall time (so that a
-        reservoir draw takes effect promptly)."""
+        """Realtime: integrate a period at most 1.5 periods ahead of wall time (so that a
+        reservoir draw takes effect promptly), but early enough to publish it on time."""
         if self.anchor is None:
             return True
         k, _ = self.logic.request()
-        return self._due(k) - time.monotonic() <= self.logic.sim.period * SAMPLE_DT_S
+        return self._due(k) - time.monotonic() <= 1.5 * self.logic.sim.period * SAMPLE_DT_S
 
     def _step(self) -> None:
         t0 = time.perf_counter()
@@ -300,6 +323,7 @@ class PlantNode(Node):
             "finished": self.logic.finished,
             "holds_commands_until_s": self.logic.horizon * SAMPLE_DT_S,
             "anchor_unix_ns": self.anchor_unix_ns if self.mode == "realtime" else None,
+            "first_commands_unix_ns": self.t_first_unix_ns,
             "lag_s": (max(0.0, time.monotonic() - self._due(self.published_k))
                       if self.anchor is not None and self.mode == "realtime" else None),
             "publish_latency_ms": None if lat is None else {

@@ -27,7 +27,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from .. import ros_io
 from ..bag import BagError, BagWriter
-from .common import declare, final_log, LeanSpinner, StartupError, describe, qos, run_main
+from .common import check_overrides, declare, final_log, LeanSpinner, StartupError, describe, qos, run_main
 
 DEFAULT_TOPICS = tuple(t.name for t in ros_io.TOPICS)
 
@@ -55,6 +55,7 @@ class RecorderNode(Node):
             read_only=True, lo=1, hi=1000000, integer=True))
         p = lambda n: self.get_parameter(n).value  # noqa: E731
         self.queue_depth = int(p("queue_depth"))
+        check_overrides(self)
         out = p("output") or datetime.now().strftime("hiflpc_%Y%m%d-%H%M%S")
         try:
             self.bag = BagWriter(out)

@@ -1,0 +1,156 @@
+"""The ROS graph's speed, measured with the nodes as processes (`make bench` calls `run()`).
+
+fast: plant (fast mode) + controller + recorder recording every hiflpc topic, for FAST_SIM_S
+  simulated seconds; reported as simulated seconds per wall second, (a) as the plant sees it
+  (first commands to last batch published) and (b) end to end (first commands to the last
+  message in the bag); the bag is read back and must hold every sample. Run at the default
+  batch (100 samples a message) and at 1000 samples a message.
+realtime: plant (realtime) + controller + recorder + an rclpy listener in this process, for
+  RT_SIM_S seconds; latency of each `pressures` batch = wall time of receipt (listener) or of
+  publication (plant) minus the wall time the batch's last sample became due; lost samples =
+  expected minus received.
+
+`python -m hiflpc_ros.nodes.bench_graph [--fast-only|--realtime-only] [--rt-seconds S]`.
+Asserts nothing: speed is measured, never a test.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+FAST_SIM_S = 60.0
+RT_SIM_S = 60.0
+
+
+def _env() -> dict:
+    env = dict(os.environ)
+    env.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 101 + 1))
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    return env
+
+
+def _plant_summary(log: str) -> dict:
+    import re
+    m = re.search(r"run complete at t = ([\d.]+) s: ([\d.]+) s wall since the first commands "
+                  r"\(([\d.]+)x real time\)", log)
+    if not m:
+        return {}
+    return {"sim_s": float(m.group(1)), "wall_s": float(m.group(2)), "x": float(m.group(3))}
+
+
+def bench_fast(sim_s: float = FAST_SIM_S, batch: int = 100, workdir: Path | None = None) -> dict:
+    from ..bag import bag_samples, read_messages
+    from .graph import Graph
+    env = _env()
+    with tempfile.TemporaryDirectory(dir=workdir) as d:
+        d = Path(d)
+        bag = d / "bench_bag"
+        with Graph(d / "logs", env=env) as g:
+            rec = g.start("recorder", {"output": str(bag), "idle_timeout_s": 1.5})
+            ctl = g.start("controller", {"wait_for_subscribers": 2})
+            plant = g.start("plant", {"mode": "fast", "end_s": float(sim_s),
+                                      "batch_samples": int(batch), "wait_for_subscribers": 1})
+            rc = plant.wait(600)
+            rec.wait(60)
+            ctl.stop()
+            log = plant.log()
+            logs = g.logs()
+        if rc != 0 or rec.poll() != 0:
+            return {"error": "the fast run failed", "log": logs[-3000:]}
+        s = _plant_summary(log)
+        status = None
+        last_ns = 0
+        for topic, t_ns, msg in read_messages(bag, ["/plant_status"]):
+            status = json.loads(msg.data)
+        for topic, t_ns, _ in read_messages(bag, ["/clock"]):
+            last_ns = max(last_ns, t_ns)
+        cols = bag_samples(bag)
+        n = cols["t_s"].size
+        first_ns = (status or {}).get("first_commands_unix_ns")
+        e2e = (last_ns - first_ns) * 1e-9 if first_ns else None
+    expected = int(round(sim_s / 1e-4))
+    out = {"sim_s": sim_s, "batch_samples": batch, "plant_wall_s": s.get("wall_s"),
+           "x_plant": s.get("x"), "e2e_wall_s": e2e,
+           "x_end_to_end": sim_s / e2e if e2e else None,
+           "bag_samples": n, "lost_samples": expected - n}
+    print(f"graph fast: plant + controller + recorder, {sim_s:g} s simulated, "
+          f"{batch} samples a batch: {out['x_plant']:.1f}x real time at the plant, "
+          f"{out['x_end_to_end']:.1f}x end to end into the bag ({e2e:.2f} s wall); "
+          f"bag holds {n} of {expected} samples", flush=True)
+    return out
+
+
+def bench_realtime(sim_s: float = RT_SIM_S, workdir: Path | None = None) -> dict:
+    from .graph import Graph, Listener
+    env = _env()
+    with tempfile.TemporaryDirectory(dir=workdir) as d:
+        d = Path(d)
+        listener = Listener("bench_listener", topics=("pressures", "plant_status"))
+        with Graph(d / "logs", env=env) as g:
+            rec = g.start("recorder", {"output": str(d / "rt_bag"), "idle_timeout_s": 1.5})
+            ctl = g.start("controller", {"wait_for_subscribers": 2})
+            plant = g.start("plant", {"mode": "realtime", "end_s": float(sim_s),
+                                      "wait_for_subscribers": 1})
+            ok = listener.spin_until(lambda: plant.poll() is not None, sim_s + 120)
+            listener.spin_for(0.5)
+            rec.wait(30)
+            ctl.stop()
+            logs = g.logs()
+        status = listener.status or {}
+        anchor = status.get("anchor_unix_ns")
+        recv = np.array(listener.recv, dtype=np.float64)
+        listener.close()
+    if not ok or plant.poll() != 0 or anchor is None or recv.size == 0:
+        return {"error": "the realtime run failed", "log": logs[-3000:]}
+    lat_ms = (recv[:, 1] - (anchor + recv[:, 0] * 1e5)) * 1e-6
+    expected = int(round(sim_s / 1e-4))
+    got = listener.n_samples
+    pub = status.get("publish_latency_ms") or {}
+    out = {"sim_s": sim_s, "batches": int(recv.shape[0]),
+           "receipt_latency_ms": {"p50": float(np.percentile(lat_ms, 50)),
+                                  "p99": float(np.percentile(lat_ms, 99)),
+                                  "max": float(lat_ms.max())},
+           "publish_latency_ms": pub, "samples": got, "lost_samples": expected - got,
+           "gaps": listener.gaps, "repeats": listener.repeats}
+    r = out["receipt_latency_ms"]
+    print(f"graph realtime: {sim_s:g} s, {out['batches']} batches: receipt latency p50 "
+          f"{r['p50']:.2f} ms, p99 {r['p99']:.2f} ms, max {r['max']:.2f} ms (publication p50 "
+          f"{pub.get('p50', float('nan')):.2f} ms, p99 {pub.get('p99', float('nan')):.2f} ms); "
+          f"lost samples {out['lost_samples']} ({got} of {expected} received, "
+          f"{listener.gaps} gaps)", flush=True)
+    return out
+
+
+def run(fast: bool = True, realtime: bool = True, rt_seconds: float = RT_SIM_S,
+        fast_seconds: float = FAST_SIM_S) -> dict:
+    res = {}
+    if fast:
+        res["fast"] = bench_fast(fast_seconds, 100)
+        res["fast_batch1000"] = bench_fast(fast_seconds, 1000)
+    if realtime:
+        res["realtime"] = bench_realtime(rt_seconds)
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fast-only", action="store_true")
+    ap.add_argument("--realtime-only", action="store_true")
+    ap.add_argument("--rt-seconds", type=float, default=RT_SIM_S)
+    ap.add_argument("--fast-seconds", type=float, default=FAST_SIM_S)
+    a = ap.parse_args(argv)
+    res = run(not a.realtime_only, not a.fast_only, a.rt_seconds, a.fast_seconds)
+    print(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
