@@ -1,0 +1,203 @@
+"""The lockstep logic behind the nodes (hiflpc_ros.lockstep), without ROS.
+
+The reference is always core.runner.run_open_loop on the same config (the calibration is
+being tuned: no numbers from it are hard-coded here).
+"""
+import math
+
+import numpy as np
+import pytest
+
+from hiflpc_ros.core.config import ConfigError, load_config
+from hiflpc_ros.core.controller import CycleTiming, RtwController
+from hiflpc_ros.core.model import SampleBlock
+from hiflpc_ros.core.runner import run_open_loop
+from hiflpc_ros.lockstep import (ClosedLoopSettings, ControllerLogic, PlantLogic, PlantOutputs,
+                                 run_lockstep)
+from hiflpc_ros.ros_io import CommandBatch, MessageError, Request
+
+
+def reference(cfg, cycles):
+    blocks = []
+    res = run_open_loop(cfg, cycles, on_block=lambda b, _e: blocks.append(b))
+    return SampleBlock.concat(blocks), res.cycles
+
+
+@pytest.fixture(scope="module")
+def cfg_toggle():
+    # buffer tank starts just above the regulator's on-threshold: the valve toggles early
+    cfg = load_config()
+    return cfg.with_values({"initial.p_buf_pa": cfg["controller.buf_on_pa"] + 2000.0})
+
+
+@pytest.mark.parametrize("lookahead", [0, 1, 9, 40])
+def test_lockstep_gives_the_core_run(cfg_toggle, lookahead):
+    cycles = 6
+    ref, ref_cycles = reference(cfg_toggle, cycles)
+    assert np.abs(np.diff(ref.commands[:, 4])).sum() >= 1, "the regulator should act"
+    res = run_lockstep(cfg_toggle, ref.n, lookahead=lookahead, keep_blocks=True)
+    got = SampleBlock.concat(res.blocks)
+    assert got.n == ref.n
+    np.testing.assert_array_equal(got.true, ref.true)
+    np.testing.assert_array_equal(got.measured, ref.measured)
+    np.testing.assert_array_equal(got.commands, ref.commands)
+    assert res.cycles == ref_cycles
+    if lookahead:
+        assert res.requests < ref.n // 100  # fewer round trips than periods
+
+
+def test_controller_plans_like_the_rtw_controller():
+    cfg = load_config()
+    rtw, mine = RtwController(cfg), ControllerLogic(cfg)
+    rng = np.random.default_rng(3)
+    for p in range(0, 800):
+        k0, k1 = 100 * p, 100 * (p + 1)
+        p_buf = None if p == 0 else float(rng.uniform(1.9e5, 2.4e5))
+        assert mine.plan(k0, k1, p_buf, None) == rtw.plan(k0, k1, p_buf)
+
+
+def test_batching_does_not_change_samples():
+    cfg = load_config()
+    n = 3 * CycleTiming.from_config(cfg).period
+    outs = {}
+    for bs in (37, 100, 1000, 10**5):
+        batches = []
+        run_lockstep(cfg, n, batch_samples=bs, lookahead=3,
+                     on_step=lambda s: batches.extend(s.batches))
+        assert all(b.n == bs for b in batches[:-1])
+        k = np.concatenate([np.arange(b.k0, b.k_end) for b in batches])
+        np.testing.assert_array_equal(k, np.arange(n))
+        outs[bs] = np.concatenate([b.measured for b in batches])
+    for bs in outs:
+        np.testing.assert_array_equal(outs[bs], outs[100])
+
+
+def test_plant_holds_commands_and_refuses_gaps():
+    cfg = load_config()
+    plant = PlantLogic(cfg)
+    assert plant.request() == (0, plant.sim.period)
+    assert not plant.can_step()
+    with pytest.raises(MessageError, match="do not continue"):
+        plant.accept(CommandBatch(100, 200, ()))
+    assert plant.accept(CommandBatch(0, 100, ((10, "spark", 1.0),)))
+    assert not plant.accept(CommandBatch(0, 100, ()))   # a repeat is ignored
+    with pytest.raises(MessageError):
+        plant.accept(CommandBatch(100, 200, ((150, "spark", 0.5),)))   # nothing applied
+    assert plant.horizon == 100
+    step = plant.step()
+    assert step.block.k0 == 0 and step.block.n == 100
+    assert not plant.can_step()          # never past the commands it holds
+    with pytest.raises(RuntimeError):
+        plant.step()
+
+
+def test_lookahead_guard_failure_replans():
+    cfg = load_config()
+    plant, ctl = PlantLogic(cfg), ControllerLogic(cfg)
+    batch, status = ctl.respond(Request(0, 100, None), lookahead=3)
+    assert status == "new" and batch.k_spec == 400 and len(batch.guards) == 3
+    plant.accept(batch)
+    plant.step()
+    # a reading outside the guard at the next boundary ends the look-ahead there
+    (k, sensor, lo, hi), = [g for g in batch.guards if g[0] == 100]
+    plant.last_measured[["combustion", "compression", "reservoir", "buffer"].index(sensor)] = (
+        lo - 1.0 if math.isfinite(lo) else hi + 1.0)
+    assert not plant.can_step() and plant.lookahead_dropped == 1
+    again, status = ctl.respond(Request(100, 200, tuple(plant.last_measured)), lookahead=3)
+    assert status == "guard"
+    assert any(e[1] == "buf_valve" for e in again.events)  # the regulator decided
+
+
+def test_fire_on_demand():
+    cfg = load_config()
+    T = CycleTiming.from_config(cfg).period
+    ctl = ControllerLogic(cfg, autostart=False)
+    end = 8 * T
+    ctl.fire(2)
+    res = run_lockstep(cfg, end, ctl, lookahead=5)
+    assert res.fired == 2
+    assert len(res.cycles) == 2
+    ctl = ControllerLogic(cfg)
+    plant = PlantLogic(cfg, end_k=end)
+    fired_at = None
+    while not plant.finished:
+        if not plant.can_step():
+            k0, k1 = plant.request()
+            if k0 >= 2 * T and fired_at is None:
+                ctl.fire(0)       # stop: the cycle under way completes
+                fired_at = ctl.fired
+            m = plant.last_measured
+            plant.accept(ctl.respond(Request(k0, k1, None if m is None else tuple(m)))[0])
+        plant.step()
+    assert ctl.fired == fired_at
+
+
+def test_closed_loop_holds_the_setpoint():
+    cfg = load_config(overrides={"initial.p_res_pa": 4.0e5})
+    sp = 4.4e5
+    ctl = ControllerLogic(cfg, mode="closed_loop", closed=ClosedLoopSettings(sp))
+    p = []
+    res = run_lockstep(cfg, 120000, ctl, lookahead=9, draws=[(0.0, 0.0), (6.0, 2e-5)],
+                       on_step=lambda s: p.append(s.block.measured[:, 2]))
+    p = np.concatenate(p)
+    late = p[40000:] - sp                # after the climb from 400 kPa
+    assert res.fired > 0
+    assert np.sqrt(np.mean(late ** 2)) < 0.05 * sp
+    # with look-ahead the decisions are the same as without
+    ctl0 = ControllerLogic(cfg, mode="closed_loop", closed=ClosedLoopSettings(sp))
+    res0 = run_lockstep(cfg, 120000, ctl0, lookahead=0, draws=[(0.0, 0.0), (6.0, 2e-5)])
+    assert res0.decisions == res.decisions and res0.cycles == res.cycles
+
+
+def test_closed_loop_skips_cycles_above_setpoint():
+    cfg = load_config()
+    ctl = ControllerLogic(cfg, mode="closed_loop",
+                          closed=ClosedLoopSettings(setpoint_pa=cfg["initial.p_res_pa"] - 5e4))
+    res = run_lockstep(cfg, 20000, ctl)
+    assert res.fired <= 1      # only the first period, before any reading, fires
+
+
+def test_controller_config_validated():
+    cfg = load_config()
+    ctl = ControllerLogic(cfg)
+    with pytest.raises(ConfigError, match="exhaust"):
+        ctl.set_config(cfg.with_values({"controller.exhaust_dur_s": 0.99}))
+    with pytest.raises(ConfigError):
+        ControllerLogic(cfg, mode="sideways")
+    with pytest.raises(ConfigError):
+        ClosedLoopSettings(setpoint_pa=1.0).check()
+    ctl.set_config(cfg.with_values({"controller.freq_hz": 3.0}))
+    assert ctl.timing.period == CycleTiming.from_config(
+        cfg.with_values({"controller.freq_hz": 3.0})).period
+
+
+def test_plant_runtime_parameters():
+    cfg = load_config()
+    plant = PlantLogic(cfg)
+    with pytest.raises(ConfigError, match="start-up"):
+        plant.apply_config(cfg.with_values({"gas.p_atm_pa": 1.0e5}), ["gas.p_atm_pa"])
+    with pytest.raises(ConfigError, match="start-up"):
+        plant.apply_config(cfg.with_values({"controller.period_s": 0.02}), ["controller.period_s"])
+    new = cfg.with_values({"sensors.reservoir_noise_pa": 50.0, "valves.cd": 0.4})
+    plant.apply_config(new, ["sensors.reservoir_noise_pa", "valves.cd"])
+    assert plant.sim.sensors.noise[2] == 50.0 and plant.cfg["valves.cd"] == 0.4
+
+
+def test_draw_applied_from_the_horizon():
+    cfg = load_config()
+    plant = PlantLogic(cfg)
+    plant.accept(CommandBatch(0, 100, ()))
+    assert plant.push_draw(2e-5) == 100
+    for bad in (math.nan, -1.0, 2.0):
+        with pytest.raises(MessageError):
+            plant.push_draw(bad)
+
+
+def test_plant_outputs_flows_and_cycles_chunk_independent():
+    cfg = load_config()
+    ref, ref_cycles = reference(cfg, 3)
+    out = PlantOutputs(cfg, batch_samples=250)
+    cycles = []
+    for a in range(0, ref.n, 100):
+        cycles += out.feed(ref.slice(a, a + 100), np.zeros(7), a + 100, a + 100 >= ref.n).cycles
+    assert cycles == ref_cycles
