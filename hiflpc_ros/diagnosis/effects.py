@@ -359,8 +359,19 @@ class SensorDeadVolume(SensorEffect):
               Param("squeeze_per_ml", 0.0, 0.25, "1/mL", "pocket fraction displaced per mL of stroke",
                     draw_lo=0.05, draw_hi=0.2))
 
+    V_MIN_TYPICAL = 4e-6   # m^3: the nominal model's smallest compression volume in a cycle
+
     def nominal(self, cfg, sensor=None):
         return {"v_seal_m3": 1e-6, "squeeze_per_ml": 0.0}
+
+    def draw(self, rng, cfg, sensor=None):
+        """A seal volume in [6, 12] mL and a squeeze that displaces 15-50 % of the pocket at
+        the stroke's end: a spike of 1.25-2.6 x the pressure at sealing (the seed's measured
+        compression peaks are 1-1.4 MPa against the model's ~0.9 MPa)."""
+        v_seal = rng.uniform(6e-6, 1.2e-5)
+        frac = rng.uniform(0.15, 0.5)
+        return {"v_seal_m3": v_seal,
+                "squeeze_per_ml": min(frac / ((v_seal - self.V_MIN_TYPICAL) * 1e6), 0.25)}
 
     def transform(self, v, cfg, x, true, commands, t_s, state):
         if v["squeeze_per_ml"] <= 0.0:
@@ -385,7 +396,7 @@ def _plant_library() -> list[Effect]:
     return [
         ConfigEffect("residual_piston_motion", {"flow_m3_s": "piston.residual_flow_m3_s"},
                      [P("flow_m3_s", 0.0, 1e-3, "m^3/s", "piston flow left when injection starts",
-                        draw_lo=1e-4, draw_hi=6e-4)],
+                        draw_lo=5e-5, draw_hi=3e-4, log=True)],
                      "the liquid piston is still moving when a cycle's injection starts",
                      "ch. 6.5: the model sets an initial position, not a velocity"),
         ConfigEffect("diaphragm_damping", {"damping_pa_s_m3": "piston.diaphragm_damping_pa_s_m3"},

@@ -31,13 +31,13 @@ from .phases import PHASES, labels as phase_labels, segment
 from .replay import Replay
 
 # --- the decision rule's thresholds (README) ---------------------------------------------------
-SIGNIFICANT_Z = 3.0        # a cell's gap is significant if > SIGNIFICANT_Z x its noise floor
+SIGNIFICANT_Z = 2.5        # a cell's gap is significant if > SIGNIFICANT_Z x its noise floor
 SIGNIFICANT_MIN = 2e-3     # ... and above 0.2 % of the sensor's swing (numerical agreement)
 EXPLAIN_NAME = 0.5         # the best candidate is named if it explains >= half of the gap,
-EXPLAIN_CONFIDENT = 0.8    # and called confident if it explains >= 80 %,
+EXPLAIN_CONFIDENT = 0.85   # and called confident if it explains >= 85 %,
 MARGIN = 2.0               # the runner-up (another effect or sensor) leaves >= 2x its misfit,
                            # and no cell of its misfit is significant (RESIDUAL_Z x floor)
-RESIDUAL_Z = 3.0
+RESIDUAL_Z = 2.5
 _GAP_IDX = [SENSOR_NAMES.index(s) for s in GAP_SENSORS]
 
 
@@ -177,9 +177,9 @@ def _round(x, n=5):
 def decide(before: dict, ranked: list[dict]) -> dict:
     """The verdict from the nominal held-out gap map and the ranked candidates.
 
-    none         no cell of the nominal gap is significant (gap > 3 x floor and > 0.2 %)
+    none         no cell of the nominal gap is significant (gap > 2.5 x floor and > 0.2 %)
     <effect>     the best candidate explains >= 50 % of the total held-out gap
-                 (explained = 1 - misfit / gap_before); `confident` when it explains >= 80 %,
+                 (explained = 1 - misfit / gap_before); `confident` when it explains >= 85 %,
                  the runner-up (the best other effect, or the same effect on another sensor)
                  leaves at least twice its misfit, and no cell of its misfit is significant
     unexplained  otherwise (`where` is still reported)

@@ -4,7 +4,10 @@ Parameters are mapped onto the unit box (linearly, or logarithmically for parame
 `log` with a positive lower bound). A coarse grid over the box finds the basin (candidate
 effects are not convex: a sensor recess that never seals, an offset at the wrong time), then
 `scipy.optimize.least_squares` (trust-region reflective, bounds = the box) refines it on the
-weighted cycle-mean residual of the fit cycles (gap.GapModel.fit_vector). A quantised parameter
+weighted cycle-mean residual of the fit cycles (gap.GapModel.fit_matrix); a single continuous
+parameter is refined instead by a bounded Brent search on the cost within the best grid point's
+bracket (cost values only, so the adaptive integrator's slight non-smoothness in a parameter does
+not stall it on a bad finite-difference gradient). A quantised parameter
 (ignition delay, 1e-4 s) is searched on its grid, coarse then fine.
 
 Uncertainty: the fit cycles are the independent units (noise and cycle-to-cycle scatter make
@@ -25,7 +28,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import least_squares, minimize_scalar
 
 from .effects import Param
 
@@ -147,9 +150,27 @@ def fit(specs: tuple[Param, ...], nominal: dict, residual: Callable[[dict], np.n
             if c < best_c:
                 best_u, best_c = u, c
 
-    # 3. least squares on the continuous parameters
+    # 3. one continuous parameter: bounded Brent search in the best grid point's bracket (only
+    # cost values: robust to the small non-smoothness of an adaptive integrator's output);
+    # several: least squares
     message = "grid"
-    if cont:
+    if len(cont) == 1:
+        i = cont[0]
+        step = 1.0 / max(len(axes[i]) - 1, 1)
+        lo, hi = max(0.0, best_u[i] - step), min(1.0, best_u[i] + step)
+        fixed = best_u.copy()
+
+        def c1(x):
+            u = fixed.copy()
+            u[i] = x
+            r = res_of(mp.value(u))
+            return float(r @ r)
+        sol = minimize_scalar(c1, bounds=(lo, hi), method="bounded",
+                              options={"xatol": 1e-5 if tol < 1e-9 else 2e-4, "maxiter": max_nfev})
+        if sol.fun <= best_c:
+            best_u[i], best_c = sol.x, float(sol.fun)
+        message = f"bounded Brent: {sol.message}"
+    elif cont:
         fixed = best_u.copy()
 
         def f(x):

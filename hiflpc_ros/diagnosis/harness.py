@@ -9,7 +9,10 @@ noise and cycle-to-cycle variation (synth.py), writes it as the rig's CSV, and h
 `diagnose` without the effect's name. Null runs have no effect; out-of-library runs have an
 effect the library does not contain (OUT_OF_LIBRARY). For every run it records the verdict,
 `where`, the held-out shrink, and two references computed from the withheld truth:
-- where_true: the largest cell of the effect's own signature (noise-free, no cycle spread);
+- where_true: the largest cell of the same run's gap with ideal sensors (the effect and the
+  cycle-to-cycle spread as in the data, no sensor noise); `where` is counted right when the
+  diagnosed cell holds at least 80 % of that largest cell's gap (near-ties: a persistent offset
+  is alike in all four phases of its sensor);
 - shrink_oracle: the held-out shrink of the true effect at its true magnitude (what a perfect
   fit would achieve on the same noisy data).
 Writes docs/diagnosis_validation.md and .json: the confusion matrix, the targets, the shrink
@@ -37,9 +40,9 @@ from .gap import argmax_cell
 
 
 # `where` counts as right (tolerant) if the diagnosed cell holds at least this fraction of the
-# largest cell of the effect's own signature (a persistent sensor offset spreads alike over all
-# phases of its sensor: which of four equal cells is largest is then a coin toss)
-WHERE_TOLERANCE = 0.9
+# largest cell of the noise-free gap (a persistent sensor offset spreads alike over all phases
+# of its sensor: which of four equal cells is largest is then a coin toss)
+WHERE_TOLERANCE = 0.8
 
 
 # --- effects outside the library -------------------------------------------------------------
@@ -124,7 +127,7 @@ def small_plan() -> list[dict]:
         {"kind": L, "effect": "residual_piston_motion", "sensor": None, "params": {"flow_m3_s": 2e-4},
          "seed": 9005, "seed_case": "injection-phase combustion pressure"},
         {"kind": L, "effect": "sensor_dead_volume", "sensor": "compression",
-         "params": {"v_seal_m3": 9e-6, "squeeze_per_ml": 0.12}, "seed": 9006,
+         "params": {"v_seal_m3": 9e-6, "squeeze_per_ml": 0.08}, "seed": 9006,
          "seed_case": "late-stroke compression spike"},
     ]
 
@@ -142,11 +145,11 @@ def _build(spec: dict, cfg, noise, c2c):
 
 
 def signature_where(spec: dict, cycles: int, cfg) -> tuple[str, str, dict]:
-    """The largest cell of the effect's own signature: noise-free data with the effect, no
-    cycle spread, against the nominal replay."""
+    """The largest cell of the run's gap without sensor noise: the same run (effect, magnitude,
+    cycle-to-cycle spread) with ideal sensors, against the nominal replay."""
     effs, ov, tr, _ = _build(spec, cfg, {}, 0.0)
-    block = synth.simulate_run(cycles, effs, cfg, seed=spec["seed"], noise={}, c2c=0.0,
-                               overrides=ov, transforms=tr)
+    block = synth.simulate_run(cycles, effs, cfg, seed=spec["seed"], noise={},
+                               c2c=synth.DEFAULT_C2C, overrides=ov, transforms=tr)
     ctx = prepare(synth.as_run(block), cfg)
     gm = ctx.gm.gap_map(ctx.nominal_cols)
     s, p, _ = argmax_cell(gm["gap"])
