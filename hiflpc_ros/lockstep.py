@@ -588,3 +588,66 @@ def run_lockstep(cfg: Config, end_k: int, controller: ControllerLogic | None = N
     res.fired = ctl.fired
     res.decisions = ctl.decisions
     return res
+
+
+# --- the closed loop's setpoint error, measured without ROS ---------------------------------
+
+DRAW_PROFILE = ((0.0, 0.0), (10.0, 2.0e-5), (20.0, 4.0e-5), (30.0, 1.0e-5))
+
+
+def setpoint_error(t_s: np.ndarray, p_res: np.ndarray, setpoint: float, settle_s: float,
+                   draws: Sequence[tuple[float, float]] = DRAW_PROFILE) -> dict:
+    """Error statistics of the reservoir sensor against the setpoint after `settle_s`, overall
+    and per draw segment (each segment from 2 s after its draw change)."""
+    e = p_res - setpoint
+    m = t_s >= settle_s
+    out = {"setpoint_pa": setpoint, "settle_s": settle_s,
+           "rms_pa": float(np.sqrt(np.mean(e[m] ** 2))), "mean_pa": float(e[m].mean()),
+           "max_abs_pa": float(np.abs(e[m]).max()), "segments": []}
+    bounds = [t for t, _ in draws] + [float(t_s[-1]) + 1e-9]
+    for (t0, kg_s), t1 in zip(draws, bounds[1:]):
+        s = (t_s >= max(t0 + 2.0, settle_s)) & (t_s < t1)
+        if s.any():
+            out["segments"].append({"from_s": t0, "to_s": t1, "draw_kg_s": kg_s,
+                                    "rms_pa": float(np.sqrt(np.mean(e[s] ** 2))),
+                                    "mean_pa": float(e[s].mean())})
+    return out
+
+
+def closed_loop_experiment(cfg: Config | None = None, *, setpoint_pa: float = 4.5e5,
+                           p_res0: float = 4.0e5, duration_s: float = 40.0,
+                           settle_s: float = 5.0, draws=DRAW_PROFILE,
+                           lookahead: int = 9) -> dict:
+    """The closed-loop controller in lockstep with the Simulator under a changing draw."""
+    from .core.config import load_config
+    cfg = (cfg or load_config()).with_values({"initial.p_res_pa": p_res0})
+    ctl = ControllerLogic(cfg, mode="closed_loop", closed=ClosedLoopSettings(setpoint_pa))
+    p = []
+    res = run_lockstep(cfg, sample_index(duration_s), ctl, lookahead=lookahead, draws=draws,
+                       on_step=lambda s: p.append(s.block.measured[:, _SI["reservoir"]]))
+    p_res = np.concatenate(p)
+    out = setpoint_error(np.arange(p_res.size) * SAMPLE_DT_S, p_res, setpoint_pa, settle_s, draws)
+    out.update(cycles_fired=res.fired, duration_s=duration_s, p_res0_pa=p_res0)
+    return out
+
+
+def _print_error(label: str, e: dict) -> None:
+    print(f"{label}: setpoint {e['setpoint_pa'] / 1e3:.0f} kPa, after {e['settle_s']:g} s: "
+          f"rms error {e['rms_pa'] / 1e3:.2f} kPa, mean {e['mean_pa'] / 1e3:+.2f} kPa, "
+          f"max |error| {e['max_abs_pa'] / 1e3:.2f} kPa; {e.get('cycles_fired', '?')} cycles")
+    for s in e["segments"]:
+        print(f"  draw {s['draw_kg_s']:.1e} kg/s ({s['from_s']:g}-{s['to_s']:.0f} s): rms "
+              f"{s['rms_pa'] / 1e3:.2f} kPa, mean {s['mean_pa'] / 1e3:+.2f} kPa")
+
+
+if __name__ == "__main__":  # python -m hiflpc_ros.lockstep: the closed loop, ROS-free
+    import argparse
+    import json
+    ap = argparse.ArgumentParser(description="closed-loop setpoint error under a changing draw")
+    ap.add_argument("--setpoint", type=float, default=4.5e5)
+    ap.add_argument("--p-res0", type=float, default=4.0e5)
+    ap.add_argument("--duration", type=float, default=40.0)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    r = closed_loop_experiment(setpoint_pa=a.setpoint, p_res0=a.p_res0, duration_s=a.duration)
+    print(json.dumps(r, indent=1)) if a.json else _print_error("closed loop (ROS-free)", r)

@@ -129,6 +129,57 @@ def bench_realtime(sim_s: float = RT_SIM_S, workdir: Path | None = None) -> dict
     return out
 
 
+def bench_closed_loop(sim_s: float = 40.0, setpoint_pa: float = 4.5e5, p_res0: float = 4.0e5,
+                      settle_s: float = 5.0, draws=None, mode: str = "fast",
+                      workdir: Path | None = None, namespace: str | None = None,
+                      quiet: bool = False) -> dict:
+    """Closed loop on the graph: plant + controller (closed_loop) + this process publishing
+    `reservoir/draw` as /clock passes each change of the draw profile."""
+    import re
+    from ..lockstep import DRAW_PROFILE, setpoint_error
+    from .graph import Graph, Listener
+    draws = list(DRAW_PROFILE if draws is None else draws)
+    env = _env()
+    with tempfile.TemporaryDirectory(dir=workdir) as d:
+        lis = Listener("closed_loop_listener", keep_samples=True, namespace=namespace,
+                       topics=("pressures", "/clock", "cycle_report"))
+        pub = lis.publisher("reservoir/draw")
+        with Graph(Path(d) / "logs", env=env, namespace=namespace) as g:
+            ctl = g.start("controller", {"mode": "closed_loop", "setpoint_pa": float(setpoint_pa)})
+            plant = g.start("plant", {"mode": mode, "end_s": float(sim_s), "wait_for_subscribers": 1,
+                                      "initial.p_res_pa": float(p_res0)})
+            todo = list(draws)
+            from .. import ros_io
+
+            def step():
+                t = lis.clock_ns[-1] * 1e-9 if lis.clock_ns else 0.0
+                while todo and todo[0][0] <= t + 1e-9:
+                    pub.publish(ros_io.encode_float(lis.B, todo.pop(0)[1]))
+                return plant.poll() is not None
+            ok = lis.spin_until(step, sim_s * (1.2 if mode == "realtime" else 1.0) + 120)
+            lis.spin_for(0.3)
+            ctl.stop()
+            log = plant.log()
+            logs = g.logs()
+        samples = lis.all_samples()
+        n_cycles = len(lis.cycles)
+        gaps = lis.gaps
+        lis.close()
+    if not ok or plant.poll() != 0 or samples.size == 0:
+        return {"error": "the closed-loop run failed", "log": logs[-3000:]}
+    applied = [(float(t), float(v)) for v, t in
+               re.findall(r"reservoir draw ([\d.e+-]+) kg/s from t = ([\d.]+) s", log)]
+    e = setpoint_error(samples[:, 0], samples[:, 3], setpoint_pa, settle_s, draws)
+    e.update(cycles=n_cycles, gaps=gaps, draws_applied=applied, duration_s=sim_s, mode=mode)
+    if not quiet:
+        print(f"graph closed loop ({mode}): setpoint {setpoint_pa / 1e3:.0f} kPa, after "
+              f"{settle_s:g} s: rms error {e['rms_pa'] / 1e3:.2f} kPa, mean "
+              f"{e['mean_pa'] / 1e3:+.2f} kPa, max |error| {e['max_abs_pa'] / 1e3:.2f} kPa; "
+              f"{n_cycles} cycles; draws applied at " +
+              ", ".join(f"{t:.3f} s" for t, _ in applied), flush=True)
+    return e
+
+
 def run(fast: bool = True, realtime: bool = True, rt_seconds: float = RT_SIM_S,
         fast_seconds: float = FAST_SIM_S) -> dict:
     res = {}
@@ -146,7 +197,13 @@ def main(argv=None) -> int:
     ap.add_argument("--realtime-only", action="store_true")
     ap.add_argument("--rt-seconds", type=float, default=RT_SIM_S)
     ap.add_argument("--fast-seconds", type=float, default=FAST_SIM_S)
+    ap.add_argument("--closed-loop", action="store_true",
+                    help="only the closed-loop setpoint error on the graph (40 s, fast)")
     a = ap.parse_args(argv)
+    if a.closed_loop:
+        res = {"closed_loop": bench_closed_loop()}
+        print(json.dumps(res, indent=1))
+        return 0
     res = run(not a.realtime_only, not a.fast_only, a.rt_seconds, a.fast_seconds)
     print(json.dumps(res, indent=1))
     return 0

@@ -99,18 +99,19 @@ class Graph:
         self.namespace = namespace
         self.nodes: list[NodeProcess] = []
 
-    def argv(self, name: str, params: Mapping[str, object]) -> list[str]:
+    def argv(self, name: str, params: Mapping[str, object], extra=()) -> list[str]:
         head = ([str(self.exe_dir / name)] if self.exe_dir
                 else [self.python, "-m", f"hiflpc_ros.nodes.{name}"])
-        tail = param_args(params)
+        tail = list(extra) + param_args(params)
         if self.namespace:
             tail += ["-r", f"__ns:=/{self.namespace.strip('/')}"]
         return head + ["--ros-args"] + tail
 
     def start(self, name: str, params: Mapping[str, object] | None = None,
-              label: str | None = None, cwd: str | None = None) -> NodeProcess:
+              label: str | None = None, cwd: str | None = None, extra=()) -> NodeProcess:
+        """Start node `name` with `-p` params; `extra`: more --ros-args (e.g. a params file)."""
         label = label or name
-        p = NodeProcess(label, self.argv(name, params or {}), self.env,
+        p = NodeProcess(label, self.argv(name, params or {}, extra), self.env,
                         self.log_dir / f"{label}.log", cwd)
         self.nodes.append(p)
         return p
@@ -166,7 +167,7 @@ class Listener:
         self.clock_ns: list[int] = []
         self.samples_at_clock: list[int] = []
         self.cycles: list[dict] = []
-        self.fluid: dict[str, list[tuple[int, str, float]]] = {}
+        self.fluid: dict[str, list[tuple[int, str, float, float]]] = {}  # stamp, frame, Pa, var
         self.status: dict | None = None
         self.recv: list[tuple[int, float]] = []   # (k_end, wall receipt time.time_ns)
         self.commands = 0
@@ -241,7 +242,8 @@ class Listener:
 
     def _on_fluid(self, sensor: str, msg) -> None:
         self.fluid.setdefault(sensor, []).append(
-            (ros_io.stamp_to_ns(msg.header.stamp), msg.header.frame_id, msg.fluid_pressure))
+            (ros_io.stamp_to_ns(msg.header.stamp), msg.header.frame_id, msg.fluid_pressure,
+             msg.variance))
 
     def _on_commands(self, msg) -> None:
         self.commands += 1

@@ -58,7 +58,7 @@ class PlantNode(Node):
             lo=0.0, hi=1e7))
         declare(self, "wait_for_subscribers", 0, describe(
             "before the first sample, wait until `pressures` has this many subscribers "
-            "(and every data topic one)",
+            "(then 0.5 s more, for their other subscriptions to match)",
             read_only=True, lo=0, hi=100, integer=True))
         declare(self, "request_timeout_s", 1.0, describe(
             "repeat sample_hold when no commands arrived for this long (wall)", lo=0.01, hi=60.0))
@@ -208,8 +208,7 @@ class PlantNode(Node):
         if self.wait_for > 0:
             if self._ready_since is None:
                 self._ready_since = time.monotonic()
-            if time.monotonic() - self._ready_since < 0.5 or not all(
-                    p.get_subscription_count() >= 1 for p in self.data_pubs):
+            if time.monotonic() - self._ready_since < 0.5:
                 return False
         return True
 
