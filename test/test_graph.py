@@ -4,13 +4,11 @@ discovery, a namespace per test), heard with rclpy from this process.
 The reference is core.runner.run_open_loop on the same (default) config: the calibration is
 being tuned, so no model numbers are hard-coded here.
 """
-import json
 import math
 import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -231,7 +229,12 @@ def test_recorder_signals_leave_readable_bags(ros_env, tmp_path, request):
     ns = ns_for(request)
     with Graph(tmp_path / "logs", env=ros_env, namespace=ns) as g:
         r_int = g.start("recorder", {"output": str(tmp_path / "b_int")}, label="rec_int")
-        r_term = g.start("recorder", {"output": str(tmp_path / "b_term")}, label="rec_term")
+        # `hiflpc record` (the CLI running the same recorder), stopped by SIGTERM
+        from hiflpc_ros.nodes.graph import NodeProcess
+        r_term = NodeProcess("hiflpc_record", [sys.executable, "-m", "hiflpc_ros.cli", "record",
+                                               "-o", str(tmp_path / "b_term"), "--namespace", ns],
+                             ros_env, tmp_path / "hiflpc_record.log")
+        g.nodes.append(r_term)
         g.start("controller", {"wait_for_subscribers": 3})
         plant = g.start("plant", {"mode": "realtime", "end_s": 60.0, "wait_for_subscribers": 2})
         lis = Listener("sig_listener", topics=("pressures",), namespace=ns)

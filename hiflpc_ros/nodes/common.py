@@ -1,7 +1,6 @@
 """rclpy helpers shared by the hiflpc nodes: QoS, config parameters, executors, main()."""
 from __future__ import annotations
 
-import os
 import sys
 from typing import Callable, Iterable
 

@@ -24,7 +24,9 @@ from .. import ros_io
 from ..core.channels import SAMPLE_DT_S
 from ..core.config import ConfigError, load_config
 from ..lockstep import MODES, ClosedLoopSettings, ControllerLogic, controller_keys
-from .common import check_overrides, declare, log_refusals, final_log, LeanSpinner, StartupError, accept, declare_config, describe, refuse, run_main, topic_qos
+from .common import (LeanSpinner, StartupError, accept, check_overrides, declare,
+                     declare_config, describe, final_log, log_refusals, refuse, run_main,
+                     topic_qos)
 
 CLOSED = ("setpoint_pa", "injection_gain", "injection_scale_min", "injection_scale_max")
 

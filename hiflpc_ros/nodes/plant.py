@@ -20,7 +20,6 @@ other subscriptions to match),
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from collections import deque
@@ -31,11 +30,11 @@ from rclpy.node import Node
 
 from .. import ros_io
 from ..core.channels import SAMPLE_DT_S
-from ..core.config import ConfigError
+from ..core.config import ConfigError, load_config
 from ..core.model import CommandError, sample_index
 from ..lockstep import PlantLogic, plant_keys, plant_restart_only
-from ..core.config import load_config
-from .common import check_overrides, declare, log_refusals, LeanSpinner, StartupError, accept, declare_config, describe, refuse, run_main, topic_qos
+from .common import (LeanSpinner, StartupError, accept, check_overrides, declare,
+                     declare_config, describe, log_refusals, refuse, run_main, topic_qos)
 
 MODES = ("fast", "realtime")
 _SI = ros_io._SENSOR_INDEX

@@ -27,7 +27,8 @@ from rclpy.signals import SignalHandlerOptions
 
 from .. import ros_io
 from ..bag import BagError, BagWriter
-from .common import check_overrides, declare, final_log, LeanSpinner, StartupError, describe, qos, run_main
+from .common import (LeanSpinner, StartupError, check_overrides, declare, describe, final_log,
+                     qos, run_main)
 
 DEFAULT_TOPICS = tuple(t.name for t in ros_io.TOPICS)
 
