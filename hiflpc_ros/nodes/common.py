@@ -245,7 +245,7 @@ def run_main(name: str, factory: Callable[[], Node], loop: Callable | None = Non
         with rclpy.init(args=args, **init_kw):
             try:
                 node = factory()
-            except StartupError as exc:
+            except (StartupError, ConfigError) as exc:
                 rclpy.logging.get_logger(name).error(f"cannot start: {exc}")
                 return 2
             executor = make_executor()
