@@ -12,6 +12,14 @@ graph does, period by period:
 This is the order `core.runner.run_open_loop` uses, so an open-loop run gives the same samples
 here, on the graph in `fast` mode, on the graph in `realtime` mode and in `hiflpc simulate`.
 
+Guarded look-ahead (`ControllerLogic.respond(req, lookahead=n)`): the answer may also hold the
+next n periods as the controller would plan them if no reading changed its decisions, each
+guarded by the readings under which that is so (the buffer regulator's no-change band, the
+closed loop's no-fire band). The plant uses them period by period while the guards hold at
+each boundary and otherwise asks again from there; the controller keeps its state at every
+boundary and re-plans from the one asked for. The commands are exactly those of a one-period
+lockstep, with one round trip per n + 1 periods.
+
 The controller has two modes: `open_loop` (the seed's Real-Time Workshop diagram: the cycle's
 timed pulses at a fixed frequency plus the buffer tank's on/off regulator) and `closed_loop`
 (beyond the seed: hold a reservoir pressure setpoint by choosing, every controller period,
