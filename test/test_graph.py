@@ -339,3 +339,16 @@ def test_runtime_parameters_and_fire_on_demand(cfg, ros_env, tmp_path, request):
     assert lis.fluid["reservoir"][-1][3] == 25.0 ** 2              # noise std 25 Pa, live
     sizes = np.diff([k for k, _ in lis.recv][-4:])
     assert set(sizes) == {200}                                   # the new batch size
+
+
+def test_demo_runs_on_the_graph(ros_env, tmp_path):
+    res = subprocess.run([sys.executable, "-m", "hiflpc_ros.cli", "demo", "--cycles", "3",
+                          "--out-dir", str(tmp_path / "out")], env=ros_env, capture_output=True,
+                         text=True, timeout=300, cwd=tmp_path)
+    assert res.returncode == 0, res.stdout + res.stderr
+    out = res.stdout
+    assert "as heard on cycle_report" in out
+    assert "same samples and cycle figures as the core run (hiflpc simulate): yes" in out
+    assert "model vs the prototype" in out
+    assert (tmp_path / "out" / "demo.png").stat().st_size > 0
+    assert (tmp_path / "out" / "demo_bag" / "metadata.yaml").exists()
