@@ -83,7 +83,10 @@ class LeanSpinner:
         of every message taken; returns their number."""
         import time
         now = time.monotonic()
-        if now >= self.next_slow:
+        # the executor's turn, unless the caller is due within 3 ms (but never postponed
+        # by more than 0.1 s)
+        if now >= self.next_slow and (timeout_s is None or timeout_s > 0.003
+                                      or now >= self.next_slow + 0.1):
             # The executor may run any callback, one of ours included: return without waiting
             # so that the caller sees its effect at once.
             self.next_slow = now + self.slow

@@ -106,7 +106,7 @@ class PlantNode(Node):
         self.t_first = None             # wall time the first commands arrived
         self.t_first_unix_ns = None
         self.busy = {"integrate": 0.0, "outputs": 0.0, "publish": 0.0}  # CPU seconds
-        self.latency_ms: deque = deque(maxlen=200000)
+        self.latency_ms: deque = deque(maxlen=20000)   # the latest batches' (realtime)
         self.counts = {"commands": 0, "commands_refused": 0, "repeats": 0, "draws": 0,
                        "draws_refused": 0, "requests": 0, "requests_repeated": 0}
         self.get_logger().info(
@@ -213,8 +213,7 @@ class PlantNode(Node):
 
     def work(self) -> float | None:
         """Integrate and publish what is allowed now; the seconds to wait for more."""
-        now = time.monotonic()
-        if now - self.last_status_wall >= 1.0:
+        if time.monotonic() - self.last_status_wall >= 1.0 and not self._due_soon():
             self.publish_status()
         if not self.started:
             if not self.ready():
@@ -250,6 +249,11 @@ class PlantNode(Node):
             self._send_request(repeat=True)
             wait = timeout
         return wait
+
+    def _due_soon(self) -> bool:
+        """Realtime: a batch falls due within 2 ms (status and such can wait)."""
+        return (self.anchor is not None and self.mode == "realtime" and bool(self.queue)
+                and self._due(self.queue[0][0]) - time.monotonic() < 0.002)
 
     def _publish_due(self) -> None:
         if self.mode == "fast" or self.anchor is None:
