@@ -158,11 +158,8 @@ def significant(gapmap: dict, sensor: str, phase: str) -> bool:
 
 
 def locate(gapmap: dict) -> tuple[str, str]:
-    """`where`: the cell whose gap is largest one noise floor below its estimate (gap - floor),
-    so that a cell made large by cycle-to-cycle scatter does not outrank a clean one."""
-    cells = [(gapmap["gap"][s][p] - gapmap["floor"][s][p], s, p)
-             for s in GAP_SENSORS for p in PHASES]
-    _, s, p = max(cells)
+    """`where`: the cell with the largest (noise-corrected, normalised) gap."""
+    _, s, p = max((gapmap["gap"][s][p], s, p) for s in GAP_SENSORS for p in PHASES)
     return s, p
 
 
@@ -236,6 +233,7 @@ def prepare(run: RunData, cfg: Config | None = None) -> Context:
     odd, even = usable[0::2], usable[1::2]
     gm = GapModel(run.measured, cycles, lab, [(odd, even), (even, odd)])
     cols = np.ascontiguousarray(nominal.measured[:, _GAP_IDX])
+    gm.set_weights(gm.gap_map(cols)["floor"])   # precision weights from the data's own scatter
     return Context(replay, replay.cfg, nominal.true, nominal.commands,
                    np.arange(run.n) * 1e-4, cols, gm)
 
@@ -347,12 +345,17 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
             "definition": "gap[s][phase] = sqrt(max(0, <m^2> - <v>/|H|)) / scale_s on the "
                           "held-out cycles H (m: cycle-mean of measured - model, v: its "
                           "cycle-to-cycle variance); scale_s = median within-cycle range of "
-                          "sensor s; total = RMS of the 12 cells",
+                          "sensor s (reservoir: relative to each cycle's first 5 ms); two "
+                          "folds (odd/even cycles); total = RMS of the 12 cells weighted by "
+                          "1 / (floor^2 + 0.001^2)",
+            "cell_weight": {s: {p: float(gm.cell_weight[i, j]) for j, p in enumerate(PHASES)}
+                            for i, s in enumerate(GAP_SENSORS)},
         },
         "gap": before["gap"],
         "noise_floor": before["floor"],
         "gap_raw": before["raw"],
         "gap_total": g0,
+        "gap_total_unweighted": before["total_unweighted"],
         "where": where,
         "cycle_figures": figures,
         "candidates": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],

@@ -24,11 +24,13 @@ random walk left by earlier cycles' scatter does not count as a model gap; what 
 residual measures is each cycle's own gain, dip and decay.
 `raw[s][P]` = RMS(measured - model) over all of P's samples of H / scale_s (noise included).
 With two folds (fit on odd cycles, hold out even ones, and the reverse), each cell's squares
-are averaged over the two folds' held-out sets. The total gap of a model is the root mean
-square of the 12 cells (3 sensors x 4 phases), every cell weighted alike, so a short phase
-(pumping) counts as much as a long one (return); it is taken from the cells' unclipped
-squares (<m^2> - <v>/|H| can be negative in a cell where only noise is left), so that a total
-made of noise-only cells is not biased upwards.
+are averaged over the two folds' held-out sets. The total gap of a model is the weighted root
+mean square of the 12 cells (3 sensors x 4 phases), each cell weighted by its precision,
+1 / (floor^2 + 0.001^2) with the nominal model's floor map (normalised to a mean weight of 1;
+`total_unweighted` weighs every cell alike), whatever the phase's length; it is taken from the
+cells' unclipped squares (<m^2> - <v>/|H| can be negative in a cell where only noise is left),
+so that a total made of noise-only cells is not biased upwards. The fits minimise the same
+weighted mean square on their fit cycles.
 """
 from __future__ import annotations
 
@@ -43,6 +45,7 @@ GAP_SENSORS = ("combustion", "compression", "reservoir")
 _SI = [SENSOR_NAMES.index(s) for s in GAP_SENSORS]
 _RES = GAP_SENSORS.index("reservoir")
 ANCHOR_SAMPLES = 50   # the reservoir residual is taken relative to its first 5 ms in each cycle
+FLOOR_MIN = 1e-3      # floor added in quadrature in the cell weights (0.1 % of the swing)
 
 
 def smooth(x: np.ndarray, w: int = 11) -> np.ndarray:
@@ -88,11 +91,27 @@ class GapModel:
         self.counts = np.array([m.sum() for m in self.masks])
         self.idx = {c.index: c.start + np.arange(L) for c in used}
         self._meas = measured[:, _SI]
+        self.set_weights(None)
+
+    def set_weights(self, floor: dict | None) -> None:
+        """Cell weights of the totals and of the fits: 1 / (floor^2 + FLOOR_MIN^2), normalised
+        to a mean of 1 (all 1 without a floor map). A cell made uncertain by cycle-to-cycle
+        scatter (the reservoir's steep rise while pumping) then does not swamp the total with
+        its estimation noise; noise-free data weigh every cell alike."""
+        w = np.ones((len(GAP_SENSORS), len(PHASES)))
+        if floor is not None:
+            for j, s in enumerate(GAP_SENSORS):
+                for p, name in enumerate(PHASES):
+                    w[j, p] = 1.0 / (floor[s][name] ** 2 + FLOOR_MIN ** 2)
+        live = self.counts > 0
+        w[:, ~live] = 0.0
+        w /= w[:, live].mean()
+        self.cell_weight = w
         cnt = np.maximum(self.counts, 1)
-        n_cells = len(GAP_SENSORS) * int((self.counts > 0).sum())
-        w = 1.0 / np.sqrt(cnt[self.lab] * max(n_cells, 1))                  # (L,)
-        # fit weights: each (sensor, phase) cell's mean square counts alike
-        self.fit_weight = w[:, None] / self.scale_vec[None, :]              # (L, 3)
+        n_cells = len(GAP_SENSORS) * int(live.sum())
+        per = 1.0 / np.sqrt(cnt[self.lab] * max(n_cells, 1))                # (L,)
+        # fit vector: its sum of squares is the weighted mean over cells of each cell's MS
+        self.fit_weight = (per[:, None] * np.sqrt(w[:, self.lab].T)) / self.scale_vec[None, :]
 
     @property
     def fit_cycles(self) -> list[int]:
@@ -180,11 +199,15 @@ class GapModel:
         # totals from the signed cell values: clipping each cell first would bias a total
         # made of noise-only cells upwards
         out["signed_ms"] = {}     # the totals' signed mean squares (ranking ties below noise)
+        w = self.cell_weight
         for k in ("gap", "floor", "misfit", "estimation"):
-            vals = [v for row in sq[k].values() for v in row.values()]
-            ms = sum(vals) / len(vals)
+            a = np.array([[sq[k][s][p] for p in PHASES] for s in GAP_SENSORS])
+            ms = float((w * a).sum() / w.sum())
             out["signed_ms"][k] = ms
             out["total" if k == "gap" else f"total_{k}"] = math.sqrt(max(ms, 0.0))
+        a = np.array([[sq["gap"][s][p] for p in PHASES] for s in GAP_SENSORS])
+        live = self.counts > 0
+        out["total_unweighted"] = math.sqrt(max(float(a[:, live].mean()), 0.0))
         return out
 
 

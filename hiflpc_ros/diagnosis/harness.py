@@ -246,7 +246,7 @@ def study(specs: list[dict], cycles: int = 16, workers: int = 1, progress: bool 
         if progress:
             print(f"[{len(out)}/{len(specs)} {time.perf_counter() - t0:6.0f} s] {truth_label(rec):<34} -> "
                   f"{verdict_label(rec):<34} shrink {rec['shrink'] or 0:5.2f} where "
-                  f"{'ok' if rec['where_ok'] else 'WRONG ' + str(rec['where']) + ' vs ' + str(rec['where_true'])}",
+                  f"{'ok' if rec['where_tolerant'] else 'WRONG ' + str(rec['where']) + ' vs ' + str(rec['where_true'])}",
                   file=sys.stderr, flush=True)
     if workers > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
@@ -331,7 +331,8 @@ def markdown(recs: list[dict], summary: dict, command: str, wall_s: float) -> st
           f"| `none` for null runs | {pct(summary['null_none'])} |",
           f"| never a confident wrong name for out-of-library runs | {pct(summary['ool_no_confident_wrong'])} "
           f"without one (`unexplained`: {pct(summary['ool_unexplained'])}) |",
-          f"| `where` right in every run | {pct(summary['where_ok'])} |",
+          f"| `where` right in every run | {pct(summary['where_ok_tolerant'])} (strictly the largest "
+          f"noise-free cell: {pct(summary['where_ok'])}) |",
           f"| in-library effects close >= 70 % of the held-out gap | {pct(summary['shrink_ge_0.7'])} of "
           f"correctly named runs (min {summary['shrink_min'] or 0:.2f}, median "
           f"{summary['shrink_median'] or 0:.2f}) |", ""]
@@ -341,6 +342,22 @@ def markdown(recs: list[dict], summary: dict, command: str, wall_s: float) -> st
           "| truth | " + " | ".join(cols) + " |", "| --- |" + " --- |" * len(cols)]
     for t in rows:
         L.append(f"| {t} | " + " | ".join(str(m[t][c]) if m[t][c] else "." for c in cols) + " |")
+    seed = [r for r in recs if r["effect"] in ("residual_piston_motion", "sensor_dead_volume")]
+    if seed:
+        L += ["", "## Against the seed (ch. 6.5)", "",
+              "The seed's model missed the injection-phase combustion pressure (it suspected residual "
+              "piston motion) and showed no late-stroke compression spike (it suspected the sensor's "
+              "recess). Runs made with those two effects:", "",
+              "| truth | magnitude | combustion/injection gap (z = gap / floor) | where | verdict |",
+              "| --- | --- | --- | --- | --- |"]
+        for r in seed:
+            z = {(a, b): c for a, b, c in r.get("significant_cells", [])}
+            zi = z.get(("combustion", "injection"))
+            mag = ", ".join(f"{k}={v:.3g}" for k, v in r["params_true"].items())
+            gi = r["gap_map"]["combustion"]["injection"]
+            cell = f"{gi:.3f} (z = {zi:.0f})" if zi else "not significant"
+            where = "/".join(map(str, r["where"]))
+            L.append(f"| {truth_label(r)} | {mag} | {cell} | {where} | {verdict_label(r)} |")
     L += ["", "## How well the shrink is estimated", "",
           "shrink = 1 - gap_after / gap_before on the held-out cycles; the oracle is the shrink of "
           "the true effect at its true magnitude on the same data (the best any fit could do).", "",

@@ -124,6 +124,9 @@ def render(result: dict) -> str:
          f"<p><small>{html.escape(result['normalisation']['definition'])}</small></p>",
          f"<h2>Held-out cycle {cyc.index}: measured, nominal and augmented</h2>",
          f"<img alt='traces' src='data:image/png;base64,{imgs[1]}'>",
+         "<p><small>The reservoir's gap is taken relative to its level over each cycle's first "
+         "5 ms (it integrates the earlier cycles' scatter), so a constant offset between the "
+         "reservoir traces is not part of it.</small></p>",
          "<h2>Candidates (best first)</h2><table><tr><th>#</th><th>effect</th><th>sensor</th>"
          "<th>parameters (&plusmn; 1 sigma)</th><th>gap before</th><th>gap after</th>"
          "<th>shrink</th><th>explained</th></tr>"]
