@@ -57,7 +57,8 @@ def wait_rc(proc, timeout, g):
 def fast_run(cfg, ros_env, tmp_path_factory):
     d = tmp_path_factory.mktemp("fast")
     ns = "t_fast"
-    lis = Listener("fast_listener", keep_samples=True, keep_state=True, namespace=ns)
+    lis = Listener("fast_listener", keep_samples=True, keep_state=True, namespace=ns,
+                   coalesce_s=0.005)
     with Graph(d / "logs", env=ros_env, namespace=ns) as g:
         rec = g.start("recorder", {"output": str(d / "bag"), "idle_timeout_s": 1.5})
         ctl = g.start("controller", {"wait_for_subscribers": 2})

@@ -59,7 +59,7 @@ def graph_run(cfg, cycles: int, out: Path, timeout: float) -> tuple[list[dict], 
     env.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 101 + 1))  # private to this demo
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
-    listener = Listener("demo_listener")
+    listener = Listener("demo_listener", coalesce_s=0.005)
     header = cycle_table([]).splitlines()[0]
     printed = []
 

@@ -51,13 +51,15 @@ class LeanSpinner:
     subscriptions). rclpy's SIGINT guard condition wakes the wait, as in rclpy.wait_for_message.
     """
 
-    def __init__(self, node: Node, executor, subscriptions, slow_period_s: float = 0.02):
+    def __init__(self, node: Node, executor, subscriptions, slow_period_s: float = 0.02,
+                 coalesce_s: float = 0.0):
         from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
         from rclpy.signals import SignalHandlerGuardCondition
         self.node, self.executor = node, executor
         self.ctx = node.context
         self.subs = list(subscriptions)          # (subscription, handler(msg))
         self.slow = slow_period_s
+        self.coalesce = coalesce_s   # after a wake-up, let more messages arrive (throughput)
         self.next_slow = 0.0
         self.gc = SignalHandlerGuardCondition(context=self.ctx)
         self.ws = _rclpy.WaitSet(len(self.subs), 1, 0, 0, 0, 0, self.ctx.handle)
@@ -106,6 +108,9 @@ class LeanSpinner:
             ready = self.ws.get_ready_entities("subscription")
         if not self.ctx.ok():
             raise ExternalShutdownException()
+        if ready and self.coalesce > 0:
+            time.sleep(self.coalesce)
+            return self._take_all(None)
         return self._take_all(set(ready)) if ready else 0
 
 

@@ -143,7 +143,7 @@ class Listener:
 
     def __init__(self, name: str = "hiflpc_listener", keep_samples: bool = False,
                  keep_state: bool = False, topics: tuple[str, ...] | None = None,
-                 namespace: str | None = None, depth: int = 20000):
+                 namespace: str | None = None, depth: int = 20000, coalesce_s: float = 0.0):
         import rclpy
         from rclpy.node import Node
 
@@ -199,7 +199,8 @@ class Listener:
                 sub(t, lambda m, s=t.split("/")[0]: self._on_fluid(s, m))
         self.executor = make_executor()
         self.executor.add_node(self.node)
-        self.spinner = LeanSpinner(self.node, self.executor, subs, slow_period_s=0.05)
+        self.spinner = LeanSpinner(self.node, self.executor, subs, slow_period_s=0.05,
+                                   coalesce_s=coalesce_s)
         self.publishers: dict[str, object] = {}
 
     # callbacks -----------------------------------------------------------------------------

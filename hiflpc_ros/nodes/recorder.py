@@ -139,7 +139,9 @@ def loop(node: RecorderNode, executor) -> int:
     while _stop["signal"] is None and not node.should_stop() and rclpy.ok():
         if len(node.subs) != n_subs:  # topics found by discovery join the wait set
             n_subs = len(node.subs)
-            spinner = LeanSpinner(node, executor, node.subs, slow_period_s=0.1)
+            # take messages in bunches: 5 ms after a wake-up (throughput, not latency)
+            spinner = LeanSpinner(node, executor, node.subs, slow_period_s=0.1,
+                                  coalesce_s=0.005)
         spinner.spin_once(0.05)
     # drain what has arrived, then close (run_main calls node.close())
     t_end = time.monotonic() + 2.0
