@@ -233,7 +233,6 @@ def prepare(run: RunData, cfg: Config | None = None) -> Context:
     odd, even = usable[0::2], usable[1::2]
     gm = GapModel(run.measured, cycles, lab, [(odd, even), (even, odd)])
     cols = np.ascontiguousarray(nominal.measured[:, _GAP_IDX])
-    gm.set_weights(gm.gap_map(cols)["floor"])   # precision weights from the data's own scatter
     return Context(replay, replay.cfg, nominal.true, nominal.commands,
                    np.arange(run.n) * 1e-4, cols, gm)
 
@@ -346,8 +345,7 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
                           "held-out cycles H (m: cycle-mean of measured - model, v: its "
                           "cycle-to-cycle variance); scale_s = median within-cycle range of "
                           "sensor s (reservoir: relative to each cycle's first 5 ms); two "
-                          "folds (odd/even cycles); total = RMS of the 12 cells weighted by "
-                          "1 / (floor^2 + 0.001^2)",
+                          "folds (odd/even cycles); total = RMS of the 12 cells",
             "cell_weight": {s: {p: float(gm.cell_weight[i, j]) for j, p in enumerate(PHASES)}
                             for i, s in enumerate(GAP_SENSORS)},
         },
@@ -355,7 +353,6 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
         "noise_floor": before["floor"],
         "gap_raw": before["raw"],
         "gap_total": g0,
-        "gap_total_unweighted": before["total_unweighted"],
         "where": where,
         "cycle_figures": figures,
         "candidates": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],

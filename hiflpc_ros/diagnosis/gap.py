@@ -24,13 +24,14 @@ random walk left by earlier cycles' scatter does not count as a model gap; what 
 residual measures is each cycle's own gain, dip and decay.
 `raw[s][P]` = RMS(measured - model) over all of P's samples of H / scale_s (noise included).
 With two folds (fit on odd cycles, hold out even ones, and the reverse), each cell's squares
-are averaged over the two folds' held-out sets. The total gap of a model is the weighted root
-mean square of the 12 cells (3 sensors x 4 phases), each cell weighted by its precision,
-1 / (floor^2 + 0.001^2) with the nominal model's floor map (normalised to a mean weight of 1;
-`total_unweighted` weighs every cell alike), whatever the phase's length; it is taken from the
+are averaged over the two folds' held-out sets. The total gap of a model is the root mean
+square of the 12 cells (3 sensors x 4 phases), every cell weighted alike whatever its phase's
+length, so a short phase (pumping) counts as much as a long one (return); it is taken from the
 cells' unclipped squares (<m^2> - <v>/|H| can be negative in a cell where only noise is left),
-so that a total made of noise-only cells is not biased upwards. The fits minimise the same
-weighted mean square on their fit cycles.
+so that a total made of noise-only cells is not biased upwards. The fits minimise the same mean
+square on their fit cycles. (`GapModel.set_weights` can weigh the cells by their precision
+instead; the diagnosis does not: a cell's cycle-to-cycle scatter includes the unmodelled
+effect's own variation, e.g. the recess spike, and would hide the very cell it lives in.)
 """
 from __future__ import annotations
 
