@@ -6,9 +6,10 @@ fast: plant (fast mode) + controller + recorder recording every hiflpc topic, fo
   message in the bag); the bag is read back and must hold every sample. Run at the default
   batch (100 samples a message) and at 1000 samples a message.
 realtime: plant (realtime) + controller + recorder + an rclpy listener in this process, for
-  RT_SIM_S seconds; latency of each `pressures` batch = wall time of receipt (listener) or of
-  publication (plant) minus the wall time the batch's last sample became due; lost samples =
-  expected minus received.
+  RT_SIM_S seconds; latency of each `pressures` batch = time of receipt (listener) or of
+  publication (plant) minus the time the batch's last sample became due, both on
+  CLOCK_MONOTONIC (the plant's pacing clock; this machine's wall clock is slewed against it by
+  up to 0.5 %); lost samples = expected minus received.
 
 `python -m hiflpc_ros.nodes.bench_graph [--fast-only|--realtime-only] [--rt-seconds S]`.
 Asserts nothing: speed is measured, never a test.
@@ -104,7 +105,7 @@ def bench_realtime(sim_s: float = RT_SIM_S, workdir: Path | None = None) -> dict
             ctl.stop()
             logs = g.logs()
         status = listener.status or {}
-        anchor = status.get("anchor_unix_ns")
+        anchor = status.get("anchor_monotonic_ns")
         recv = np.array(listener.recv, dtype=np.float64)
         listener.close()
     if not ok or plant.poll() != 0 or anchor is None or recv.size == 0:

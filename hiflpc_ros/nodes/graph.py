@@ -138,7 +138,8 @@ class Listener:
 
     Checks as it hears: every `pressures` sample follows the previous one (k + 1) - gaps and
     repeats are counted; `/clock` values; `cycle_report` JSON; the FluidPressure topics'
-    frames and stamps; receipt time of each batch (wall, for the realtime latency).
+    frames and stamps; receipt time of each batch (CLOCK_MONOTONIC, the clock the plant paces
+    realtime mode with, for its latency).
     """
 
     def __init__(self, name: str = "hiflpc_listener", keep_samples: bool = False,
@@ -169,7 +170,7 @@ class Listener:
         self.cycles: list[dict] = []
         self.fluid: dict[str, list[tuple[int, str, float, float]]] = {}  # stamp, frame, Pa, var
         self.status: dict | None = None
-        self.recv: list[tuple[int, float]] = []   # (k_end, wall receipt time.time_ns)
+        self.recv: list[tuple[int, int]] = []   # (k_end, receipt time.monotonic_ns)
         self.commands = 0
         self.on_cycle: Callable[[dict], None] | None = None
         subs = []
@@ -206,7 +207,7 @@ class Listener:
     # callbacks -----------------------------------------------------------------------------
     def _on_pressures(self, msg) -> None:
         rows = ros_io.decode_pressures(msg)
-        now = time.time_ns()
+        now = time.monotonic_ns()
         k = np.rint(rows[:, 0] / SAMPLE_DT_S).astype(np.int64)
         if self.k_first is None:
             self.k_first = int(k[0])

@@ -99,6 +99,7 @@ class PlantNode(Node):
         self.queue: deque = deque()     # (due sample, publish thunk) in due order
         self.anchor: float | None = None  # realtime: monotonic time of sample 0
         self.anchor_unix_ns: int | None = None
+        self.anchor_monotonic_ns: int | None = None
         self.last_request = None        # (k_from, k_until, measured) last sent
         self.last_request_wall = 0.0
         self.last_status_wall = 0.0
@@ -179,8 +180,11 @@ class PlantNode(Node):
 
     # --- the loop -------------------------------------------------------------------------------
     def _anchor(self, k: int) -> None:
+        """Realtime: sample k is due now. Pacing uses CLOCK_MONOTONIC (system-wide, so other
+        processes on the host can compare); the wall-clock anchor is for information."""
         now = time.monotonic()
         self.anchor = now - k * SAMPLE_DT_S
+        self.anchor_monotonic_ns = int(self.anchor * 1e9)
         self.anchor_unix_ns = time.time_ns() - int(k * SAMPLE_DT_S * 1e9)
         self.publish_status()
 
@@ -325,6 +329,7 @@ class PlantNode(Node):
             "finished": self.logic.finished,
             "holds_commands_until_s": self.logic.horizon * SAMPLE_DT_S,
             "anchor_unix_ns": self.anchor_unix_ns if self.mode == "realtime" else None,
+            "anchor_monotonic_ns": self.anchor_monotonic_ns if self.mode == "realtime" else None,
             "first_commands_unix_ns": self.t_first_unix_ns,
             "lag_s": (max(0.0, time.monotonic() - self._due(self.published_k))
                       if self.anchor is not None and self.mode == "realtime" else None),
