@@ -214,7 +214,8 @@ class Simulator:
     def _run_period(self) -> SampleBlock:
         n = self.period - (self.k % self.period)
         end = self.k + n
-        now = [e for e in self._events if e[0] < end]
+        # stable sort: an ignition delayed past the spark's end lands after later pushes
+        now = sorted((e for e in self._events if e[0] < end), key=lambda e: e[0])
         self._events = [e for e in self._events if e[0] >= end]
         ev_k = np.array([e[0] - self.k for e in now], dtype=np.int64)
         ev_ch = np.array([e[1] for e in now], dtype=np.int64)
