@@ -60,13 +60,13 @@ def fast_run(cfg, ros_env, tmp_path_factory):
     lis = Listener("fast_listener", keep_samples=True, keep_state=True, namespace=ns,
                    coalesce_s=0.005)
     with Graph(d / "logs", env=ros_env, namespace=ns) as g:
-        rec = g.start("recorder", {"output": str(d / "bag"), "idle_timeout_s": 1.5})
+        rec = g.start("recorder", {"output": str(d / "bag")})
         ctl = g.start("controller", {"wait_for_subscribers": 2})
         plant = g.start("plant", {"mode": "fast", "end_s": end_s(cfg), "wait_for_subscribers": 2})
         assert lis.spin_until(lambda: plant.poll() is not None, 120), g.logs()
-        lis.spin_until(lambda: rec.poll() is not None, 20)
+        lis.spin_for(0.2)
         wait_rc(plant, 10, g)
-        wait_rc(rec, 10, g)
+        assert rec.stop() == 0, rec.log()     # Ctrl-C: the bag holds everything received
         ctl.stop()
         logs = {p.name: p.log() for p in g.nodes}
     lis.close()

@@ -72,14 +72,16 @@ def graph_run(cfg, cycles: int, out: Path, timeout: float) -> tuple[list[dict], 
     listener.on_cycle = show
     t0 = time.monotonic()
     with Graph(out / "demo_logs", env=env) as g:
-        rec = g.start("recorder", {"output": str(bag), "idle_timeout_s": 1.5})
+        rec = g.start("recorder", {"output": str(bag)})
         ctl = g.start("controller", {"wait_for_subscribers": 2})
         plant = g.start("plant", {"mode": "fast", "end_s": end_s, "wait_for_subscribers": 2})
         _say(f"demo: plant (fast), controller, recorder started (ROS_DOMAIN_ID "
              f"{env['ROS_DOMAIN_ID']}); recording {bag}")
         ok = listener.spin_until(lambda: plant.poll() is not None, timeout)
-        listener.spin_until(lambda: rec.poll() is not None, 15.0)
-        if not ok or plant.poll() != 0 or rec.wait(10) != 0:
+        listener.spin_for(0.2)
+        # the plant exits once every subscriber has acknowledged its messages: Ctrl-C the
+        # recorder, which writes what it has received and closes the bag
+        if not ok or plant.poll() != 0 or rec.stop() != 0:
             listener.close()
             raise RuntimeError("the graph run failed:\n" + g.logs()[-4000:])
         status = dict(listener.status or {})

@@ -54,12 +54,12 @@ def bench_fast(sim_s: float = FAST_SIM_S, batch: int = 100, workdir: Path | None
         d = Path(d)
         bag = d / "bench_bag"
         with Graph(d / "logs", env=env) as g:
-            rec = g.start("recorder", {"output": str(bag), "idle_timeout_s": 1.5})
+            rec = g.start("recorder", {"output": str(bag)})
             ctl = g.start("controller", {"wait_for_subscribers": 2})
             plant = g.start("plant", {"mode": "fast", "end_s": float(sim_s),
                                       "batch_samples": int(batch), "wait_for_subscribers": 1})
             rc = plant.wait(600)
-            rec.wait(60)
+            rec.stop()      # SIGINT: it writes what it has received, closes the bag
             ctl.stop()
             log = plant.log()
             logs = g.logs()
@@ -95,13 +95,13 @@ def bench_realtime(sim_s: float = RT_SIM_S, workdir: Path | None = None) -> dict
         d = Path(d)
         listener = Listener("bench_listener", topics=("pressures", "plant_status"))
         with Graph(d / "logs", env=env) as g:
-            rec = g.start("recorder", {"output": str(d / "rt_bag"), "idle_timeout_s": 1.5})
+            rec = g.start("recorder", {"output": str(d / "rt_bag")})
             ctl = g.start("controller", {"wait_for_subscribers": 2})
             plant = g.start("plant", {"mode": "realtime", "end_s": float(sim_s),
                                       "wait_for_subscribers": 1})
             ok = listener.spin_until(lambda: plant.poll() is not None, sim_s + 120)
             listener.spin_for(0.5)
-            rec.wait(30)
+            rec.stop()
             ctl.stop()
             logs = g.logs()
         status = listener.status or {}

@@ -58,7 +58,8 @@ class ControllerNode(Node):
             "periods of guarded look-ahead sent with each answer (0: strict one-period "
             "lockstep); fewer round trips, same samples", lo=0, hi=1000, integer=True))
         declare(self, "wait_for_subscribers", 0, describe(
-            "answer the plant only once `commands` has this many subscribers", read_only=True,
+            "give the first answer only once `commands` has this many subscribers",
+            read_only=True,
             lo=0, hi=100, integer=True))
         p = lambda n: self.get_parameter(n).value  # noqa: E731
         try:
@@ -79,6 +80,7 @@ class ControllerNode(Node):
         log_refusals(self, self.cfg_keys)
         self.add_on_set_parameters_callback(self.on_parameters)
         self.deferred = None
+        self.answered = False
         self.timer = self.create_timer(0.02, self.on_timer)
         self.counts = {"new": 0, "repeat": 0, "guard": 0, "jump": 0, "restart": 0, "refused": 0}
         self.busy = 0.0
@@ -100,12 +102,14 @@ class ControllerNode(Node):
             self.counts["refused"] += 1
             self.get_logger().warning(f"sample_hold refused: {exc}", throttle_duration_sec=1.0)
             return
-        if self.wait_for > 0 and self.pub.get_subscription_count() < self.wait_for:
-            self.deferred = req
+        if (self.wait_for > 0 and not self.answered
+                and self.pub.get_subscription_count() < self.wait_for):
+            self.deferred = req    # only before the first answer (a recorder may leave later)
             return
         self.answer(req)
 
     def answer(self, req) -> None:
+        self.answered = True
         t0 = time.perf_counter()
         batch, status = self.logic.respond(req, self.lookahead)
         self.counts[status] += 1
@@ -117,7 +121,8 @@ class ControllerNode(Node):
         self.busy += time.perf_counter() - t0
 
     def on_timer(self) -> None:
-        if self.deferred is not None and self.pub.get_subscription_count() >= self.wait_for:
+        if self.deferred is not None and (self.answered or
+                                          self.pub.get_subscription_count() >= self.wait_for):
             req, self.deferred = self.deferred, None
             self.answer(req)
 

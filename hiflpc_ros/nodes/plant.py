@@ -59,7 +59,7 @@ class PlantNode(Node):
             "before the first sample, wait until `pressures` has this many subscribers "
             "(then 0.5 s more, for their other subscriptions to match)",
             read_only=True, lo=0, hi=100, integer=True))
-        declare(self, "request_timeout_s", 1.0, describe(
+        declare(self, "request_timeout_s", 0.5, describe(
             "repeat sample_hold when no commands arrived for this long (wall)", lo=0.01, hi=60.0))
         p = self.get_parameter
         self.mode = p("mode").value
