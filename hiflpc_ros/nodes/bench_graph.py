@@ -98,7 +98,7 @@ def bench_realtime(sim_s: float = RT_SIM_S, workdir: Path | None = None) -> dict
             rec = g.start("recorder", {"output": str(d / "rt_bag")})
             ctl = g.start("controller", {"wait_for_subscribers": 2})
             plant = g.start("plant", {"mode": "realtime", "end_s": float(sim_s),
-                                      "wait_for_subscribers": 1})
+                                      "wait_for_subscribers": 2})   # recorder + listener
             ok = listener.spin_until(lambda: plant.poll() is not None, sim_s + 120)
             listener.spin_for(0.5)
             rec.stop()
