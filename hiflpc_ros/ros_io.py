@@ -402,15 +402,12 @@ class CommandBatch:
 
 
 def check_event(channel: str, value: float) -> None:
-    """The plant's value rules (core Simulator.push), checked before anything is applied."""
-    if channel not in COMMAND_NAMES:
-        raise MessageError(f"unknown command channel {channel!r}")
-    if not math.isfinite(value):
-        raise MessageError(f"command {channel!r}: value {value} is not finite")
-    if channel in BINARY_COMMANDS and value not in (0.0, 1.0):
-        raise MessageError(f"command {channel!r}: value {value} must be 0 or 1")
-    if channel == "draw_kg_s" and not 0.0 <= value <= 1.0:
-        raise MessageError(f"command 'draw_kg_s': {value} kg/s must lie in [0, 1]")
+    """The plant's value rules (core `check_command`), checked before anything is applied."""
+    from .core.model import CommandError, check_command
+    try:
+        check_command(channel, value)
+    except CommandError as exc:
+        raise MessageError(str(exc)) from None
 
 
 COMMAND_FIELDS_LABEL = "t_s,kind,a,b"

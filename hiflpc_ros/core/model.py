@@ -140,6 +140,23 @@ def sample_index(t_s: float) -> int:
     return int(round(t_s / SAMPLE_DT_S))
 
 
+def check_command(channel: str, value) -> float:
+    """A command's value rules; returns it as float or raises CommandError naming the fault."""
+    if channel not in C:
+        raise CommandError(f"unknown command channel '{channel}' (known: {', '.join(COMMAND_NAMES)})")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise CommandError(f"command '{channel}': value {value!r} is not a number") from None
+    if not math.isfinite(v):
+        raise CommandError(f"command '{channel}': value {v} is not finite")
+    if channel in BINARY_COMMANDS and v not in (0.0, 1.0):
+        raise CommandError(f"command '{channel}': value {v} must be 0 or 1")
+    if channel == "draw_kg_s" and not 0.0 <= v <= 1.0:
+        raise CommandError(f"command 'draw_kg_s': {v} kg/s must lie in [0, 1]")
+    return v
+
+
 class Simulator:
     """The plant in simulated time. Commands in, samples out; no clock anywhere."""
 
@@ -169,18 +186,7 @@ class Simulator:
 
     def push(self, k: int, channel: str, value: float) -> None:
         """Schedule command `channel` = `value` from sample `k` on (k * 1e-4 s)."""
-        if channel not in C:
-            raise CommandError(f"unknown command channel '{channel}' (known: {', '.join(COMMAND_NAMES)})")
-        try:
-            v = float(value)
-        except (TypeError, ValueError):
-            raise CommandError(f"command '{channel}': value {value!r} is not a number") from None
-        if not math.isfinite(v):
-            raise CommandError(f"command '{channel}': value {v} is not finite")
-        if channel in BINARY_COMMANDS and v not in (0.0, 1.0):
-            raise CommandError(f"command '{channel}': value {v} must be 0 or 1")
-        if channel == "draw_kg_s" and not 0.0 <= v <= 1.0:
-            raise CommandError(f"command 'draw_kg_s': {v} kg/s must lie in [0, 1]")
+        v = check_command(channel, value)
         k = int(k)
         if k < self.k:
             raise CommandError(f"command '{channel}' at t = {k * SAMPLE_DT_S:.4f} s is in the past "
