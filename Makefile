@@ -104,7 +104,7 @@ demo: setup
 	ROS_AUTOMATIC_DISCOVERY_RANGE=$${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST} $(VENV)/bin/hiflpc demo
 
 bench: setup
-	$(VPY) -m hiflpc_ros.bench
+	$(VPY) -m hiflpc_ros.tools.bench
 
 # Regenerate constraints.txt from a fresh throwaway venv built from
 # requirements.txt alone (needs network access to the package index).

@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pytest
 
-from hiflpc_ros import ros_io
-from hiflpc_ros.bag import BagError, BagWriter, bag_samples, bag_topics, export_csv, read_messages
+from hiflpc_ros.io import codec
+from hiflpc_ros.io.bag import BagError, BagWriter, bag_samples, bag_topics, export_csv, read_messages
 
 
 def hiflpc(*args, cwd=None):
@@ -33,7 +33,7 @@ def test_layout_as_ros2_bag_record(sim_bag):
     assert meta["relative_file_paths"] == ["run_0.mcap"]
     topics = {t["topic_metadata"]["name"]: t["topic_metadata"]["type"]
               for t in meta["topics_with_message_count"]}
-    for t in ros_io.TOPICS:
+    for t in codec.TOPICS:
         if t.publisher in ("plant", "controller") and t.name != "plant_status":
             full = t.name if t.name.startswith("/") else "/" + t.name
             assert topics[full] == t.msgtype
@@ -101,10 +101,10 @@ def test_truncated_bag_named_in_the_error(sim_bag, tmp_path):
 
 def test_gap_in_a_bag_is_an_error(sim_bag, tmp_path):
     """A bag missing some samples (a lossy recording) is refused, not exported with a hole."""
-    B = ros_io.rosbags_backend()
+    B = codec.rosbags_backend()
     w = BagWriter(tmp_path / "gap")
-    cp = w.add_topic("/pressures", ros_io.FLOAT64_MULTI_ARRAY)
-    cs = w.add_topic("/state", ros_io.FLOAT64_MULTI_ARRAY)
+    cp = w.add_topic("/pressures", codec.FLOAT64_MULTI_ARRAY)
+    cs = w.add_topic("/state", codec.FLOAT64_MULTI_ARRAY)
     for i, (topic, t_ns, msg) in enumerate(read_messages(sim_bag / "run",
                                                          ["/pressures", "/state"])):
         if i // 2 == 5:

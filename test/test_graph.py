@@ -14,13 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hiflpc_ros import ros_io
+from hiflpc_ros.io import codec
 from hiflpc_ros.core.channels import C, SENSOR_NAMES
 from hiflpc_ros.core.config import load_config
 from hiflpc_ros.core.controller import CycleTiming
 from hiflpc_ros.core.model import SampleBlock
 from hiflpc_ros.core.runner import run_open_loop
-from hiflpc_ros.nodes.graph import Graph, Listener
+from hiflpc_ros.tools.launcher import Graph, Listener
 
 CYCLES = 5
 SI = {n: i for i, n in enumerate(SENSOR_NAMES)}
@@ -79,7 +79,7 @@ def test_fast_run_gives_the_core_samples(fast_run, core):
     got = lis.all_samples()
     assert got.shape[0] == ref.n
     np.testing.assert_array_equal(got[:, 0], ref.t_s)
-    for j, s in enumerate(ros_io.PRESSURE_SENSORS, start=1):
+    for j, s in enumerate(codec.PRESSURE_SENSORS, start=1):
         np.testing.assert_array_equal(got[:, j], ref.measured[:, SI[s]])
     assert lis.cycles == ref_cycles
 
@@ -105,7 +105,7 @@ def test_fluid_pressure_in_pa(fast_run, core):
     lis, ref = fast_run["listener"], core[0]
     from hiflpc_ros.core.channels import SENSORS
     frames = {s[0]: s[3] for s in SENSORS}
-    for s in ros_io.PRESSURE_SENSORS:
+    for s in codec.PRESSURE_SENSORS:
         msgs = lis.fluid[s]
         assert len(msgs) == lis.batches
         stamps = np.array([m[0] for m in msgs])
@@ -186,13 +186,13 @@ def test_realtime_with_bad_input(cfg, core, ros_env, tmp_path, request):
         assert lis.spin_until(lambda: lis.n_samples > 2000, 60), g.logs()
         cmds, draw = lis.publisher("commands"), lis.publisher("reservoir/draw")
         # malformed and out-of-order commands, bad draws
-        bad = ros_io._matrix_msg(B, "row", np.array([[0.5, 0, 1, 0], [0.4, 0, 0, 0]]),
-                                 ros_io.COMMAND_FIELDS_LABEL, offset_data=(0.4, 0.6, 0.6))
+        bad = codec._matrix_msg(B, "row", np.array([[0.5, 0, 1, 0], [0.4, 0, 0, 0]]),
+                                 codec.COMMAND_FIELDS_LABEL, offset_data=(0.4, 0.6, 0.6))
         cmds.publish(bad)
-        cmds.publish(ros_io.encode_commands(B, 90000, 90100, [(90050, "spark", 1.0)]))
-        cmds.publish(B[ros_io.FLOAT64_MULTI_ARRAY]())
+        cmds.publish(codec.encode_commands(B, 90000, 90100, [(90050, "spark", 1.0)]))
+        cmds.publish(B[codec.FLOAT64_MULTI_ARRAY]())
         for v in (math.nan, -1e-3, 5.0):
-            draw.publish(ros_io.encode_float(B, v))
+            draw.publish(codec.encode_float(B, v))
         res = _set_params(lis, "plant", [("no.such_parameter", 1.0),
                                          ("gas.p_atm_pa", 1.01e5),
                                          ("valves.cd", 7.0),
@@ -226,12 +226,12 @@ def test_realtime_with_bad_input(cfg, core, ros_env, tmp_path, request):
 
 def test_recorder_signals_leave_readable_bags(ros_env, tmp_path, request):
     from mcap.reader import make_reader
-    from hiflpc_ros.bag import bag_samples
+    from hiflpc_ros.io.bag import bag_samples
     ns = ns_for(request)
     with Graph(tmp_path / "logs", env=ros_env, namespace=ns) as g:
         r_int = g.start("recorder", {"output": str(tmp_path / "b_int")}, label="rec_int")
         # `hiflpc record` (the CLI running the same recorder), stopped by SIGTERM
-        from hiflpc_ros.nodes.graph import NodeProcess
+        from hiflpc_ros.tools.launcher import NodeProcess
         r_term = NodeProcess("hiflpc_record", [sys.executable, "-m", "hiflpc_ros.cli", "record",
                                                "-o", str(tmp_path / "b_term"), "--namespace", ns],
                              ros_env, tmp_path / "hiflpc_record.log")
@@ -299,7 +299,7 @@ def test_installed_executables_on_the_graph(install_env, install_prefix, tmp_pat
 # --- closed loop, run-time parameters, fire on demand -----------------------------------------
 
 def test_closed_loop_holds_setpoint_under_changing_draw(cfg, tmp_path, request):
-    from hiflpc_ros.nodes.bench_graph import bench_closed_loop
+    from hiflpc_ros.tools.bench_graph import bench_closed_loop
     sp = cfg["initial.p_res_pa"]
     e = bench_closed_loop(sim_s=14.0, setpoint_pa=sp, p_res0=sp - 30e3, settle_s=5.0,
                           draws=[(0.0, 0.0), (7.0, 3e-5)], workdir=tmp_path,
@@ -326,7 +326,7 @@ def test_runtime_parameters_and_fire_on_demand(cfg, ros_env, tmp_path, request):
         res = _set_params(lis, "controller", [("controller.freq_hz", 4.0 * 0.8),
                                               ("lookahead_periods", 3)])
         assert all(r.successful for r in res), [r.reason for r in res]
-        lis.publisher("fire").publish(ros_io.encode_int(lis.B, 2))
+        lis.publisher("fire").publish(codec.encode_int(lis.B, 2))
         k_fire = lis.k_next
         assert lis.spin_until(lambda: len(lis.cycles) >= 1, 30), g.logs()
         n0 = lis.batches

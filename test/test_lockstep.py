@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from hiflpc_ros.core.config import ConfigError, load_config
-from hiflpc_ros.core.controller import CycleTiming, RtwController
+from hiflpc_ros.core.controller import BufferRegulator, CycleTiming
 from hiflpc_ros.core.model import SampleBlock
 from hiflpc_ros.core.runner import run_open_loop
 from hiflpc_ros.lockstep import (ClosedLoopSettings, ControllerLogic, PlantLogic, PlantOutputs,
                                  run_lockstep)
-from hiflpc_ros.ros_io import CommandBatch, MessageError, Request
+from hiflpc_ros.core.protocol import CommandBatch, MessageError, Request
 
 
 def reference(cfg, cycles):
@@ -46,14 +46,27 @@ def test_lockstep_gives_the_core_run(cfg_toggle, lookahead):
         assert res.requests < ref.n // 100  # fewer round trips than periods
 
 
-def test_controller_plans_like_the_rtw_controller():
+def test_open_loop_plans_the_rtw_schedule():
+    """Period by period, the controller sends exactly the RTW diagram's pulses of every cycle
+    (CycleTiming from cycle start c * T) that fall in the period, after the buffer regulator's
+    decision on the reading it was given (an independent hysteresis rule)."""
     cfg = load_config()
-    rtw, mine = RtwController(cfg), ControllerLogic(cfg)
+    T = CycleTiming.from_config(cfg)
+    ctl = ControllerLogic(cfg)
+    reg = BufferRegulator(cfg["controller.buf_on_pa"], cfg["controller.buf_off_pa"])
     rng = np.random.default_rng(3)
+    pulses = [e for c in range(80000 // T.period + 1) for e in T.events(c * T.period)]
+    switched = 0
     for p in range(0, 800):
         k0, k1 = 100 * p, 100 * (p + 1)
         p_buf = None if p == 0 else float(rng.uniform(1.9e5, 2.4e5))
-        assert mine.plan(k0, k1, p_buf, None) == rtw.plan(k0, k1, p_buf)
+        want = []
+        if p_buf is not None and (v := reg.decide(p_buf)) is not None:
+            want.append((k0, "buf_valve", v))
+            switched += 1
+        want += [e for e in pulses if k0 <= e[0] < k1]
+        assert ctl.plan(k0, k1, p_buf, None) == want
+    assert switched > 10 and ctl.fired == 800 * 100 // T.period
 
 
 def test_batching_does_not_change_samples():

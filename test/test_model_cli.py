@@ -47,10 +47,10 @@ def test_noise_seed_changes_only_the_noise(tmp_path):
 
 def test_samples_do_not_depend_on_how_they_are_requested():
     cfg = load_config()
-    from hiflpc_ros.core.controller import RtwController
+    from hiflpc_ros.core.controller import Controller
 
     def run(chunk):
-        sim, ctl = Simulator(cfg), RtwController(cfg)
+        sim, ctl = Simulator(cfg), Controller(cfg)
         for e in ctl.plan(0, 2500, None):  # the whole cycle's commands up front
             sim.push(*e)
         out = []

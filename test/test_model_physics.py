@@ -8,7 +8,7 @@ from scipy.integrate import solve_ivp
 from hiflpc_ros.core import kernel
 from hiflpc_ros.core.channels import N_STATES, O, S, STATE_NAMES
 from hiflpc_ros.core.config import load_config
-from hiflpc_ros.core.controller import RtwController
+from hiflpc_ros.core.controller import Controller
 from hiflpc_ros.core.model import Simulator, gas_constants, pack_params
 from hiflpc_ros.core.runner import run_open_loop
 
@@ -128,10 +128,8 @@ def test_mass_is_conserved_over_cycles(cfg):
     """Closed books: what the volumes and the buffer hold changes only by what crossed the
     boundary (intake, exhaust, draw, buffer fill), to rounding."""
     sim = Simulator(cfg)
-    ctl = RtwController(cfg, cycles=3)
-    ctl.set_draw(1000, 2e-4)
     m0 = _masses(sim)
-    run_open_loop(cfg, 3, sim=sim, controller=ctl)
+    run_open_loop(cfg, 3, sim=sim, controller=Controller(cfg, cycles=3), draws=[(0.1, 2e-4)])
     y = sim.y
     boundary = (y[S["acc_m_intake_kg"]] - y[S["acc_m_exh_kg"]] - y[S["acc_m_res_out_kg"]]
                 + y[S["acc_m_buf_fill_kg"]])

@@ -49,7 +49,7 @@ def _remove_old_bag(path: Path) -> None:
 def graph_run(cfg, cycles: int, out: Path, timeout: float) -> tuple[list[dict], dict]:
     """plant + controller + recorder as processes; the cycles heard on cycle_report."""
     from ..core.controller import CycleTiming
-    from ..nodes.graph import Graph, Listener
+    from ..tools.launcher import Graph, Listener
     from ..core.plots import cycle_table
 
     end_s = cycles * CycleTiming.from_config(cfg).period * 1e-4
@@ -123,7 +123,7 @@ def run(args) -> int:
             return 1
         if heard:
             print(cycle_table([], mean_cycle(heard)).splitlines()[-1])
-        from ..bag import bag_samples
+        from ..io.bag import bag_samples
         cols = bag_samples(out / "demo_bag")
         trace = np.column_stack([cols["t_s"], cols["p_comb_pa"], cols["p_comp_pa"],
                                  cols["p_res_pa"], cols["v_comb_m3"], cols["v_comp_m3"]])

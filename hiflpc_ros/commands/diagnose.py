@@ -33,7 +33,7 @@ def run(args) -> int:
     from ..diagnosis import effects as fx
     from ..diagnosis.data import DataError, load_run
     from ..diagnosis.engine import default_workers, diagnose
-    from .simulate import _Atomic
+    from ..io.files import AtomicFile
     try:
         for plug in args.plugin:
             fx.load_plugin(plug)
@@ -63,21 +63,11 @@ def run(args) -> int:
         from ..diagnosis.report import render
         html = render(result)
         result.pop("_internal", None)
-    out = _Atomic(args.json)
-    try:
+    with AtomicFile(args.json) as out:
         json.dump(result, out.fh, indent=1)
-        out.commit()
-    except BaseException:
-        out.abort()
-        raise
     if html is not None:
-        rep = _Atomic(args.report)
-        try:
+        with AtomicFile(args.report) as rep:
             rep.fh.write(html)
-            rep.commit()
-        except BaseException:
-            rep.abort()
-            raise
     print(summary_text(result))
     return 0
 

@@ -18,7 +18,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from ..bag import BagError, export_csv
+    from ..io.bag import BagError, export_csv
     try:
         n = export_csv(args.bag, args.out, args.namespace)
     except BagError as exc:

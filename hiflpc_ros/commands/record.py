@@ -1,7 +1,7 @@
 """`hiflpc record`: record the ROS graph's hiflpc topics to a rosbag2 bag (MCAP storage).
 
 Runs the recorder node (hiflpc_ros.nodes.recorder) in this process: every topic of
-hiflpc_ros.ros_io.TOPICS in the given namespace, and /clock, or the topics named with
+hiflpc_ros.io.codec.TOPICS in the given namespace, and /clock, or the topics named with
 --topic. Ctrl-C (or SIGTERM) stops it and leaves a readable bag.
 """
 from __future__ import annotations

@@ -8,14 +8,12 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tempfile
 from contextlib import ExitStack
-from pathlib import Path
 
 import numpy as np
 
-from ..core.channels import C, CSV_COLUMNS, SENSOR_NAMES
 from ..core.config import ConfigError, load_config, parse_set_args
+from ..io.files import AtomicFile, csv_rows, write_csv_header, write_csv_rows
 
 
 def add_arguments(p) -> None:
@@ -32,7 +30,7 @@ def add_arguments(p) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--bag", default=None, metavar="DIR",
                    help="also write the run as a rosbag2 bag (MCAP) of the ROS graph's topics "
-                        "(hiflpc_ros.bag; no ROS needed)")
+                        "(hiflpc_ros.io.bag; no ROS needed)")
     p.add_argument("--effect", action="append", default=[], metavar="ID[:SENSOR]=PARAMS",
                    help="switch on a candidate effect of the gap diagnosis for a what-if run, "
                         "e.g. sensor_gain:compression=gain=1.05,offset_pa=2000 or "
@@ -46,38 +44,6 @@ def config_from_args(args):
     if args.p_res0 is not None:
         cfg = cfg.with_values({"initial.p_res_pa": args.p_res0})
     return cfg
-
-
-def csv_rows(block) -> np.ndarray:
-    """The CSV columns (channels.CSV_COLUMNS) of a SampleBlock, measured pressures."""
-    m = block.measured
-    idx = {n: i for i, n in enumerate(SENSOR_NAMES)}
-    cols = [block.t_s, m[:, idx["combustion"]], m[:, idx["compression"]],
-            m[:, idx["reservoir"]], m[:, idx["buffer"]]]
-    cols += [block.commands[:, C[c]] for c in CSV_COLUMNS[5:]]
-    return np.column_stack(cols)
-
-
-CSV_FMT = ["%.4f", "%.3f", "%.3f", "%.3f", "%.3f", "%d", "%d", "%d", "%d"]
-
-
-class _Atomic:
-    """A file written under a temporary name and renamed into place on success."""
-
-    def __init__(self, path: str, mode: str = "w"):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, self.tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", dir=self.path.parent)
-        self.fh = os.fdopen(fd, mode)
-
-    def commit(self):
-        self.fh.close()
-        os.replace(self.tmp, self.path)
-
-    def abort(self):
-        self.fh.close()
-        if os.path.exists(self.tmp):
-            os.unlink(self.tmp)
 
 
 def progress_printer(label: str, quiet: bool):
@@ -119,12 +85,13 @@ def run(args) -> int:
     with ExitStack() as stack:
         csv = None
         if args.out:
-            csv = _Atomic(args.out)
+            csv = AtomicFile(args.out)
             stack.callback(csv.abort)
-            csv.fh.write(",".join(CSV_COLUMNS) + "\n")
+            write_csv_header(csv.fh)
         sim = bag_rec = None
         if args.bag:  # the graph's messages for every period (hiflpc_ros.bag)
-            from ..bag import AtomicBag, RunBagRecorder
+            from ..io.bag import AtomicBag
+            from ..lockstep.bagsink import RunBagRecorder
             from ..core.controller import CycleTiming
             from ..core.model import Simulator
             sim = Simulator(cfg, seed=args.seed)
@@ -143,7 +110,7 @@ def run(args) -> int:
             if bag_rec is not None:
                 bag_rec(block, _events)
             if csv is not None:
-                np.savetxt(csv.fh, csv_rows(block), fmt=CSV_FMT, delimiter=",")
+                write_csv_rows(csv.fh, csv_rows(block))
             if keep_plot:
                 trace.append(trace_rows(block))
 
@@ -154,7 +121,7 @@ def run(args) -> int:
         if bag_rec is not None:
             bag.close()
         if args.summary:
-            js = _Atomic(args.summary)
+            js = AtomicFile(args.summary)
             stack.callback(js.abort)
             json.dump(result.summary(), js.fh, indent=1)
             js.commit()

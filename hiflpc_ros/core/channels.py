@@ -52,6 +52,9 @@ STATES = (
 STATE_NAMES = tuple(n for n, _ in STATES)
 N_STATES = len(STATES)
 FIRST_ACCUMULATOR = STATE_NAMES.index("acc_q_comb_j")
+# the mass accumulators, and the period-mean mass flows derived from them (`state` topic)
+FLOW_SOURCES = tuple((n, d) for n, d in STATES if n.startswith("acc_m_") and n.endswith("_kg"))
+FLOW_CHANNELS = tuple("mdot_" + n[len("acc_m_"):-len("_kg")] + "_kg_s" for n, _ in FLOW_SOURCES)
 
 # --- commands: the inputs the controller sends (actuation events) ----------------------------
 COMMANDS = (
@@ -99,6 +102,12 @@ SENSORS = (
     ("buffer", "p_buf_pa", "Festo SDE-16-10V", "propane_buffer"),
 )
 SENSOR_NAMES = tuple(s[0] for s in SENSORS)
+# The three chamber sensors the rig's DAQ logged at 10 kHz (seed ch. 6): each has its own
+# FluidPressure topic and a row in `pressures`, and they are the sensors the gap diagnosis
+# compares. The buffer tank's sensor is read by the controller and recorded in `state`.
+PRESSURE_SENSORS = ("combustion", "compression", "reservoir")
+SENSOR_OUTPUT = {s[0]: s[1] for s in SENSORS}      # sensor -> output channel it reads
+SENSOR_FRAME = {s[0]: s[3] for s in SENSORS}       # sensor -> ROS frame_id
 
 # --- the recorded/exported sample row (CSV, bag export, diagnosis input) ---------------------
 CSV_COLUMNS = ("t_s", "p_comb_pa", "p_comp_pa", "p_res_pa", "p_buf_pa",
@@ -108,8 +117,15 @@ CSV_COLUMNS = ("t_s", "p_comb_pa", "p_comp_pa", "p_res_pa", "p_buf_pa",
 CYCLE_FIELDS = ("index", "p_res_start_pa", "p_res_end_pa", "fuel_kg", "e_fuel_j", "e_adb_j",
                 "e_iso_j", "eff_adb", "eff_iso", "peak_comb_pa", "peak_comp_pa")
 
+# --- the sample grid: sample k is at t = k * SAMPLE_DT_S ----------------------------------------
 SAMPLE_RATE_HZ = 10_000
 SAMPLE_DT_S = 1.0 / SAMPLE_RATE_HZ
+SAMPLE_NS = 1_000_000_000 // SAMPLE_RATE_HZ   # 100000 ns, exact
+
+
+def sample_index(t_s: float) -> int:
+    """The sample nearest to time t_s (where a command stamped t_s takes effect)."""
+    return int(round(t_s / SAMPLE_DT_S))
 
 
 def index_map(names):
@@ -120,3 +136,4 @@ def index_map(names):
 S = index_map(STATE_NAMES)
 C = index_map(COMMAND_NAMES)
 O = index_map(OUTPUT_NAMES)
+SENSOR_INDEX = index_map(SENSOR_NAMES)

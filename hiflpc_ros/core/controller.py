@@ -1,4 +1,4 @@
-"""The Real-Time Workshop controller (seed App. C, Fig 6-9) as a ROS-free planner.
+"""The controller: the seed's Real-Time Workshop diagram (App. C, Fig 6-9) and a closed loop.
 
 Each cycle is the same set of timed pulses, measured from the cycle's start:
   Propane Injector: on at fuel_start, for fuel_dur
@@ -8,19 +8,21 @@ Each cycle is the same set of timed pulses, measured from the cycle's start:
 plus the propane buffer tank's on/off regulating valve (Fig 6-8), decided once per controller
 period from the buffer pressure sensor. `plan` returns the commands for one period in time
 order, stamped with the sample at which each takes effect; the plant applies them exactly there.
+
+`Controller` is the one controller: `open_loop` fires the RTW schedule at its fixed frequency
+(from t = 0, or on demand with `fire`), `closed_loop` (beyond the seed) holds a reservoir
+pressure setpoint by choosing, every controller period, whether to start a cycle and scaling the
+injection durations with the error. `hiflpc_ros.lockstep.ControllerLogic` adds the lockstep's
+side (answers to the plant's requests, the guarded look-ahead) on top of it.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
-from .channels import SAMPLE_DT_S
+from .channels import SAMPLE_DT_S, sample_index as _k
 from .config import Config, ConfigError
-
-Event = tuple[int, str, float]  # (sample index, command channel, value)
-
-
-def _k(t_s: float) -> int:
-    return int(round(t_s / SAMPLE_DT_S))
+from .protocol import Event, Guard
 
 
 @dataclass(frozen=True)
@@ -88,56 +90,192 @@ class BufferRegulator:
         return None
 
 
-class RtwController:
-    """Open-loop firing at a fixed frequency, started and stopped on demand."""
+MODES = ("open_loop", "closed_loop")
 
-    def __init__(self, cfg: Config, cycles: int | None = None, start_k: int = 0):
-        self.timing = CycleTiming.from_config(cfg)
-        self.period = max(1, _k(cfg["controller.period_s"]))
-        self.regulator = BufferRegulator(cfg["controller.buf_on_pa"], cfg["controller.buf_off_pa"])
-        self.cycles = cycles            # None: fire until stopped
-        self.start_k: int | None = start_k
-        self.stop_k: int | None = None
-        self._draw: list[Event] = []
 
-    def start(self, k: int) -> None:
-        """Fire cycles from sample k on (the next cycle boundary if already running)."""
-        if self.start_k is None or (self.stop_k is not None and k >= self.stop_k):
-            self.start_k, self.stop_k = k, None
+@dataclass(frozen=True)
+class ClosedLoopSettings:
+    """Closed-loop firing: fire when the reservoir reads below the setpoint and the previous
+    cycle is over; injection durations x clip(1 + gain * error / setpoint, min, max), where
+    max is lowered (with the cycle timing) as far as needed for the cycle to fit its period."""
+    setpoint_pa: float = 5.0e5
+    gain: float = 4.0
+    scale_min: float = 0.8
+    scale_max: float = 1.5
 
-    def stop(self, k: int) -> None:
-        """No cycle starts at or after sample k; a cycle already started completes."""
-        self.stop_k = k
+    def check(self) -> None:
+        if not 1e5 <= self.setpoint_pa <= 1.5e6:
+            raise ConfigError(f"'setpoint_pa' = {self.setpoint_pa} is outside its allowed range "
+                              "[100000, 1.5e+06]", "setpoint_pa")
+        if not 0.0 <= self.gain <= 100.0:
+            raise ConfigError(f"'injection_gain' = {self.gain} is outside [0, 100]", "injection_gain")
+        if not 0.1 <= self.scale_min <= self.scale_max <= 3.0:
+            raise ConfigError("need 0.1 <= injection_scale_min <= injection_scale_max <= 3",
+                              "injection_scale_max")
 
-    def set_draw(self, k: int, kg_s: float) -> None:
-        self._draw.append((k, "draw_kg_s", float(kg_s)))
 
-    def cycle_starts(self, k_from: int, k_to: int) -> list[int]:
-        """Start samples of the cycles whose pulses overlap [k_from, k_to)."""
-        if self.start_k is None:
-            return []
-        T = self.timing.period
-        first = max(0, (k_from - self.start_k) // T)
-        out = []
-        c = first
-        while self.start_k + c * T < k_to:
-            k0 = self.start_k + c * T
-            if (self.cycles is not None and c >= self.cycles) or (
-                    self.stop_k is not None and k0 >= self.stop_k):
-                break
-            out.append(k0)
-            c += 1
-        return out
+def _check_mode(mode: str) -> None:
+    if mode not in MODES:
+        raise ConfigError(f"'mode' = {mode!r} must be one of {', '.join(MODES)}", "mode")
 
-    def plan(self, k_from: int, k_to: int, p_buf_pa: float | None) -> list[Event]:
-        """Commands taking effect in [k_from, k_to), in time order."""
+
+class Controller:
+    """Plans the commands of each controller period: the RTW cycle schedule (open loop) or the
+    setpoint rule (closed loop), started and stopped on demand, plus the buffer regulator."""
+
+    def __init__(self, cfg: Config, *, mode: str = "open_loop", cycles: int | None = None,
+                 autostart: bool = True, closed: ClosedLoopSettings | None = None):
+        _check_mode(mode)
+        self.mode = mode
+        self.closed = closed or ClosedLoopSettings()
+        self.closed.check()
+        self._initial = (cycles, autostart)
+        self.set_config(cfg)
+        self.reset(0)
+
+    # configuration ----------------------------------------------------------------------------
+    def set_config(self, cfg: Config) -> None:
+        """New controller timings for cycles that start from now on (ConfigError if invalid)."""
+        timing = CycleTiming.from_config(cfg)
+        reg = BufferRegulator(cfg["controller.buf_on_pa"], cfg["controller.buf_off_pa"])
+        cap = self._scale_cap(cfg, self.closed)
+        old = getattr(self, "regulator", None)
+        if old is not None:
+            reg.open = old.open
+        self.cfg, self.timing, self.regulator = cfg, timing, reg
+        self.scale_cap = cap
+        self._scaled: dict[float, CycleTiming] = {}
+
+    def set_mode(self, mode: str, closed: ClosedLoopSettings | None = None) -> None:
+        _check_mode(mode)
+        closed = closed or self.closed
+        closed.check()
+        self.scale_cap = self._scale_cap(self.cfg, closed)
+        self.mode, self.closed = mode, closed
+        self._scaled = {}
+
+    def _scale_cap(self, cfg: Config, closed: ClosedLoopSettings) -> float:
+        """The largest injection scale <= scale_max whose cycle still fits the period."""
+        hi = closed.scale_max
+        while hi > 1.0:
+            try:
+                self._timing_for(cfg, hi)
+                return hi
+            except ConfigError:
+                hi = round(hi - 0.05, 2)
+        return 1.0
+
+    @staticmethod
+    def _timing_for(cfg: Config, scale: float) -> CycleTiming:
+        if scale == 1.0:
+            return CycleTiming.from_config(cfg)
+        return CycleTiming.from_config(cfg.with_values({
+            "controller.fuel_dur_s": min(cfg.specs["controller.fuel_dur_s"].max,
+                                         cfg["controller.fuel_dur_s"] * scale),
+            "controller.air_dur_s": min(cfg.specs["controller.air_dur_s"].max,
+                                        cfg["controller.air_dur_s"] * scale)}))
+
+    def reset(self, k: int) -> None:
+        """Back to the start-up state, the plant being at sample k."""
+        cycles, autostart = self._initial
+        self.regulator.open = False
+        self.remaining = cycles if cycles else None   # None: unlimited
+        self.next_slot: int | None = k if autostart else None
+        self.busy_until = k            # the running cycle's slot ends here
+        self.pending: list[Event] = []
+        self._fire: list[int] = []
+        self.fired = 0
+        self.decisions: list[tuple[int, float | None, float]] = []  # (k0, p_res, scale)
+
+    # requests from the robot -------------------------------------------------------------------
+    def fire(self, n: int) -> None:
+        """n > 0: fire n cycles; 0: stop (the cycle under way completes); n < 0: fire until
+        stopped (from the next period planned)."""
+        self._fire.append(int(n))
+
+    # planning ------------------------------------------------------------------------------------
+    def plan(self, k_from: int, k_to: int, p_buf: float | None,
+             p_res: float | None = None) -> list[Event]:
+        """Commands taking effect in [k_from, k_to), in time order, from the buffer and
+        reservoir readings at sample k_from - 1 (None: no reading yet)."""
+        return self._plan(k_from, k_to, p_buf, p_res, speculative=False)[0]
+
+    def _plan(self, k_from: int, k_to: int, p_buf: float | None, p_res: float | None,
+              speculative: bool) -> tuple[list[Event], list[Guard]]:
+        """One period. Speculative: as planned without the readings at k_from, plus the
+        guards under which the decisions with them would be the same."""
         ev: list[Event] = []
-        if p_buf_pa is not None:
-            v = self.regulator.decide(p_buf_pa)
+        guards: list[Guard] = []
+        if speculative:  # the regulator leaves the valve as it is iff ...
+            r = self.regulator
+            guards.append((k_from, "buffer", -math.inf, r.p_off) if r.open
+                          else (k_from, "buffer", r.p_on, math.inf))
+        elif p_buf is not None:
+            v = self.regulator.decide(p_buf)
             if v is not None:
                 ev.append((k_from, "buf_valve", v))
-        ev += [e for e in self._draw if k_from <= e[0] < k_to]
-        self._draw = [e for e in self._draw if e[0] >= k_to]
-        for k0 in self.cycle_starts(k_from, k_to):
-            ev += [e for e in self.timing.events(k0) if k_from <= e[0] < k_to]
-        return sorted(ev, key=lambda e: e[0])
+        for n in self._fire:
+            if n == 0:
+                self.next_slot = None
+            else:
+                self.remaining = n if n > 0 else None
+                if self.next_slot is None:
+                    self.next_slot = max(k_from, self.busy_until)
+        self._fire = []
+        if self.mode == "open_loop":
+            self._slots_open_loop(k_to)
+        else:
+            g = self._slot_closed_loop(k_from, k_to, p_res, speculative)
+            if g is not None:
+                guards.append(g)
+        ev += [e for e in self.pending if k_from <= e[0] < k_to]
+        self.pending = [e for e in self.pending if e[0] >= k_to]
+        return sorted(ev, key=lambda e: e[0]), guards
+
+    def _start_cycle(self, k0: int, timing: CycleTiming) -> None:
+        self.pending += timing.events(k0)
+        self.fired += 1
+        self.busy_until = k0 + timing.period
+        if self.remaining is not None:
+            self.remaining -= 1
+
+    def _slots_open_loop(self, k_to: int) -> None:
+        while self.next_slot is not None and self.next_slot < k_to:
+            if self.remaining is not None and self.remaining <= 0:
+                self.next_slot = None
+                break
+            k0 = self.next_slot
+            self._start_cycle(k0, self.timing)
+            self.next_slot = k0 + self.timing.period
+
+    def _slot_closed_loop(self, k_from: int, k_to: int, p_res: float | None,
+                          speculative: bool) -> Guard | None:
+        """Fire a cycle in this period if the reservoir reads below the setpoint. Speculative:
+        no cycle, guarded by the reservoir staying at or above the setpoint."""
+        if self.next_slot is None:
+            return None
+        if self.remaining is not None and self.remaining <= 0:
+            self.next_slot = None
+            return None
+        k0 = max(self.next_slot, k_from)
+        if k0 >= k_to:
+            return None
+        sp = self.closed.setpoint_pa
+        if speculative:
+            return (k_from, "reservoir", sp, math.inf)
+        if p_res is not None and p_res >= sp:
+            return None  # above the setpoint: no cycle this period; look again next period
+        if p_res is None:
+            scale = 1.0
+        else:
+            s = self.closed
+            hi = self.scale_cap
+            scale = min(hi, max(min(s.scale_min, hi), 1.0 + s.gain * (sp - p_res) / sp))
+            scale = round(scale, 2)
+        timing = self._scaled.get(scale)
+        if timing is None:
+            timing = self._scaled[scale] = self._timing_for(self.cfg, scale)
+        self.decisions.append((k0, p_res, scale))
+        self._start_cycle(k0, timing)
+        self.next_slot = k0 + timing.period
+        return None

@@ -10,18 +10,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Mapping
 
 import numpy as np
 
 from . import kernel
-from .channels import (C, COMMAND_NAMES, BINARY_COMMANDS, N_COMMANDS, N_OUTPUTS, N_STATES, O,
-                       S, SAMPLE_DT_S, STATE_NAMES)
+
+from .channels import (C, N_COMMANDS, N_OUTPUTS, N_STATES, O, S, SAMPLE_DT_S, STATE_NAMES,
+                       sample_index)
 from .config import Config, ConfigError, load_config
+from .protocol import CommandError, check_command
 from .sensors import SensorBank
-
-
-class CommandError(ValueError):
-    """A command is malformed, names an unknown channel, or lies in the simulated past."""
 
 
 def gas_constants(gam: float, r_gas: float, r_lam: float):
@@ -135,26 +134,15 @@ class SampleBlock:
         return SampleBlock(self.k0 + a, self.true[a:b], self.measured[a:b], self.commands[a:b])
 
 
-def sample_index(t_s: float) -> int:
-    """The sample at which a command stamped t_s takes effect (the nearest one)."""
-    return int(round(t_s / SAMPLE_DT_S))
+# Keys whose value the Simulator fixes when it is built (the state's meaning, the sample grid,
+# the ignition delay it schedules with each spark): a change needs a new Simulator.
+RESTART_PREFIXES = ("gas.", "chambers.", "initial.")
+RESTART_KEYS = frozenset({"buffer.v_m3", "combustion.ignition_delay_s", "controller.period_s"})
 
 
-def check_command(channel: str, value) -> float:
-    """A command's value rules; returns it as float or raises CommandError naming the fault."""
-    if channel not in C:
-        raise CommandError(f"unknown command channel '{channel}' (known: {', '.join(COMMAND_NAMES)})")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise CommandError(f"command '{channel}': value {value!r} is not a number") from None
-    if not math.isfinite(v):
-        raise CommandError(f"command '{channel}': value {v} is not finite")
-    if channel in BINARY_COMMANDS and v not in (0.0, 1.0):
-        raise CommandError(f"command '{channel}': value {v} must be 0 or 1")
-    if channel == "draw_kg_s" and not 0.0 <= v <= 1.0:
-        raise CommandError(f"command 'draw_kg_s': {v} kg/s must lie in [0, 1]")
-    return v
+def needs_restart(key: str) -> bool:
+    """Whether a change of config key `key` can only take effect in a new Simulator."""
+    return key in RESTART_KEYS or key.startswith(RESTART_PREFIXES)
 
 
 class Simulator:
@@ -177,6 +165,26 @@ class Simulator:
         self.sensors = SensorBank(self.cfg, seed)
         self._buffer: list[SampleBlock] = []
         self._buffered = 0
+
+    # --- run-time parameters ---------------------------------------------------------------
+    def retune(self, overrides: Mapping[str, float]) -> Config:
+        """Apply parameter changes from the next integrated sample on and return the new Config.
+
+        ConfigError (nothing changed) for a value outside its range or a key that
+        `needs_restart`; sensor keys retune the SensorBank, every other key the kernel's
+        parameters."""
+        new = self.cfg.with_values(dict(overrides))
+        changed = [k for k in overrides if new[k] != self.cfg[k]]
+        for k in changed:
+            if needs_restart(k):
+                raise ConfigError(f"'{k}' can only be set at start-up (restart the plant)", k)
+        if not changed:
+            return self.cfg
+        if any(not k.startswith("sensors.") for k in changed):
+            self.params = pack_params(new)  # may raise ConfigError: nothing is changed then
+        self.sensors.retune(new)
+        self.cfg = new
+        return new
 
     # --- commands --------------------------------------------------------------------------
     @property
@@ -280,4 +288,4 @@ class Simulator:
 
 
 __all__ = ["Simulator", "SampleBlock", "CommandError", "pack_params", "initial_state",
-           "sample_index", "O", "S"]
+           "needs_restart", "check_command", "sample_index", "O", "S"]

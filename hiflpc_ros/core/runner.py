@@ -1,4 +1,4 @@
-"""A closed-graph run without ROS: the RTW controller and the plant in lockstep.
+"""An open-loop run without ROS: the RTW controller and the plant, period by period.
 
 This is exactly what the ROS plant and controller nodes do in `fast` mode, period by period:
 at the start of each controller period the controller sees the last sample of the previous
@@ -8,15 +8,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Sequence
 
-from .channels import SAMPLE_DT_S, SENSOR_NAMES
+from .channels import SAMPLE_DT_S, SENSOR_INDEX, sample_index
 from .config import Config
-from .controller import RtwController
+from .controller import Controller
 from .model import SampleBlock, Simulator
 from .performance import CycleTracker, mean_cycle
 
-_BUF = SENSOR_NAMES.index("buffer")
+_BUF = SENSOR_INDEX["buffer"]
 
 
 @dataclass
@@ -33,22 +33,28 @@ class RunResult:
 
 
 def run_open_loop(cfg: Config, cycles: int, *, p_res0: float | None = None, seed: int = 0,
-                  sim: Simulator | None = None, controller: RtwController | None = None,
+                  sim: Simulator | None = None, controller: Controller | None = None,
                   on_block: Callable[[SampleBlock, list], None] | None = None,
-                  progress: Callable[[int, int], None] | None = None) -> RunResult:
+                  progress: Callable[[int, int], None] | None = None,
+                  draws: Sequence[tuple[float, float]] = ()) -> RunResult:
     """Run `cycles` cycles at the configured frequency; `on_block(block, events)` sees every
-    controller period's samples and the commands planned for it."""
+    controller period's samples and the commands planned for it. `draws`: (t_s, kg_s) of the
+    robot's air draw, each from the sample nearest t_s."""
     t0 = time.perf_counter()
     sim = sim or Simulator(cfg, seed=seed, p_res0=p_res0)
-    ctl = controller or RtwController(cfg, cycles=cycles)
+    ctl = controller or Controller(cfg, cycles=cycles)
     tracker = CycleTracker(cfg)
     n_total = cycles * ctl.timing.period
     p_buf = None
     done = 0
+    draw_events = sorted((sample_index(t), "draw_kg_s", float(v)) for t, v in draws)
     while sim.next_sample < n_total:
         k = sim.next_sample
         end = min(sim.period_end(), n_total)
         events = ctl.plan(k, end, p_buf)
+        if draw_events and draw_events[0][0] < end:
+            events = sorted(events + [e for e in draw_events if e[0] < end], key=lambda e: e[0])
+            draw_events = [e for e in draw_events if e[0] >= end]
         for e in events:
             sim.push(*e)
         block = sim.advance(end - k)

@@ -21,6 +21,12 @@ from .channels import O, SAMPLE_DT_S, SENSORS
 Transform = Callable[[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
+def lowpass_coefficient(bandwidth_hz: float) -> float:
+    """The pole a of the 10 kHz first-order low pass of corner `bandwidth_hz` (0: no filter),
+    the exact discretisation exp(-2 pi fc dt) of 1 / (1 + s / (2 pi fc))."""
+    return math.exp(-2.0 * math.pi * bandwidth_hz * SAMPLE_DT_S) if bandwidth_hz > 0 else 0.0
+
+
 @njit(cache=True)
 def lowpass(x, a, z):
     """First-order low pass y[n] = a y[n-1] + (1 - a) x[n]; z[0] carries y across calls."""
@@ -38,15 +44,17 @@ class SensorBank:
 
     def __init__(self, cfg, seed: int = 0):
         self.columns = [O[s[1]] for s in SENSORS]
-        self.noise = np.array([cfg[f"sensors.{s[0]}_noise_pa"] for s in SENSORS])
-        self.alpha = []
-        for s in SENSORS:
-            fc = cfg[f"sensors.{s[0]}_bandwidth_hz"]
-            self.alpha.append(math.exp(-2.0 * math.pi * fc * SAMPLE_DT_S) if fc > 0 else 0.0)
+        self.retune(cfg)
         self._zi: list[np.ndarray | None] = [None] * len(SENSORS)
         self._rngs = [np.random.default_rng(ss) for ss in np.random.SeedSequence(seed).spawn(len(SENSORS))]
         self.transforms: list[Transform] = []
         self._k = 0
+
+    def retune(self, cfg) -> None:
+        """Noise and bandwidth from `cfg` (from the next sample measured on; the low pass keeps
+        its state)."""
+        self.noise = np.array([cfg[f"sensors.{s[0]}_noise_pa"] for s in SENSORS])
+        self.alpha = [lowpass_coefficient(cfg[f"sensors.{s[0]}_bandwidth_hz"]) for s in SENSORS]
 
     def add_transform(self, fn: Transform) -> None:
         self.transforms.append(fn)

@@ -20,14 +20,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core.channels import C, SAMPLE_DT_S, SENSOR_NAMES
+from ..core.channels import C, SENSOR_INDEX, SENSOR_NAMES, sample_index
 from ..core.config import Config
 from ..core.controller import BufferRegulator
 from ..core.model import SampleBlock, Simulator
 from .data import RunData
 
-_BUF = SENSOR_NAMES.index("buffer")
-_RES = SENSOR_NAMES.index("reservoir")
+_BUF = SENSOR_INDEX["buffer"]
+_RES = SENSOR_INDEX["reservoir"]
 _LOGGED = ("spark", "air_inj", "fuel_inj", "exhaust")
 
 
@@ -47,7 +47,7 @@ def command_events(cmds: np.ndarray, channels) -> list[tuple[int, str, float]]:
 def reconstruct_buffer_valve(p_buf: np.ndarray, cfg: Config) -> list[tuple[int, str, float]]:
     """The regulator's decisions on the recorded buffer pressure, as the controller made them."""
     reg = BufferRegulator(cfg["controller.buf_on_pa"], cfg["controller.buf_off_pa"])
-    period = max(1, int(round(cfg["controller.period_s"] / SAMPLE_DT_S)))
+    period = max(1, sample_index(cfg["controller.period_s"]))
     ev = []
     for k in range(period, p_buf.shape[0], period):
         v = reg.decide(float(p_buf[k - 1]))
@@ -84,16 +84,6 @@ def initial_level(x: np.ndarray, draining: np.ndarray, most: int) -> float:
     if m < 4:
         return float(x[0])
     return float(np.polyval(np.polyfit(np.arange(m, dtype=float), x[:m], 2), 0.0))
-
-
-def keep_events_sorted(sim: Simulator) -> None:
-    """Workaround for a core bug (reported): Simulator.push appends the ignition event at
-    spark + ignition delay, and a later push stamped before it (the spark's falling edge when
-    the delay exceeds the spark pulse) leaves the schedule out of order, which the kernel turns
-    into a 'step size underflow'. A stable sort by sample restores the documented semantics."""
-    ev = getattr(sim, "_events", None)
-    if isinstance(ev, list):
-        ev.sort(key=lambda e: e[0])
 
 
 class Replay:
@@ -141,7 +131,6 @@ class Replay:
         sim = Simulator(cfg, seed=0, p_res0=self.p_res0 if p_res0 is None else p_res0)
         for e in self.events:
             sim.push(*e)
-        keep_events_sorted(sim)
         return sim
 
     def simulate(self, overrides: dict | None = None, p_res0: float | None = None) -> SampleBlock:

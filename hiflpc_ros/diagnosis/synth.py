@@ -10,15 +10,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core.channels import SENSOR_NAMES
+from ..core.channels import SENSOR_NAMES, sample_index
 from ..core.config import Config, load_config
 from ..core.model import SampleBlock, Simulator
-from ..core.controller import RtwController
+from ..core.runner import run_open_loop
+from ..io.files import csv_rows, write_csv as write_rows
 from .data import RunData, from_arrays, load_csv
 from .effects import ActiveEffect
-from .replay import keep_events_sorted
-
-_BUF = SENSOR_NAMES.index("buffer")
 
 DEFAULT_NOISE_PA = {"combustion": 10e3, "compression": 5e3, "reservoir": 100.0, "buffer": 200.0}
 DEFAULT_C2C = 0.02
@@ -41,25 +39,13 @@ def simulate_run(cycles: int = 16, effects: list[ActiveEffect] = (), cfg: Config
     for fn in transforms:
         sim.sensors.add_transform(fn)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7919]))
-    period = int(round(1.0 / cfg2["controller.freq_hz"] / 1e-4))
+    period = sample_index(1.0 / cfg2["controller.freq_hz"])
     if c2c > 0:
         for c in range(cycles):
             sim.push_internal(c * period, "energy_scale",
                               float(np.clip(1.0 + c2c * rng.standard_normal(), 0.5, 1.5)))
-    # core.runner.run_open_loop's loop, with the schedule kept sorted (replay.keep_events_sorted)
-    ctl = RtwController(cfg2, cycles=cycles)
-    n_total = cycles * ctl.timing.period
     blocks: list[SampleBlock] = []
-    p_buf = None
-    while sim.next_sample < n_total:
-        k = sim.next_sample
-        end = min(sim.period_end(), n_total)
-        for e in ctl.plan(k, end, p_buf):
-            sim.push(*e)
-        keep_events_sorted(sim)
-        block = sim.advance(end - k)
-        p_buf = float(block.measured[-1, _BUF])
-        blocks.append(block)
+    run_open_loop(cfg2, cycles, sim=sim, on_block=lambda block, _ev: blocks.append(block))
     return SampleBlock.concat(blocks)
 
 
@@ -73,11 +59,7 @@ def as_run(block: SampleBlock, source: str = "<synthetic>") -> RunData:
 
 def write_csv(block: SampleBlock, path) -> None:
     """The block in `hiflpc simulate --out` format."""
-    from ..commands.simulate import CSV_FMT, csv_rows
-    from ..core.channels import CSV_COLUMNS
-    with open(path, "w") as fh:
-        fh.write(",".join(CSV_COLUMNS) + "\n")
-        np.savetxt(fh, csv_rows(block), fmt=CSV_FMT, delimiter=",")
+    write_rows(path, csv_rows(block))
 
 
 def make_run(path=None, **kw) -> RunData:

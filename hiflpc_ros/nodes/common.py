@@ -11,7 +11,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from .. import ros_io
+from ..io import codec
 from ..core.config import Config, ConfigError, load_config
 
 
@@ -20,8 +20,8 @@ class StartupError(Exception):
 
 
 def qos(kind: str) -> QoSProfile:
-    """The rclpy QoSProfile of a ros_io.QOS kind."""
-    q = ros_io.QOS[kind]
+    """The rclpy QoSProfile of a codec.QOS kind."""
+    q = codec.QOS[kind]
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST if q["history"] == "keep_last" else HistoryPolicy.KEEP_ALL,
         depth=q["depth"],
@@ -32,7 +32,7 @@ def qos(kind: str) -> QoSProfile:
 
 
 def topic_qos(name: str) -> QoSProfile:
-    return qos(ros_io.TOPIC[name].qos)
+    return qos(codec.TOPIC[name].qos)
 
 
 def make_executor():

@@ -3,7 +3,7 @@
 A thin rclpy wrapper around `hiflpc_ros.lockstep.ControllerLogic`. For every `sample_hold`
 request of the plant it plans that controller period (Spark, Air Injector, Propane Injector
 and Exhaust pulses of each cycle, the buffer tank's on/off regulator) and publishes it on
-`commands` as actuation events stamped in simulated time (layout: hiflpc_ros.ros_io).
+`commands` as actuation events stamped in simulated time (layout: hiflpc_ros.io.codec).
 
 Parameters: every `controller.*` key of config/hiflpc.yaml (frequency and pulse timings,
 buffer thresholds; they apply from the next cycle on) except `controller.period_s` (the
@@ -20,7 +20,7 @@ import time
 
 from rclpy.node import Node
 
-from .. import ros_io
+from ..io import codec
 from ..core.channels import SAMPLE_DT_S
 from ..core.config import ConfigError, load_config
 from ..lockstep import MODES, ClosedLoopSettings, ControllerLogic, controller_keys
@@ -34,7 +34,7 @@ CLOSED = ("setpoint_pa", "injection_gain", "injection_scale_min", "injection_sca
 class ControllerNode(Node):
     def __init__(self):
         super().__init__("controller")
-        B = self.B = ros_io.rclpy_backend()
+        B = self.B = codec.rclpy_backend()
         keys = controller_keys(load_config())
         self.cfg_keys = set(keys)
         self.cfg = declare_config(self, keys, lambda k: False)
@@ -70,11 +70,11 @@ class ControllerNode(Node):
             raise StartupError(str(exc)) from None
         self.wait_for = int(p("wait_for_subscribers"))
         self.lookahead = int(p("lookahead_periods"))
-        self.pub = self.create_publisher(B[ros_io.FLOAT64_MULTI_ARRAY], "commands",
+        self.pub = self.create_publisher(B[codec.FLOAT64_MULTI_ARRAY], "commands",
                                          topic_qos("commands"))
         self.sub_request = self.create_subscription(
-            B[ros_io.FLOAT64_MULTI_ARRAY], "sample_hold", self.on_request, topic_qos("sample_hold"))
-        self.sub_fire = self.create_subscription(B[ros_io.INT32], "fire", self.on_fire,
+            B[codec.FLOAT64_MULTI_ARRAY], "sample_hold", self.on_request, topic_qos("sample_hold"))
+        self.sub_fire = self.create_subscription(B[codec.INT32], "fire", self.on_fire,
                                                  topic_qos("fire"))
         check_overrides(self, self.cfg)
         log_refusals(self, self.cfg_keys)
@@ -97,8 +97,8 @@ class ControllerNode(Node):
 
     def on_request(self, msg) -> None:
         try:
-            req = ros_io.decode_sample_hold(msg)
-        except ros_io.MessageError as exc:
+            req = codec.decode_sample_hold(msg)
+        except codec.MessageError as exc:
             self.counts["refused"] += 1
             self.get_logger().warning(f"sample_hold refused: {exc}", throttle_duration_sec=1.0)
             return
@@ -117,7 +117,7 @@ class ControllerNode(Node):
             self.get_logger().warning(
                 f"plant request at t = {req.k_from * SAMPLE_DT_S:.4f} s: {status} "
                 "(the plant and this controller were not in step)")
-        self.pub.publish(ros_io.encode_command_batch(self.B, batch))
+        self.pub.publish(codec.encode_command_batch(self.B, batch))
         self.busy += time.perf_counter() - t0
 
     def on_timer(self) -> None:

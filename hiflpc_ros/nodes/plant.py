@@ -1,7 +1,7 @@
 """`ros2 run hiflpc_ros plant`: the HIFLPC model publishing its 10 kHz samples.
 
-A thin rclpy wrapper around `hiflpc_ros.lockstep.PlantLogic`; messages are built by
-`hiflpc_ros.ros_io` (see its docstring for every topic's layout).
+A thin rclpy wrapper around `hiflpc_ros.lockstep.PlantLogic`; its messages come from
+`lockstep.step_messages` (layouts: `hiflpc_ros.io.codec`).
 
 Lockstep: the plant publishes `sample_hold` (the span it needs commands for next and the
 sensors' last sample), the controller answers with `commands` complete through the end of that
@@ -28,22 +28,20 @@ import numpy as np
 from rclpy.duration import Duration
 from rclpy.node import Node
 
-from .. import ros_io
-from ..core.channels import SAMPLE_DT_S
+from ..io import codec
+from ..core.channels import PRESSURE_SENSORS, SAMPLE_DT_S, sample_index
 from ..core.config import ConfigError, load_config
-from ..core.model import CommandError, sample_index
-from ..lockstep import PlantLogic, plant_keys, plant_restart_only
+from ..lockstep import PlantLogic, plant_keys, plant_restart_only, sensor_noise, step_messages
 from .common import (LeanSpinner, StartupError, accept, check_overrides, declare,
                      declare_config, describe, log_refusals, refuse, run_main, topic_qos)
 
 MODES = ("fast", "realtime")
-_SI = ros_io._SENSOR_INDEX
 
 
 class PlantNode(Node):
     def __init__(self):
         super().__init__("plant")
-        B = self.B = ros_io.rclpy_backend()
+        B = self.B = codec.rclpy_backend()
         keys = plant_keys(load_config())
         self.cfg_keys = set(keys)
         self.cfg = declare_config(self, keys, plant_restart_only)
@@ -71,24 +69,23 @@ class PlantNode(Node):
                                 end_k=sample_index(end_s) if end_s > 0 else None)
         self.wait_for = int(p("wait_for_subscribers").value)
         self.request_timeout = float(p("request_timeout_s").value)
-        self.noise = {s: self.cfg[f"sensors.{s}_noise_pa"] for s in ros_io.PRESSURE_SENSORS}
+        self.noise = sensor_noise(self.cfg)
         self._warm_up()
 
         pub = lambda name: self.create_publisher(  # noqa: E731
-            B[ros_io.TOPIC[name].msgtype], name, topic_qos(name))
+            B[codec.TOPIC[name].msgtype], name, topic_qos(name))
         self.pub_pressures = pub("pressures")
-        self.pub_fluid = {s: pub(f"{s}/pressure") for s in ros_io.PRESSURE_SENSORS}
-        self.pub_clock = pub("/clock")
-        self.pub_state = pub("state")
-        self.pub_cycle = pub("cycle_report")
+        self.pubs = {name: pub(name) for name in
+                     ("pressures", *(f"{s}/pressure" for s in PRESSURE_SENSORS), "state",
+                      "cycle_report", "/clock")}
+        self.pub_pressures = self.pubs["pressures"]
         self.pub_request = pub("sample_hold")
         self.pub_status = pub("plant_status")
-        self.data_pubs = [self.pub_pressures, *self.pub_fluid.values(), self.pub_clock,
-                          self.pub_state, self.pub_cycle]
+        self.data_pubs = list(self.pubs.values())
         self.sub_commands = self.create_subscription(
-            B[ros_io.FLOAT64_MULTI_ARRAY], "commands", self.on_commands, topic_qos("commands"))
+            B[codec.FLOAT64_MULTI_ARRAY], "commands", self.on_commands, topic_qos("commands"))
         self.sub_draw = self.create_subscription(
-            B[ros_io.FLOAT64], "reservoir/draw", self.on_draw, topic_qos("reservoir/draw"))
+            B[codec.FLOAT64], "reservoir/draw", self.on_draw, topic_qos("reservoir/draw"))
         check_overrides(self, self.cfg)
         log_refusals(self, self.cfg_keys)
         self.add_on_set_parameters_callback(self.on_parameters)
@@ -123,7 +120,7 @@ class PlantNode(Node):
     # --- inputs ------------------------------------------------------------------------------
     def on_commands(self, msg) -> None:
         try:
-            batch = ros_io.decode_commands(msg)
+            batch = codec.decode_commands(msg)
             if self.logic.accept(batch):
                 self.counts["commands"] += 1
                 if self.t_first is None:
@@ -133,17 +130,17 @@ class PlantNode(Node):
                     self._anchor(0)
             else:
                 self.counts["repeats"] += 1
-        except ros_io.MessageError as exc:
+        except codec.MessageError as exc:
             self.counts["commands_refused"] += 1
             self.get_logger().warning(f"commands refused: {exc}", throttle_duration_sec=1.0)
 
     def on_draw(self, msg) -> None:
         try:
-            v = ros_io.decode_draw(msg)
+            v = codec.decode_draw(msg)
             k = self.logic.push_draw(v)
             self.counts["draws"] += 1
             self.get_logger().info(f"reservoir draw {v:g} kg/s from t = {k * SAMPLE_DT_S:.4f} s")
-        except (ros_io.MessageError, CommandError, ValueError) as exc:
+        except codec.MessageError as exc:
             self.counts["draws_refused"] += 1
             self.get_logger().warning(f"reservoir/draw refused: {exc}", throttle_duration_sec=1.0)
 
@@ -164,7 +161,7 @@ class PlantNode(Node):
         except (ConfigError, TypeError, ValueError) as exc:
             return refuse(self, str(exc))
         self.cfg = new
-        self.noise = {s: new[f"sensors.{s}_noise_pa"] for s in ros_io.PRESSURE_SENSORS}
+        self.noise = sensor_noise(new)
         if "batch_samples" in other:
             self.logic.batch_samples = int(other["batch_samples"])
         if "mode" in other and other["mode"] != self.mode:
@@ -195,7 +192,7 @@ class PlantNode(Node):
         k_from, k_until = self.logic.request()
         m = self.logic.last_measured
         self.last_request = (k_from, k_until)
-        self.pub_request.publish(ros_io.encode_sample_hold(self.B, k_from, k_until, m))
+        self.pub_request.publish(codec.encode_sample_hold(self.B, k_from, k_until, m))
         self.last_request_wall = time.monotonic()
         self.counts["requests"] += 1
         if repeat:
@@ -294,31 +291,18 @@ class PlantNode(Node):
                 self._send_request()
         t1 = time.perf_counter()
         step = self.logic.outputs_of(block)
+        for k_due, topic, msg in step_messages(self.B, step, self.noise):
+            q.append((k_due, lambda t=topic, m=msg, k=k_due: self._publish(t, m, k)))
         self.busy["outputs"] += time.perf_counter() - t1
-        for b in step.batches:
-            q.append((b.k_end, lambda b=b: self._publish_batch(b)))
-        for c in step.cycles:
-            q.append((k_end, lambda c=c: self.pub_cycle.publish(ros_io.encode_cycle(self.B, c))))
-        for b in step.batches:
-            q.append((b.k_end, lambda k=b.k_end: self._publish_clock(k)))
 
-    def _publish_batch(self, b) -> None:
+    def _publish(self, topic: str, msg, k_due: int) -> None:
         t0 = time.perf_counter()
-        B = self.B
-        self.pub_pressures.publish(ros_io.encode_pressures(B, b.t_s, b.measured))
-        last = b.measured[-1]
-        for s, pub in self.pub_fluid.items():
-            pub.publish(ros_io.encode_fluid_pressure(B, s, b.k_end - 1, last[_SI[s]],
-                                                     self.noise[s]))
-        rows = ros_io.state_rows(b.t_s, b.true, b.commands, b.measured, b.flows)
-        self.pub_state.publish(ros_io.encode_state(B, rows))
-        if self.anchor is not None and self.mode == "realtime":
-            self.latency_ms.append(1e3 * (time.monotonic() - self._due(b.k_end)))
-        self.published_k = b.k_end
+        self.pubs[topic].publish(msg)
+        if topic == "pressures":
+            if self.anchor is not None and self.mode == "realtime":
+                self.latency_ms.append(1e3 * (time.monotonic() - self._due(k_due)))
+            self.published_k = k_due
         self.busy["publish"] += time.perf_counter() - t0
-
-    def _publish_clock(self, k: int) -> None:
-        self.pub_clock.publish(ros_io.encode_clock(self.B, k))
 
     def publish_status(self) -> None:
         self.last_status_wall = time.monotonic()
@@ -341,7 +325,7 @@ class PlantNode(Node):
             "lookaheads_ended_by_guard": self.logic.lookahead_dropped,
             **self.counts,
         }
-        self.pub_status.publish(ros_io.encode_string(self.B, json.dumps(status)))
+        self.pub_status.publish(codec.encode_string(self.B, json.dumps(status)))
 
     def linger(self, timeout_s: float = 3.0) -> None:
         """At the end of a run: until every subscriber has acknowledged everything."""

@@ -1,7 +1,7 @@
 """`ros2 run hiflpc_ros recorder`: the graph's topics into a rosbag2 bag (MCAP storage).
 
 Subscribes raw (the CDR bytes are written as received, never deserialised) to every topic
-of `topics` (default: all of hiflpc_ros.ros_io.TOPICS, resolved in this node's namespace,
+of `topics` (default: all of hiflpc_ros.io.codec.TOPICS, resolved in this node's namespace,
 and /clock) and writes them with hiflpc_ros.bag.BagWriter: a directory `output` holding
 metadata.yaml and `<output>_0.mcap`, as `ros2 bag record -s mcap` lays it out. Log times are
 the receipt times on the node's clock (wall time, or /clock with use_sim_time), as
@@ -25,12 +25,12 @@ import rclpy
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
-from .. import ros_io
-from ..bag import BagError, BagWriter
+from ..io import codec
+from ..io.bag import BagError, BagWriter
 from .common import (LeanSpinner, StartupError, check_overrides, declare, describe, final_log,
                      qos, run_main)
 
-DEFAULT_TOPICS = tuple(t.name for t in ros_io.TOPICS)
+DEFAULT_TOPICS = tuple(t.name for t in codec.TOPICS)
 
 
 def _msg_class(msgtype: str):
@@ -71,8 +71,8 @@ class RecorderNode(Node):
         self.subs: list = []                # (subscription, callback) for the LeanSpinner
         for name in p("topics"):
             full = self.resolve_topic_name(name)
-            t = ros_io.TOPIC.get(name) or next(
-                (t for t in ros_io.TOPICS if self.resolve_topic_name(t.name) == full), None)
+            t = codec.TOPIC.get(name) or next(
+                (t for t in codec.TOPICS if self.resolve_topic_name(t.name) == full), None)
             if t is not None:
                 self._subscribe(full, t.msgtype, t.qos)
             else:

@@ -11,7 +11,7 @@ realtime: plant (realtime) + controller + recorder + an rclpy listener in this p
   CLOCK_MONOTONIC (the plant's pacing clock; this machine's wall clock is slewed against it by
   up to 0.5 %); lost samples = expected minus received.
 
-`python -m hiflpc_ros.nodes.bench_graph [--fast-only|--realtime-only] [--rt-seconds S]`.
+`python -m hiflpc_ros.tools.bench_graph [--fast-only|--realtime-only] [--rt-seconds S]`.
 Asserts nothing: speed is measured, never a test.
 """
 from __future__ import annotations
@@ -24,6 +24,8 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from ..core.channels import SAMPLE_DT_S
 
 FAST_SIM_S = 60.0
 RT_SIM_S = 60.0
@@ -47,8 +49,8 @@ def _plant_summary(log: str) -> dict:
 
 
 def bench_fast(sim_s: float = FAST_SIM_S, batch: int = 100, workdir: Path | None = None) -> dict:
-    from ..bag import bag_samples, read_messages
-    from .graph import Graph
+    from ..io.bag import bag_samples, read_messages
+    from .launcher import Graph
     env = _env()
     with tempfile.TemporaryDirectory(dir=workdir) as d:
         d = Path(d)
@@ -76,7 +78,7 @@ def bench_fast(sim_s: float = FAST_SIM_S, batch: int = 100, workdir: Path | None
         n = cols["t_s"].size
         first_ns = (status or {}).get("first_commands_unix_ns")
         e2e = (last_ns - first_ns) * 1e-9 if first_ns else None
-    expected = int(round(sim_s / 1e-4))
+    expected = int(round(sim_s / SAMPLE_DT_S))
     out = {"sim_s": sim_s, "batch_samples": batch, "plant_wall_s": s.get("wall_s"),
            "x_plant": s.get("x"), "e2e_wall_s": e2e,
            "x_end_to_end": sim_s / e2e if e2e else None,
@@ -89,7 +91,7 @@ def bench_fast(sim_s: float = FAST_SIM_S, batch: int = 100, workdir: Path | None
 
 
 def bench_realtime(sim_s: float = RT_SIM_S, workdir: Path | None = None) -> dict:
-    from .graph import Graph, Listener
+    from .launcher import Graph, Listener
     env = _env()
     with tempfile.TemporaryDirectory(dir=workdir) as d:
         d = Path(d)
@@ -111,7 +113,7 @@ def bench_realtime(sim_s: float = RT_SIM_S, workdir: Path | None = None) -> dict
     if not ok or plant.poll() != 0 or anchor is None or recv.size == 0:
         return {"error": "the realtime run failed", "log": logs[-3000:]}
     lat_ms = (recv[:, 1] - (anchor + recv[:, 0] * 1e5)) * 1e-6
-    expected = int(round(sim_s / 1e-4))
+    expected = int(round(sim_s / SAMPLE_DT_S))
     got = listener.n_samples
     pub = status.get("publish_latency_ms") or {}
     out = {"sim_s": sim_s, "batches": int(recv.shape[0]),
@@ -137,7 +139,7 @@ def bench_closed_loop(sim_s: float = 40.0, setpoint_pa: float = 4.5e5, p_res0: f
     `reservoir/draw` as /clock passes each change of the draw profile."""
     import re
     from ..lockstep import DRAW_PROFILE, setpoint_error
-    from .graph import Graph, Listener
+    from .launcher import Graph, Listener
     draws = list(DRAW_PROFILE if draws is None else draws)
     env = _env()
     with tempfile.TemporaryDirectory(dir=workdir) as d:
@@ -149,12 +151,12 @@ def bench_closed_loop(sim_s: float = 40.0, setpoint_pa: float = 4.5e5, p_res0: f
             plant = g.start("plant", {"mode": mode, "end_s": float(sim_s), "wait_for_subscribers": 1,
                                       "initial.p_res_pa": float(p_res0)})
             todo = list(draws)
-            from .. import ros_io
+            from ..io import codec
 
             def step():
                 t = lis.clock_ns[-1] * 1e-9 if lis.clock_ns else 0.0
                 while todo and todo[0][0] <= t + 1e-9:
-                    pub.publish(ros_io.encode_float(lis.B, todo.pop(0)[1]))
+                    pub.publish(codec.encode_float(lis.B, todo.pop(0)[1]))
                 return plant.poll() is not None
             ok = lis.spin_until(step, sim_s * (1.2 if mode == "realtime" else 1.0) + 120)
             lis.spin_for(0.3)

@@ -1,5 +1,8 @@
 """The ROS 2 interface of hiflpc_ros: topic table, message layouts, encoders and decoders.
 
+The protocol's types (`Event`, `Guard`, `CommandBatch`, `Request`, `MessageError`) live in
+`hiflpc_ros.core.protocol`; this module gives them their message layouts.
+
 ROS-free: nothing here imports rclpy. Every encoder takes a message *backend* (`MsgBackend`),
 which is either the rclpy message classes (`rclpy_backend()`, used by the nodes) or the
 rosbags typestore classes (`rosbags_backend()`, used by `hiflpc simulate --bag` and the bag
@@ -75,11 +78,11 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .core.channels import (BINARY_COMMANDS, COMMAND_NAMES, COMMANDS, CYCLE_FIELDS,
-                            N_COMMANDS, OUTPUT_NAMES, OUTPUTS, SAMPLE_DT_S, SENSOR_NAMES,
-                            SENSORS, STATES)
-
-SAMPLE_NS = int(round(SAMPLE_DT_S * 1e9))  # 100000 ns
+from ..core.channels import (COMMAND_NAMES, COMMANDS, CYCLE_FIELDS, N_COMMANDS, OUTPUT_NAMES,
+                             FLOW_CHANNELS, FLOW_SOURCES, OUTPUTS, PRESSURE_SENSORS, SAMPLE_DT_S,
+                             SAMPLE_NS, SENSOR_FRAME, SENSOR_INDEX, SENSOR_NAMES, SENSOR_OUTPUT)
+from ..core.protocol import (CommandBatch, Event, Guard, MessageError, Request,  # noqa: F401
+                             check_event)
 
 # --- topics -------------------------------------------------------------------------------
 
@@ -100,13 +103,8 @@ class Topic:
     doc: str
 
 
-# The sensors with a FluidPressure topic and a column in `pressures` (the buffer tank's sensor
-# is read by the controller through sample_hold and recorded in `state`).
-PRESSURE_SENSORS = ("combustion", "compression", "reservoir")
-_SENSOR_OUTPUT = {s[0]: s[1] for s in SENSORS}
-PRESSURE_CHANNELS = ("t_s",) + tuple(_SENSOR_OUTPUT[s] for s in PRESSURE_SENSORS)
-_SENSOR_INDEX = {s: i for i, s in enumerate(SENSOR_NAMES)}
-SENSOR_FRAME = {s[0]: s[3] for s in SENSORS}
+# The sensors with a FluidPressure topic and a row in `pressures`: channels.PRESSURE_SENSORS.
+PRESSURE_CHANNELS = ("t_s",) + tuple(SENSOR_OUTPUT[s] for s in PRESSURE_SENSORS)
 
 TOPICS: tuple[Topic, ...] = (
     Topic("pressures", FLOAT64_MULTI_ARRAY, "plant", "data",
@@ -141,9 +139,6 @@ QOS = {
 
 # --- the state channels -------------------------------------------------------------------
 
-# mass accumulators of the integrated state -> period-mean mass flows
-FLOW_SOURCES = tuple((n, d) for n, d in STATES if n.startswith("acc_m_") and n.endswith("_kg"))
-FLOW_CHANNELS = tuple("mdot_" + n[len("acc_m_"):-len("_kg")] + "_kg_s" for n, _ in FLOW_SOURCES)
 STATE_CHANNELS = (("t_s",) + OUTPUT_NAMES + COMMAND_NAMES + ("p_buf_measured_pa",)
                   + FLOW_CHANNELS)
 STATE_INDEX = {n: i for i, n in enumerate(STATE_CHANNELS)}
@@ -157,10 +152,6 @@ STATE_DOC = (
 )
 SAMPLE_HOLD_FIELDS = ("t_from_s", "t_until_s", "t_last_s", "p_comb_pa", "p_comp_pa",
                       "p_res_pa", "p_buf_pa")
-
-
-class MessageError(ValueError):
-    """A message is malformed (wrong layout, sizes, non-finite or out-of-range values)."""
 
 
 # --- backends -----------------------------------------------------------------------------
@@ -297,7 +288,7 @@ def _matrix_from(msg, label0: str | None, label1: str = "sample",
 
 def pressure_rows(t_s: np.ndarray, measured: np.ndarray) -> np.ndarray:
     """(4, n) rows of the pressures message from sample times and the (n, 4) sensor block."""
-    cols = [_SENSOR_INDEX[s] for s in PRESSURE_SENSORS]
+    cols = [SENSOR_INDEX[s] for s in PRESSURE_SENSORS]
     return np.vstack([t_s, measured[:, cols].T])
 
 
@@ -333,7 +324,7 @@ def state_rows(t_s, true, commands, measured, flows) -> np.ndarray:
     n = true.shape[0]
     fl = np.broadcast_to(np.asarray(flows, dtype=np.float64), (n, len(FLOW_CHANNELS)))
     return np.vstack([t_s[None, :], true.T, commands.T,
-                      measured[:, _SENSOR_INDEX["buffer"]][None, :], fl.T])
+                      measured[:, SENSOR_INDEX["buffer"]][None, :], fl.T])
 
 
 def encode_state(B: MsgBackend, rows: np.ndarray):
@@ -376,40 +367,6 @@ def decode_cycle(msg) -> dict:
 
 # --- commands -----------------------------------------------------------------------------
 
-Event = tuple[int, str, float]
-Guard = tuple[int, str, float, float]   # (boundary sample, sensor, lo, hi)
-
-
-@dataclass(frozen=True)
-class CommandBatch:
-    """Decoded `commands`.
-
-    `events`: every command in [k_from, k_until), unconditionally, in time order.
-    Look-ahead (k_spec > k_until): `spec_events` in [k_until, k_spec), valid period by period:
-    the part from a boundary k on holds only if, for every guard (k, sensor, lo, hi) at that
-    boundary, the sensor's reading at sample k - 1 lies in [lo, hi].
-    """
-    k_from: int
-    k_until: int
-    events: tuple[Event, ...]
-    k_spec: int | None = None
-    spec_events: tuple[Event, ...] = ()
-    guards: tuple[Guard, ...] = ()
-
-    @property
-    def k_end(self) -> int:
-        return self.k_spec if self.k_spec is not None else self.k_until
-
-
-def check_event(channel: str, value: float) -> None:
-    """The plant's value rules (core `check_command`), checked before anything is applied."""
-    from .core.model import CommandError, check_command
-    try:
-        check_command(channel, value)
-    except CommandError as exc:
-        raise MessageError(str(exc)) from None
-
-
 COMMAND_FIELDS_LABEL = "t_s,kind,a,b"
 
 
@@ -418,7 +375,7 @@ def encode_commands(B: MsgBackend, k_from: int, k_until: int, events: Iterable[E
                     guards: Iterable[Guard] = ()):
     rows = [(k * SAMPLE_DT_S, float(COMMAND_NAMES.index(ch)), float(v), 0.0)
             for k, ch, v in list(events) + list(spec_events)]
-    rows += [(k * SAMPLE_DT_S, float(-1 - _SENSOR_INDEX[s]), float(lo), float(hi))
+    rows += [(k * SAMPLE_DT_S, float(-1 - SENSOR_INDEX[s]), float(lo), float(hi))
              for k, s, lo, hi in guards]
     rows.sort(key=lambda r: (r[0], r[1] >= 0))   # by time; a boundary's guards first (stable)
     arr = np.array(rows, dtype=np.float64).reshape(len(rows), 4)
@@ -480,17 +437,6 @@ def decode_commands(msg) -> CommandBatch:
 SAMPLE_HOLD_LABEL = "field:" + ",".join(SAMPLE_HOLD_FIELDS)
 
 
-@dataclass(frozen=True)
-class Request:
-    """Decoded `sample_hold`: the plant needs commands for [k_from, k_until)."""
-    k_from: int
-    k_until: int
-    measured: tuple[float, ...] | None   # the 4 sensors (SENSOR_NAMES) at k_from - 1
-
-    def sensor(self, name: str) -> float | None:
-        return None if self.measured is None else self.measured[_SENSOR_INDEX[name]]
-
-
 def encode_sample_hold(B: MsgBackend, k_from: int, k_until: int, measured) -> Any:
     if measured is None:
         last = [math.nan] * (1 + len(SENSOR_NAMES))
@@ -519,16 +465,13 @@ def decode_sample_hold(msg) -> Request:
 
 # --- inputs from the robot ----------------------------------------------------------------
 
-def decode_draw(msg, max_kg_s: float = 1.0) -> float:
-    """The draw of a reservoir/draw message, kg/s, or MessageError (NaN, negative, too large)."""
-    v = float(msg.data)
-    if not math.isfinite(v):
-        raise MessageError(f"reservoir/draw {v} is not finite")
-    if v < 0.0:
-        raise MessageError(f"reservoir/draw {v} kg/s is negative")
-    if v > max_kg_s:
-        raise MessageError(f"reservoir/draw {v} kg/s exceeds {max_kg_s} kg/s")
-    return v
+def decode_draw(msg) -> float:
+    """The draw of a reservoir/draw message, kg/s (its value rules are the command rules,
+    applied once, where the plant schedules it: lockstep.PlantLogic.push_draw)."""
+    try:
+        return float(msg.data)
+    except (TypeError, ValueError):
+        raise MessageError(f"reservoir/draw: {msg.data!r} is not a number") from None
 
 
 def encode_float(B: MsgBackend, value: float):

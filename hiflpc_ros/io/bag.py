@@ -3,7 +3,8 @@
 Layout as `ros2 bag record -s mcap -o DIR` writes it: a directory DIR holding `metadata.yaml`
 and `DIR_0.mcap` (MCAP with ros2msg schemas, CDR messages, the rosbag2 metadata record).
 Used by the recorder node (raw CDR bytes as received), by `hiflpc simulate --bag` (messages
-built by `ros_io` with the rosbags backend and serialised here) and by `hiflpc export`.
+built by `codec` with the rosbags backend and serialised here, see lockstep.bagsink) and by
+`hiflpc export`.
 """
 from __future__ import annotations
 
@@ -16,8 +17,9 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
-from . import ros_io
-from .core.channels import COMMAND_NAMES, CSV_COLUMNS, SAMPLE_DT_S
+from ..core.channels import COMMAND_NAMES, CSV_COLUMNS, SAMPLE_DT_S
+from . import codec
+from .files import AtomicFile, write_csv_header, write_csv_rows
 
 
 class BagError(Exception):
@@ -27,12 +29,12 @@ class BagError(Exception):
 # --- writing --------------------------------------------------------------------------------
 
 def _qos_profiles(kind: str | None):
-    """rosbags Qos of a ros_io.QOS kind (the offered_qos_profiles of the topic's metadata)."""
+    """rosbags Qos of a codec.QOS kind (the offered_qos_profiles of the topic's metadata)."""
     from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
                                     QosReliability, QosTime)
-    if kind is None or kind not in ros_io.QOS:
+    if kind is None or kind not in codec.QOS:
         return []
-    q = ros_io.QOS[kind]
+    q = codec.QOS[kind]
     inf = QosTime(9223372036, 854775807)  # rmw's "infinite" duration
     return [Qos(QosHistory.KEEP_LAST if q["history"] == "keep_last" else QosHistory.KEEP_ALL,
                 q["depth"],
@@ -75,7 +77,7 @@ class BagWriter:
         if self.path.exists():
             raise BagError(f"{self.path}: exists already (a bag is never overwritten)")
         writer_cls, plugin = _writer_class()
-        self._ts = ros_io.typestore()
+        self._ts = codec.typestore()
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._w = writer_cls(self.path, version=9, storage_plugin=plugin.MCAP)
@@ -151,91 +153,6 @@ class AtomicBag(BagWriter):
         shutil.rmtree(self._tmpdir, ignore_errors=True)
 
 
-# --- the plant's and the controller's messages, written without a graph --------------------
-
-class PlantBagSink:
-    """Writes what the plant and the controller would publish for each lockstep period.
-
-    Fed with `lockstep.Step`s (and the period's commands), this gives the same topics and
-    messages as a recorded graph run; log times are the simulated publication times.
-    """
-
-    def __init__(self, bag: BagWriter, cfg, namespace: str = ""):
-        self.bag = bag
-        self.B = ros_io.rosbags_backend()
-        self.ns = "/" + namespace.strip("/") + "/" if namespace.strip("/") else "/"
-        self.noise = {s: cfg[f"sensors.{s}_noise_pa"] for s in ros_io.PRESSURE_SENSORS}
-        self.conn = {t.name: bag.add_topic(self.full(t.name), t.msgtype, t.qos)
-                     for t in ros_io.TOPICS if t.publisher in ("plant", "controller")
-                     and t.name != "plant_status"}
-
-    def full(self, name: str) -> str:
-        return name if name.startswith("/") else self.ns + name
-
-    def _w(self, topic: str, k: int, msg) -> None:
-        self.bag.write(self.conn[topic], k * ros_io.SAMPLE_NS, msg)
-
-    def request(self, k_from: int, k_until: int, measured) -> None:
-        self._w("sample_hold", k_from, ros_io.encode_sample_hold(self.B, k_from, k_until, measured))
-
-    def commands(self, k_from: int, k_until: int, events) -> None:
-        self._w("commands", k_from, ros_io.encode_commands(self.B, k_from, k_until, events))
-
-    def batch(self, b) -> None:
-        B, k = self.B, b.k_end
-        self._w("pressures", k, ros_io.encode_pressures(B, b.t_s, b.measured))
-        last = b.measured[-1]
-        for s in ros_io.PRESSURE_SENSORS:
-            v = last[ros_io._SENSOR_INDEX[s]]
-            self._w(f"{s}/pressure", k,
-                    ros_io.encode_fluid_pressure(B, s, b.k_end - 1, v, self.noise[s]))
-        rows = ros_io.state_rows(b.t_s, b.true, b.commands, b.measured, b.flows)
-        self._w("state", k, ros_io.encode_state(B, rows))
-
-    def clock(self, k: int) -> None:
-        self._w("/clock", k, ros_io.encode_clock(self.B, k))
-
-    def cycle(self, k: int, cycle: dict) -> None:
-        self._w("cycle_report", k, ros_io.encode_cycle(self.B, cycle))
-
-    def step(self, step, next_request) -> None:
-        """One lockstep period: the request for the next one, the batches, the cycles."""
-        if next_request is not None:
-            self.request(*next_request)
-        for b in step.batches:
-            self.batch(b)
-        k_end = step.block.k0 + step.block.n
-        for c in step.cycles:
-            self.cycle(k_end, c)
-        for b in step.batches:
-            self.clock(b.k_end)
-
-
-class RunBagRecorder:
-    """`on_block` for core.runner.run_open_loop (given `sim=`): writes the run's messages as
-    the plant and the controller publish them on the graph (`hiflpc simulate --bag`)."""
-
-    def __init__(self, bag: BagWriter, cfg, sim, end_k: int, batch_samples: int = 100):
-        from .lockstep import PlantOutputs, accumulators
-        self._acc = accumulators
-        self.sink = PlantBagSink(bag, cfg)
-        self.sim = sim
-        self.end_k = int(end_k)
-        self.outputs = PlantOutputs(cfg, batch_samples, accumulators(sim), sim.k)
-        self.sink.request(sim.next_sample, min(sim.period_end(), self.end_k), None)
-
-    def __call__(self, block, events) -> None:
-        k_from, k_until = block.k0, block.k0 + block.n
-        self.sink.commands(k_from, k_until, events)
-        final = k_until >= self.end_k
-        step = self.outputs.feed(block, self._acc(self.sim), self.sim.k, final)
-        nxt = None
-        if not final:
-            nxt = (k_until, min(self.sim.period_end(), self.end_k),
-                   tuple(float(x) for x in block.measured[-1]))
-        self.sink.step(step, nxt)
-
-
 # --- reading --------------------------------------------------------------------------------
 
 def _open_reader(path: Path):
@@ -274,7 +191,7 @@ def read_messages(path: str | os.PathLike, topics: Sequence[str] | None = None
     """(topic, log time ns, deserialised rosbags message) in log-time order."""
     path = Path(path)
     reader = _open_reader(path)
-    ts = ros_io.typestore()
+    ts = codec.typestore()
     try:
         conns = [c for c in reader.connections if topics is None or c.topic in topics]
         try:
@@ -337,24 +254,24 @@ def bag_samples(path: str | os.PathLike, namespace: str | None = None) -> dict[s
     (the state's t_s is dropped), over the span both topics cover."""
     path = Path(path)
     topics = bag_topics(path)
-    t_p = _pick(topics, "pressures", ros_io.FLOAT64_MULTI_ARRAY, namespace)
-    t_s = _pick(topics, "state", ros_io.FLOAT64_MULTI_ARRAY, namespace)
+    t_p = _pick(topics, "pressures", codec.FLOAT64_MULTI_ARRAY, namespace)
+    t_s = _pick(topics, "state", codec.FLOAT64_MULTI_ARRAY, namespace)
     pb, sb, names = [], [], None
     for topic, _, msg in read_messages(path, [t_p, t_s]):
         try:
             if topic == t_p:
-                rows = ros_io.decode_pressures(msg)
+                rows = codec.decode_pressures(msg)
                 if rows.shape[0]:
                     pb.append((_k0(rows[:, 0], "pressures", path), rows))
             else:
-                nm, rows = ros_io.decode_state(msg)
+                nm, rows = codec.decode_state(msg)
                 if names is None:
                     names = nm
                 elif nm != names:
                     raise BagError(f"{path}: the state channels change within the bag")
                 if rows.shape[0]:
                     sb.append((_k0(rows[:, 0], "state", path), rows))
-        except ros_io.MessageError as exc:
+        except codec.MessageError as exc:
             raise BagError(f"{path}: {topic}: {exc}") from None
     kp, P = _assemble(pb, "pressures", path)
     ks, S = _assemble(sb, "state", path)
@@ -362,7 +279,7 @@ def bag_samples(path: str | os.PathLike, namespace: str | None = None) -> dict[s
     if b <= a:
         raise BagError(f"{path}: the pressures and state messages cover no common samples")
     P, S = P[a - kp:b - kp], S[a - ks:b - ks]
-    cols = {n: P[:, i] for i, n in enumerate(ros_io.PRESSURE_CHANNELS)}
+    cols = {n: P[:, i] for i, n in enumerate(codec.PRESSURE_CHANNELS)}
     for i, n in enumerate(names):
         if n != "t_s":
             cols[n] = S[:, i]
@@ -373,7 +290,7 @@ def csv_columns_from(cols: dict[str, np.ndarray]) -> np.ndarray:
     """The simulate CSV's columns (channels.CSV_COLUMNS) from bag_samples() columns."""
     out = []
     for c in CSV_COLUMNS:
-        if c in ros_io.PRESSURE_CHANNELS:
+        if c in codec.PRESSURE_CHANNELS:
             out.append(cols[c])
         elif c == "p_buf_pa":
             out.append(cols["p_buf_measured_pa"])
@@ -387,14 +304,8 @@ def csv_columns_from(cols: dict[str, np.ndarray]) -> np.ndarray:
 def export_csv(bag: str | os.PathLike, out: str | os.PathLike,
                namespace: str | None = None) -> int:
     """Write the simulate CSV of a bag; returns the number of rows."""
-    from .commands.simulate import CSV_FMT, _Atomic
     rows = csv_columns_from(bag_samples(bag, namespace))
-    f = _Atomic(str(out))
-    try:
-        f.fh.write(",".join(CSV_COLUMNS) + "\n")
-        np.savetxt(f.fh, rows, fmt=CSV_FMT, delimiter=",")
-        f.commit()
-    except BaseException:
-        f.abort()
-        raise
+    with AtomicFile(out) as f:
+        write_csv_header(f.fh)
+        write_csv_rows(f.fh, rows)
     return rows.shape[0]

@@ -3,7 +3,7 @@ timed as a whole process (start-up, CSV reading, every candidate fitted, JSON wr
 warm-up that fills numba's on-disk cache. `make bench` calls `run()`; the target is 2 minutes on
 this 2-core machine.
 
-    python -m hiflpc_ros.diagnosis.bench
+    python -m hiflpc_ros.tools.bench_diagnosis
 """
 from __future__ import annotations
 
@@ -22,8 +22,8 @@ def _hiflpc() -> list[str]:
 
 def run(cycles: int = 16, target_s: float = 120.0) -> dict:
     from ..core.config import load_config
-    from . import effects as fx
-    from . import synth
+    from ..diagnosis import effects as fx
+    from ..diagnosis import synth
     cfg = load_config()
     with tempfile.TemporaryDirectory() as d:
         csv = Path(d) / "run.csv"

@@ -1,7 +1,7 @@
 """Calibration of the default config against the prototype's measured run (seed ch. 6).
 
-    python -m hiflpc_ros.calibration            # the current config's figures vs the seed's
-    python -m hiflpc_ros.calibration --fit      # re-fit the tuned parameters (Nelder-Mead)
+    python -m hiflpc_ros.tools.calibration            # the current config's figures vs the seed's
+    python -m hiflpc_ros.tools.calibration --fit      # re-fit the tuned parameters (Nelder-Mead)
 
 The run: 4 Hz open loop, 14 cycles from a 542 kPa reservoir. The targets are the seed's
 measured figures; the objective weighs each by its accepted tolerance (issue 2's table). The
@@ -15,8 +15,8 @@ import sys
 
 import numpy as np
 
-from .core.config import load_config
-from .core.runner import run_open_loop
+from ..core.config import load_config
+from ..core.runner import run_open_loop
 
 # seed figure: (value, tolerance used as the objective's scale)
 TARGETS = {

@@ -4,7 +4,7 @@
 hiflpc_ros.nodes.<name>`, or installed executables) with `--ros-args` parameters, logs each to
 a file and stops them by SIGINT (then SIGKILL) by pid. `Listener` is an rclpy node that
 subscribes to the plant's topics and checks what it hears (sample continuity, clock, cycle
-reports, receipt latency). Used by `hiflpc demo`, `hiflpc_ros.nodes.bench_graph` and the
+reports, receipt latency). Used by `hiflpc demo`, `hiflpc_ros.tools.bench_graph` and the
 graph tests; ros2 launch is not available from PyPI.
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from .. import ros_io
+from ..io import codec
 from ..core.channels import SAMPLE_DT_S
 
 
@@ -148,14 +148,14 @@ class Listener:
         import rclpy
         from rclpy.node import Node
 
-        from .common import LeanSpinner, make_executor, topic_qos
+        from ..nodes.common import LeanSpinner, make_executor, topic_qos
         if not rclpy.ok():
             rclpy.init(args=[])
             self._own_init = True
         else:
             self._own_init = False
         self.node = Node(name, namespace=namespace or "")
-        self.B = ros_io.rclpy_backend()
+        self.B = codec.rclpy_backend()
         self.keep_samples, self.keep_state = keep_samples, keep_state
         self.samples: list[np.ndarray] = []
         self.state: list[tuple[tuple[str, ...], np.ndarray]] = []
@@ -175,12 +175,12 @@ class Listener:
         self.on_cycle: Callable[[dict], None] | None = None
         subs = []
         want = topics or ("pressures", "/clock", "cycle_report", "plant_status", "state",
-                          *(f"{s}/pressure" for s in ros_io.PRESSURE_SENSORS))
+                          *(f"{s}/pressure" for s in codec.PRESSURE_SENSORS))
 
         def sub(topic, cb, raw=False):
             q = topic_qos(topic)
             q.depth = max(q.depth, depth)
-            s = self.node.create_subscription(self.B[ros_io.TOPIC[topic].msgtype], topic, cb, q,
+            s = self.node.create_subscription(self.B[codec.TOPIC[topic].msgtype], topic, cb, q,
                                               raw=raw)
             subs.append((s, cb))
         for t in want:
@@ -206,7 +206,7 @@ class Listener:
 
     # callbacks -----------------------------------------------------------------------------
     def _on_pressures(self, msg) -> None:
-        rows = ros_io.decode_pressures(msg)
+        rows = codec.decode_pressures(msg)
         now = time.monotonic_ns()
         k = np.rint(rows[:, 0] / SAMPLE_DT_S).astype(np.int64)
         if self.k_first is None:
@@ -227,14 +227,14 @@ class Listener:
 
     def _on_state(self, msg) -> None:
         if self.keep_state:
-            self.state.append(ros_io.decode_state(msg))
+            self.state.append(codec.decode_state(msg))
 
     def _on_clock(self, msg) -> None:
-        self.clock_ns.append(ros_io.stamp_to_ns(msg.clock))
+        self.clock_ns.append(codec.stamp_to_ns(msg.clock))
         self.samples_at_clock.append(self.n_samples)
 
     def _on_cycle(self, msg) -> None:
-        c = ros_io.decode_cycle(msg)
+        c = codec.decode_cycle(msg)
         self.cycles.append(c)
         if self.on_cycle is not None:
             self.on_cycle(c)
@@ -244,7 +244,7 @@ class Listener:
 
     def _on_fluid(self, sensor: str, msg) -> None:
         self.fluid.setdefault(sensor, []).append(
-            (ros_io.stamp_to_ns(msg.header.stamp), msg.header.frame_id, msg.fluid_pressure,
+            (codec.stamp_to_ns(msg.header.stamp), msg.header.frame_id, msg.fluid_pressure,
              msg.variance))
 
     def _on_commands(self, msg) -> None:
@@ -253,9 +253,9 @@ class Listener:
     # use -------------------------------------------------------------------------------------
     def publisher(self, topic: str):
         if topic not in self.publishers:
-            from .common import topic_qos
+            from ..nodes.common import topic_qos
             self.publishers[topic] = self.node.create_publisher(
-                self.B[ros_io.TOPIC[topic].msgtype], topic, topic_qos(topic))
+                self.B[codec.TOPIC[topic].msgtype], topic, topic_qos(topic))
         return self.publishers[topic]
 
     def spin_until(self, pred: Callable[[], bool], timeout: float) -> bool:

@@ -3,7 +3,7 @@
 Core: `hiflpc simulate --cycles 400 --summary S.json` (100 s simulated, every 10 kHz sample
 produced) timed from process start to exit, after one warm-up run that fills numba's cache.
 The ROS graph's figures (fast mode with the recorder, realtime batch latency) come from
-`hiflpc_ros.nodes.bench_graph` when the nodes are installed. Prints simulated seconds per wall
+`hiflpc_ros.tools.bench_graph` when the nodes are installed. Prints simulated seconds per wall
 second; asserts nothing (speed is measured, never a test).
 """
 from __future__ import annotations
@@ -49,13 +49,13 @@ def main() -> int:
           f"{core['in_process_wall_s']:.2f} s; solver {core['solver']}")
     results = {"core": core}
     try:
-        from .nodes import bench_graph
+        from . import bench_graph
     except ImportError as exc:
         print(f"graph: not measured ({exc})")
     else:
         results["graph"] = bench_graph.run()
     try:
-        from .diagnosis import bench as bench_diagnosis
+        from . import bench_diagnosis
     except ImportError as exc:
         print(f"diagnose: not measured ({exc})")
     else:
