@@ -32,10 +32,9 @@ from ..io import codec
 from ..core.channels import PRESSURE_SENSORS, SAMPLE_DT_S, sample_index
 from ..core.config import ConfigError, load_config
 from ..lockstep import PlantLogic, plant_keys, plant_restart_only, sensor_noise, step_messages
+from ..lockstep.pacer import MODES, Pacer
 from .common import (LeanSpinner, StartupError, accept, check_overrides, declare,
                      declare_config, describe, log_refusals, refuse, run_main, topic_qos)
-
-MODES = ("fast", "realtime")
 
 
 class PlantNode(Node):
@@ -93,10 +92,7 @@ class PlantNode(Node):
         self.started = False
         self._ready_since = None
         self.done = False
-        self.queue: deque = deque()     # (due sample, publish thunk) in due order
-        self.anchor: float | None = None  # realtime: monotonic time of sample 0
-        self.anchor_unix_ns: int | None = None
-        self.anchor_monotonic_ns: int | None = None
+        self.pacer = Pacer(self.mode, self.logic.sim.period)  # (due sample, publish thunk)
         self.last_request = None        # (k_from, k_until, measured) last sent
         self.last_request_wall = 0.0
         self.last_status_wall = 0.0
@@ -126,7 +122,7 @@ class PlantNode(Node):
                 if self.t_first is None:
                     self.t_first = time.monotonic()
                     self.t_first_unix_ns = time.time_ns()
-                if self.anchor is None and self.mode == "realtime":
+                if self.pacer.anchor is None and self.mode == "realtime":
                     self._anchor(0)
             else:
                 self.counts["repeats"] += 1
@@ -166,7 +162,7 @@ class PlantNode(Node):
             self.logic.batch_samples = int(other["batch_samples"])
         if "mode" in other and other["mode"] != self.mode:
             self.mode = other["mode"]
-            self.anchor = None
+            self.pacer.set_mode(self.mode)
             if self.mode == "realtime" and self.started:
                 self._anchor(self.published_k)
         if "request_timeout_s" in other:
@@ -177,16 +173,9 @@ class PlantNode(Node):
 
     # --- the loop -------------------------------------------------------------------------------
     def _anchor(self, k: int) -> None:
-        """Realtime: sample k is due now. Pacing uses CLOCK_MONOTONIC (system-wide, so other
-        processes on the host can compare); the wall-clock anchor is for information."""
-        now = time.monotonic()
-        self.anchor = now - k * SAMPLE_DT_S
-        self.anchor_monotonic_ns = int(self.anchor * 1e9)
-        self.anchor_unix_ns = time.time_ns() - int(k * SAMPLE_DT_S * 1e9)
+        """Realtime: sample k is due now (lockstep.pacer: CLOCK_MONOTONIC)."""
+        self.pacer.anchor_at(k)
         self.publish_status()
-
-    def _due(self, k: int) -> float:
-        return self.anchor + k * SAMPLE_DT_S
 
     def _send_request(self, repeat: bool = False) -> None:
         k_from, k_until = self.logic.request()
@@ -214,7 +203,7 @@ class PlantNode(Node):
 
     def work(self) -> float | None:
         """Integrate and publish what is allowed now; the seconds to wait for more."""
-        if time.monotonic() - self.last_status_wall >= 1.0 and not self._due_soon():
+        if time.monotonic() - self.last_status_wall >= 1.0 and not self.pacer.due_soon():
             self.publish_status()
         if not self.started:
             if not self.ready():
@@ -226,19 +215,14 @@ class PlantNode(Node):
             self.started = True
             self._send_request()
         self._publish_due()
-        while self.logic.can_step() and (self.mode == "fast" or self._integrate_now()):
+        while self.logic.can_step() and self.pacer.may_integrate(self.logic.request()[0]):
             self._step()
             self._publish_due()
-        if self.logic.finished and not self.queue:
+        if self.logic.finished and not self.pacer.queue:
             self.done = True
             return 0.0
-        if self.queue:
-            wait = self._due(self.queue[0][0]) - time.monotonic()
-            if self.anchor is not None and self.logic.can_step():
-                k, _ = self.logic.request()
-                wait = min(wait, self._due(k) - 1.5 * self.logic.sim.period * SAMPLE_DT_S
-                           - time.monotonic())
-            return max(0.0, wait)
+        if self.pacer.queue:
+            return self.pacer.wait_s(self.logic.request()[0] if self.logic.can_step() else None)
         timeout = self.request_timeout if self.t_first is not None else min(
             0.2, self.request_timeout)  # the very first request may race discovery
         wait = self.last_request_wall + timeout - time.monotonic()
@@ -251,56 +235,37 @@ class PlantNode(Node):
             wait = timeout
         return wait
 
-    def _due_soon(self) -> bool:
-        """Realtime: a batch falls due within 2 ms (status and such can wait)."""
-        return (self.anchor is not None and self.mode == "realtime" and bool(self.queue)
-                and self._due(self.queue[0][0]) - time.monotonic() < 0.002)
-
     def _publish_due(self) -> None:
-        if self.mode == "fast" or self.anchor is None:
-            while self.queue:
-                self.queue.popleft()[1]()
-        else:
-            while self.queue and self._due(self.queue[0][0]) <= time.monotonic():
-                self.queue.popleft()[1]()
-
-    def _integrate_now(self) -> bool:
-        """Realtime: integrate a period at most 1.5 periods ahead of wall time (so that a
-        reservoir draw takes effect promptly), but early enough to publish it on time."""
-        if self.anchor is None:
-            return True
-        k, _ = self.logic.request()
-        return self._due(k) - time.monotonic() <= 1.5 * self.logic.sim.period * SAMPLE_DT_S
+        for publish in self.pacer.pop_due():
+            publish()
 
     def _step(self) -> None:
         t0 = time.perf_counter()
         block = self.logic.integrate()
         self.busy["integrate"] += time.perf_counter() - t0
-        rt = self.mode == "realtime" and self.anchor is not None
+        rt = self.pacer.paced
         k_end = block.k0 + block.n
-        if rt and time.monotonic() > self._due(k_end) + 0.005:
+        if rt and self.pacer.late_s(k_end) > 0.005:
             self.get_logger().warning(
                 f"controller lags: the samples up to t = {k_end * SAMPLE_DT_S:.4f} s are "
-                f"{1e3 * (time.monotonic() - self._due(k_end)):.1f} ms late",
-                throttle_duration_sec=2.0)
-        q = self.queue
+                f"{1e3 * self.pacer.late_s(k_end):.1f} ms late", throttle_duration_sec=2.0)
         if not self.logic.finished and not self.logic.can_step():
             if rt:
-                q.append((k_end, self._send_request))
+                self.pacer.push(k_end, self._send_request)
             else:  # at once: the controller plans while the batch is published
                 self._send_request()
         t1 = time.perf_counter()
         step = self.logic.outputs_of(block)
         for k_due, topic, msg in step_messages(self.B, step, self.noise):
-            q.append((k_due, lambda t=topic, m=msg, k=k_due: self._publish(t, m, k)))
+            self.pacer.push(k_due, lambda t=topic, m=msg, k=k_due: self._publish(t, m, k))
         self.busy["outputs"] += time.perf_counter() - t1
 
     def _publish(self, topic: str, msg, k_due: int) -> None:
         t0 = time.perf_counter()
         self.pubs[topic].publish(msg)
         if topic == "pressures":
-            if self.anchor is not None and self.mode == "realtime":
-                self.latency_ms.append(1e3 * (time.monotonic() - self._due(k_due)))
+            if self.pacer.paced:
+                self.latency_ms.append(1e3 * self.pacer.late_s(k_due))
             self.published_k = k_due
         self.busy["publish"] += time.perf_counter() - t0
 
@@ -312,11 +277,12 @@ class PlantNode(Node):
             "samples": self.published_k, "started": self.started,
             "finished": self.logic.finished,
             "holds_commands_until_s": self.logic.horizon * SAMPLE_DT_S,
-            "anchor_unix_ns": self.anchor_unix_ns if self.mode == "realtime" else None,
-            "anchor_monotonic_ns": self.anchor_monotonic_ns if self.mode == "realtime" else None,
+            "anchor_unix_ns": self.pacer.anchor_unix_ns if self.mode == "realtime" else None,
+            "anchor_monotonic_ns": (self.pacer.anchor_monotonic_ns if self.mode == "realtime"
+                                    else None),
             "first_commands_unix_ns": self.t_first_unix_ns,
-            "lag_s": (max(0.0, time.monotonic() - self._due(self.published_k))
-                      if self.anchor is not None and self.mode == "realtime" else None),
+            "lag_s": (max(0.0, self.pacer.late_s(self.published_k)) if self.pacer.paced
+                      else None),
             "publish_latency_ms": None if lat is None else {
                 "n": int(lat.size), "p50": float(np.percentile(lat, 50)),
                 "p99": float(np.percentile(lat, 99)), "max": float(lat.max())},
