@@ -48,11 +48,12 @@ def _remove_old_bag(path: Path) -> None:
 
 def graph_run(cfg, cycles: int, out: Path, timeout: float) -> tuple[list[dict], dict]:
     """plant + controller + recorder as processes; the cycles heard on cycle_report."""
+    from ..core.channels import SAMPLE_DT_S
     from ..core.controller import CycleTiming
     from ..tools.launcher import Graph, Listener
     from ..core.plots import cycle_table
 
-    end_s = cycles * CycleTiming.from_config(cfg).period * 1e-4
+    end_s = cycles * CycleTiming.from_config(cfg).period * SAMPLE_DT_S
     bag = out / "demo_bag"
     _remove_old_bag(bag)
     env = dict(os.environ)

@@ -18,11 +18,12 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
+    from ..core.channels import SAMPLE_DT_S
     from ..io.bag import BagError, export_csv
     try:
         n = export_csv(args.bag, args.out, args.namespace)
     except BagError as exc:
         print(f"hiflpc export: {exc}", file=sys.stderr)
         return 2
-    print(f"{n} samples ({n * 1e-4:.4f} s) from {args.bag} -> {args.out}")
+    print(f"{n} samples ({n * SAMPLE_DT_S:.4f} s) from {args.bag} -> {args.out}")
     return 0

@@ -50,18 +50,18 @@ class RunData:
         return self.measured[:, SENSOR_INDEX[name]]
 
 
-def load_csv(path: str | os.PathLike) -> RunData:
-    """Read a run in the `hiflpc simulate --out` format (extra columns are ignored, except the
-    optional `buf_valve` and `draw_kg_s`, which are used when present)."""
-    path = str(path)
+def _read_lines(path: str) -> list[str]:
     try:
         with open(path, encoding="utf-8", newline="") as fh:
-            text = fh.read()
+            return fh.read().splitlines()
     except OSError as exc:
         raise DataError(f"{path}: cannot read: {exc.strerror}") from None
     except UnicodeDecodeError:
         raise DataError(f"{path}: not a text CSV file (undecodable bytes)") from None
-    lines = text.splitlines()
+
+
+def _header(path: str, lines: list[str]) -> tuple[int, list[str]]:
+    """(line index of the header, its column names); DataError if a column is missing."""
     first = next((i for i, ln in enumerate(lines) if ln.strip()), None)
     if first is None:
         raise DataError(f"{path}: empty file (expected a header line: {','.join(CSV_COLUMNS)})")
@@ -73,11 +73,13 @@ def load_csv(path: str | os.PathLike) -> RunData:
     dup = sorted({h for h in header if header.count(h) > 1})
     if dup:
         raise DataError(f"{path}: line {first + 1}: duplicate column {dup[0]!r}")
-    wanted = list(CSV_COLUMNS) + [c for c in OPTIONAL_COLUMNS if c in header]
-    idx = [header.index(c) for c in wanted]
-    nf = len(header)
-    rows = []
-    line_no = []
+    return first, header
+
+
+def _rows(path: str, lines: list[str], first: int, nf: int, wanted: list[str],
+          idx: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """The wanted columns of every data line as floats, and each row's line number."""
+    rows, line_no = [], []
     for i in range(first + 1, len(lines)):
         ln = lines[i]
         if not ln.strip():
@@ -98,7 +100,11 @@ def load_csv(path: str | os.PathLike) -> RunData:
         line_no.append(i + 1)
     if not rows:
         raise DataError(f"{path}: no samples after the header")
-    a = np.array(rows, dtype=float)
+    return np.array(rows, dtype=float), np.asarray(line_no)
+
+
+def _check_values(path: str, a: np.ndarray, line_no: np.ndarray, wanted: list[str]) -> None:
+    """Finite values, 0/1 command levels, draws in [0, 1] kg/s, samples 1e-4 s apart."""
     bad = ~np.isfinite(a)
     if bad.any():
         r, c = np.argwhere(bad)[0]
@@ -115,21 +121,27 @@ def load_csv(path: str | os.PathLike) -> RunData:
         if nb.size:
             r = int(nb[0])
             raise DataError(f"{path}: line {line_no[r]}: column 'draw_kg_s': {a[r, j]:g} is not in [0, 1]")
-    line_no = np.asarray(line_no)
     t = a[:, 0]
-    d = np.diff(t)
-    bad = np.flatnonzero(np.abs(d - SAMPLE_DT_S) > 0.25 * SAMPLE_DT_S)
+    bad = np.flatnonzero(np.abs(np.diff(t) - SAMPLE_DT_S) > 0.25 * SAMPLE_DT_S)
     if bad.size:
         i = int(bad[0]) + 1
         raise DataError(f"{path}: line {line_no[i]}: t_s = {t[i]:.6g} s follows {t[i - 1]:.6g} s; "
                         f"samples must be {SAMPLE_DT_S:g} s apart (10 kHz, no gaps)")
+
+
+def load_csv(path: str | os.PathLike) -> RunData:
+    """Read a run in the `hiflpc simulate --out` format (extra columns are ignored, except the
+    optional `buf_valve` and `draw_kg_s`, which are used when present)."""
+    path = str(path)
+    lines = _read_lines(path)
+    first, header = _header(path, lines)
+    wanted = list(CSV_COLUMNS) + [c for c in OPTIONAL_COLUMNS if c in header]
+    a, line_no = _rows(path, lines, first, len(header), wanted, [header.index(c) for c in wanted])
+    _check_values(path, a, line_no, wanted)
     cmds = np.zeros((a.shape[0], N_COMMANDS))
-    for c in COMMAND_COLUMNS:
+    for c in COMMAND_COLUMNS + tuple(c for c in OPTIONAL_COLUMNS if c in wanted):
         cmds[:, C[c]] = a[:, wanted.index(c)]
-    for c in OPTIONAL_COLUMNS:
-        if c in wanted:
-            cmds[:, C[c]] = a[:, wanted.index(c)]
-    return RunData(path, t, np.ascontiguousarray(a[:, 1:5]), cmds,
+    return RunData(path, a[:, 0], np.ascontiguousarray(a[:, 1:5]), cmds,
                    has_buf_valve="buf_valve" in wanted, has_draw="draw_kg_s" in wanted,
                    meta={"format": "csv"})
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.channels import O, SENSOR_NAMES
+from ..core.channels import O, SAMPLE_DT_S, SENSOR_INDEX
 from ..core.config import Config, load_config
 from . import effects as fx
 from .data import DataError, RunData, describe
@@ -38,7 +38,7 @@ EXPLAIN_CONFIDENT = 0.85   # and called confident if it explains >= 85 %,
 MARGIN = 2.0               # the runner-up (another effect or sensor) leaves >= 2x its misfit,
                            # and no cell of its misfit is significant (RESIDUAL_Z x floor)
 RESIDUAL_Z = 2.5
-_GAP_IDX = [SENSOR_NAMES.index(s) for s in GAP_SENSORS]
+_GAP_IDX = [SENSOR_INDEX[s] for s in GAP_SENSORS]
 
 
 @dataclass
@@ -234,27 +234,24 @@ def prepare(run: RunData, cfg: Config | None = None) -> Context:
     gm = GapModel(run.measured, cycles, lab, [(odd, even), (even, odd)])
     cols = np.ascontiguousarray(nominal.measured[:, _GAP_IDX])
     return Context(replay, replay.cfg, nominal.true, nominal.commands,
-                   np.arange(run.n) * 1e-4, cols, gm)
+                   np.arange(run.n) * SAMPLE_DT_S, cols, gm)
 
 
-def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=None,
-             workers: int = 1, keep: bool = False) -> dict:
-    """The diagnosis of `run` as the JSON contract (a dict). keep=True adds '_internal' with
-    the traces the HTML report draws."""
-    t0 = time.perf_counter()
-    ctx = prepare(run, cfg)
-    gm = ctx.gm
-    before = gm.gap_map(ctx.nominal_cols)
+def _where(before: dict) -> dict:
+    """The largest cell of the gap map and every significant one, largest first."""
     ws, wp = locate(before)
-    wv = before["gap"][ws][wp]
     cells = sorted(({"sensor": s, "phase": p, "nrmse": before["gap"][s][p],
                      "z": before["gap"][s][p] / max(before["floor"][s][p], 1e-12)}
                     for s in GAP_SENSORS for p in PHASES if significant(before, s, p)),
                    key=lambda c: -c["nrmse"])
-    where = {"sensor": ws, "phase": wp, "nrmse": wv, "floor": before["floor"][ws][wp],
-             "significant": significant(before, ws, wp), "significant_cells": cells}
-    cands = fx.candidates(effect_ids)
-    show = _progress(progress)
+    return {"sensor": ws, "phase": wp, "nrmse": before["gap"][ws][wp],
+            "floor": before["floor"][ws][wp], "significant": significant(before, ws, wp),
+            "significant_cells": cells}
+
+
+def _fit_all(ctx: Context, cands: list, workers: int, show) -> list[dict]:
+    """Every candidate fitted on both folds; plant candidates (a model run per evaluation) in
+    worker processes when there are several (built-in effects only: plugins live here)."""
     results = []
     show(0, len(cands), "fitting")
     plant = [c for c in cands if c.effect.kind == "plant"]
@@ -279,50 +276,46 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
             results.append(_fit_one(ctx, c))
             done += 1
             show(done, len(cands), c.label)
+    return results
 
-    g0 = before["total"]
-    rows = []
-    for r in results:
-        c, fits, after = r["candidate"], r["fits"], r["after"]
-        ga = after["total"]
-        names = list(fits[0].values)
-        mean = {k: float(np.mean([f.values[k] for f in fits])) for k in names}
-        sig = {}
-        for k in names:
-            ss = [f.sigma[k] for f in fits]
-            sig[k] = None if any(x is None for x in ss) else float(math.sqrt(sum(x * x for x in ss)) / len(ss))
-        row = {"effect": c.effect.id}
-        if c.sensor:
-            row["sensor"] = c.sensor
-        row.update({
-            "kind": c.effect.kind, "label": c.label,
-            "params": mean, "uncertainty": sig,
-            "params_by_fold": [{k: float(v) for k, v in f.values.items()} for f in fits],
-            "gap_before": g0, "gap_after": ga,
-            "shrink": (1.0 - ga / g0) if g0 > 0 else 0.0,
-            "shrink_where": (1.0 - after["gap"][ws][wp] / wv) if wv > 0 else 0.0,
-            "misfit": after["total_misfit"],
-            "explained": (1.0 - after["total_misfit"] / g0) if g0 > 0 else 0.0,
-            "misfit_significant": [f"{s}/{p}" for s in GAP_SENSORS for p in PHASES
-                                   if after["misfit"][s][p] > SIGNIFICANT_MIN
-                                   and after["misfit"][s][p] > RESIDUAL_Z * after["floor"][s][p]],
-            "gap_after_map": after["gap"],
-            "evaluations": r["evaluations"], "wall_s": r["wall_s"],
-            "_after": after, "_cols": r["cols"],
-        })
-        rows.append(row)
-    # best first: least misfit (the signed mean square, so that candidates which both leave
-    # only noise are still ordered by how far below the noise they get), then least gap_after
-    rows.sort(key=lambda r: (r["_after"]["signed_ms"]["misfit"], r["_after"]["signed_ms"]["gap"],
-                             r["label"]))
-    verdict = decide(before, rows)
-    if verdict["effect"] == "none":
-        where = {"sensor": None, "phase": None, "nrmse": wv, "floor": where["floor"],
-                 "significant": False, "significant_cells": [],
-                 "largest": {"sensor": ws, "phase": wp}}
 
+def _candidate_row(r: dict, before: dict, where: dict) -> dict:
+    """One candidate's line of the JSON contract (private `_after`, `_cols` for the caller)."""
+    c, fits, after = r["candidate"], r["fits"], r["after"]
+    g0, ga = before["total"], after["total"]
+    ws, wp, wv = where["sensor"], where["phase"], where["nrmse"]
+    names = list(fits[0].values)
+    mean = {k: float(np.mean([f.values[k] for f in fits])) for k in names}
+    sig = {}
+    for k in names:
+        ss = [f.sigma[k] for f in fits]
+        sig[k] = None if any(x is None for x in ss) else float(math.sqrt(sum(x * x for x in ss)) / len(ss))
+    row = {"effect": c.effect.id}
+    if c.sensor:
+        row["sensor"] = c.sensor
+    row.update({
+        "kind": c.effect.kind, "label": c.label,
+        "params": mean, "uncertainty": sig,
+        "params_by_fold": [{k: float(v) for k, v in f.values.items()} for f in fits],
+        "gap_before": g0, "gap_after": ga,
+        "shrink": (1.0 - ga / g0) if g0 > 0 else 0.0,
+        "shrink_where": (1.0 - after["gap"][ws][wp] / wv) if wv > 0 else 0.0,
+        "misfit": after["total_misfit"],
+        "explained": (1.0 - after["total_misfit"] / g0) if g0 > 0 else 0.0,
+        "misfit_significant": [f"{s}/{p}" for s in GAP_SENSORS for p in PHASES
+                               if after["misfit"][s][p] > SIGNIFICANT_MIN
+                               and after["misfit"][s][p] > RESIDUAL_Z * after["floor"][s][p]],
+        "gap_after_map": after["gap"],
+        "evaluations": r["evaluations"], "wall_s": r["wall_s"],
+        "_after": after, "_cols": r["cols"],
+    })
+    return row
+
+
+def _figures(run: RunData, ctx: Context, best: dict | None) -> dict:
+    """Cycle figures of the data, the nominal model and (held-out cycles) the best fit."""
+    gm = ctx.gm
     crack = cfg_crack(ctx.cfg)
-    best = rows[0] if rows else None
     figs_meas = cycle_figures(run.measured[:, _GAP_IDX], gm.cycles, crack)
     models = {"nominal": cycle_figures(ctx.nominal_cols, gm.cycles, crack)}
     if best is not None:
@@ -331,8 +324,36 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
         for cols, (_, held) in zip(best["_cols"], gm.folds):
             aug += [f for f in cycle_figures(cols, gm.cycles, crack) if f["cycle"] in held]
         models["augmented"] = aug
-    figures = compare_figures(figs_meas, models, gm.used_cycles)
+    return compare_figures(figs_meas, models, gm.used_cycles)
 
+
+NORMALISATION = ("gap[s][phase] = sqrt(max(0, <m^2> - <v>/|H|)) / scale_s on the held-out "
+                 "cycles H (m: cycle-mean of measured - model, v: its cycle-to-cycle "
+                 "variance); scale_s = median within-cycle range of sensor s (reservoir: "
+                 "relative to each cycle's first 5 ms); two folds (odd/even cycles); total = "
+                 "RMS of the 12 cells")
+
+
+def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=None,
+             workers: int = 1, keep: bool = False) -> dict:
+    """The diagnosis of `run` as the JSON contract (a dict). keep=True adds '_internal' with
+    the traces the HTML report draws."""
+    t0 = time.perf_counter()
+    ctx = prepare(run, cfg)
+    gm = ctx.gm
+    before = gm.gap_map(ctx.nominal_cols)
+    where = _where(before)
+    results = _fit_all(ctx, fx.candidates(effect_ids), workers, _progress(progress))
+    rows = [_candidate_row(r, before, where) for r in results]
+    # best first: least misfit (the signed mean square, so that candidates which both leave
+    # only noise are still ordered by how far below the noise they get), then least gap_after
+    rows.sort(key=lambda r: (r["_after"]["signed_ms"]["misfit"], r["_after"]["signed_ms"]["gap"],
+                             r["label"]))
+    verdict = decide(before, rows)
+    if verdict["effect"] == "none":
+        where = {"sensor": None, "phase": None, "nrmse": where["nrmse"], "floor": where["floor"],
+                 "significant": False, "significant_cells": [],
+                 "largest": {"sensor": where["sensor"], "phase": where["phase"]}}
     out = {
         "data": describe(run),
         "replay": ctx.replay.describe(),
@@ -341,20 +362,16 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
                    "samples_per_cycle": gm.length},
         "normalisation": {
             "scale_pa": gm.scales,
-            "definition": "gap[s][phase] = sqrt(max(0, <m^2> - <v>/|H|)) / scale_s on the "
-                          "held-out cycles H (m: cycle-mean of measured - model, v: its "
-                          "cycle-to-cycle variance); scale_s = median within-cycle range of "
-                          "sensor s (reservoir: relative to each cycle's first 5 ms); two "
-                          "folds (odd/even cycles); total = RMS of the 12 cells",
+            "definition": NORMALISATION,
             "cell_weight": {s: {p: float(gm.cell_weight[i, j]) for j, p in enumerate(PHASES)}
                             for i, s in enumerate(GAP_SENSORS)},
         },
         "gap": before["gap"],
         "noise_floor": before["floor"],
         "gap_raw": before["raw"],
-        "gap_total": g0,
+        "gap_total": before["total"],
         "where": where,
-        "cycle_figures": figures,
+        "cycle_figures": _figures(run, ctx, rows[0] if rows else None),
         "candidates": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],
         "verdict": verdict,
         "runtime_s": time.perf_counter() - t0,

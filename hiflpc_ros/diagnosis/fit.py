@@ -83,42 +83,45 @@ class _Map:
         return np.array(d)
 
 
-def fit(specs: tuple[Param, ...], nominal: dict, residual: Callable[[dict], np.ndarray],
-        grid: int = 7, max_nfev: int = 40, tol: float = 1e-8) -> FitResult:
-    """Minimise |mean_c E_c(values)|^2 over the parameter box; `residual(values)` returns the
-    per-fit-cycle residual matrix E (N, n)."""
-    mp = _Map(specs)
-    cache: dict[tuple, np.ndarray | None] = {}
-    nfev = [0]
+class _Objective:
+    """The fit's cost: residual matrices cached by parameter values; a point where the model
+    cannot run costs as a very poor fit."""
 
-    def mat_of(values: dict):
-        key = tuple(values[p.name] for p in specs)
-        if key not in cache:
-            nfev[0] += 1
+    def __init__(self, specs, nominal: dict, residual: Callable[[dict], np.ndarray]):
+        self.specs, self.residual = specs, residual
+        self.cache: dict[tuple, np.ndarray | None] = {}
+        self.nfev = 0
+        E0 = self.mat_of(dict(nominal))
+        if E0 is None:
+            raise RuntimeError("the nominal model could not be evaluated")
+        self.r0 = E0.mean(axis=0)
+        self.bad = np.full_like(self.r0, 10.0 * (np.sqrt(np.mean(self.r0 ** 2)) + 1.0))
+        self.cost0 = float(self.r0 @ self.r0)
+
+    def mat_of(self, values: dict):
+        key = tuple(values[p.name] for p in self.specs)
+        if key not in self.cache:
+            self.nfev += 1
             try:
-                E = residual(values)
+                E = self.residual(values)
                 if not np.all(np.isfinite(E)):
                     E = None
             except (FloatingPointError, ZeroDivisionError, ValueError, OverflowError):
                 E = None   # the model cannot run there: treated as a very poor fit
-            cache[key] = E
-        return cache[key]
+            self.cache[key] = E
+        return self.cache[key]
 
-    E0 = mat_of(dict(nominal))
-    if E0 is None:
-        raise RuntimeError("the nominal model could not be evaluated")
-    r0 = E0.mean(axis=0)
-    bad = np.full_like(r0, 10.0 * (np.sqrt(np.mean(r0 ** 2)) + 1.0))
+    def res_of(self, values: dict) -> np.ndarray:
+        E = self.mat_of(values)
+        return self.bad if E is None else E.mean(axis=0)
 
-    def res_of(values: dict) -> np.ndarray:
-        E = mat_of(values)
-        return bad if E is None else E.mean(axis=0)
+    def cost(self, values: dict) -> float:
+        r = self.res_of(values)
+        return float(r @ r)
 
-    cost0 = float(r0 @ r0)
-    quant = [i for i, p in enumerate(specs) if p.step > 0]
-    cont = [i for i, p in enumerate(specs) if p.step <= 0]
 
-    # 1. coarse grid (quantised parameters: their own grid)
+def _grid_axes(specs, mp: _Map, nominal: dict, grid: int) -> list[list[float]]:
+    """The coarse grid in unit coordinates (quantised parameters: their own grid)."""
     axes = []
     for i, p in enumerate(specs):
         if p.step > 0:
@@ -129,14 +132,11 @@ def fit(specs: tuple[Param, ...], nominal: dict, residual: Callable[[dict], np.n
         else:
             g = grid if len(specs) == 1 else max(3, int(round(grid ** (2.0 / (len(specs) + 1)))))
             axes.append(list(np.linspace(0.0, 1.0, g)))
-    best_u, best_c = mp.unit(nominal), cost0
-    for u in itertools.product(*axes):
-        r = res_of(mp.value(np.array(u)))
-        c = float(r @ r)
-        if c < best_c:
-            best_u, best_c = np.array(u), c
+    return axes
 
-    # 2. quantised parameters: fine search around the best coarse point
+
+def _refine_quantised(specs, mp: _Map, nominal: dict, obj: _Objective, quant, best_u, best_c):
+    """Fine search of each quantised parameter around the best coarse point."""
     for i in quant:
         p = specs[i]
         v0 = mp.value(best_u)[p.name]
@@ -145,15 +145,16 @@ def fit(specs: tuple[Param, ...], nominal: dict, residual: Callable[[dict], np.n
         for k in range(-stride, stride + 1):
             u = best_u.copy()
             u[i] = mp.unit({**nominal, p.name: p.clip(v0 + k * p.step)})[i]
-            r = res_of(mp.value(u))
-            c = float(r @ r)
+            c = obj.cost(mp.value(u))
             if c < best_c:
                 best_u, best_c = u, c
+    return best_u, best_c
 
-    # 3. one continuous parameter: bounded Brent search in the best grid point's bracket (only
-    # cost values: robust to the small non-smoothness of an adaptive integrator's output);
-    # several: least squares
-    message = "grid"
+
+def _refine_continuous(mp: _Map, obj: _Objective, cont, axes, best_u, best_c, max_nfev, tol):
+    """One continuous parameter: bounded Brent search in the best grid point's bracket (only
+    cost values: robust to the small non-smoothness of an adaptive integrator's output);
+    several: least squares."""
     if len(cont) == 1:
         i = cont[0]
         step = 1.0 / max(len(axes[i]) - 1, 1)
@@ -163,35 +164,54 @@ def fit(specs: tuple[Param, ...], nominal: dict, residual: Callable[[dict], np.n
         def c1(x):
             u = fixed.copy()
             u[i] = x
-            r = res_of(mp.value(u))
-            return float(r @ r)
+            return obj.cost(mp.value(u))
         sol = minimize_scalar(c1, bounds=(lo, hi), method="bounded",
                               options={"xatol": 1e-5 if tol < 1e-9 else 2e-4, "maxiter": max_nfev})
         if sol.fun <= best_c:
             best_u[i], best_c = sol.x, float(sol.fun)
-        message = f"bounded Brent: {sol.message}"
-    elif cont:
-        fixed = best_u.copy()
+        return best_u, best_c, f"bounded Brent: {sol.message}"
+    fixed = best_u.copy()
 
-        def f(x):
-            u = fixed.copy()
-            u[cont] = x
-            return res_of(mp.value(u))
-        try:
-            sol = least_squares(f, best_u[cont], bounds=(0.0, 1.0), x_scale=1.0,
-                                diff_step=1e-3, max_nfev=max_nfev, method="trf",
-                                ftol=tol, xtol=tol, gtol=tol)
-            c = float(sol.fun @ sol.fun)
-            if c <= best_c:
-                best_u[cont], best_c = sol.x, c
-            message = sol.message
-        except (ValueError, np.linalg.LinAlgError) as exc:
-            message = f"least_squares failed: {exc}"
+    def f(x):
+        u = fixed.copy()
+        u[cont] = x
+        return obj.res_of(mp.value(u))
+    try:
+        sol = least_squares(f, best_u[cont], bounds=(0.0, 1.0), x_scale=1.0,
+                            diff_step=1e-3, max_nfev=max_nfev, method="trf",
+                            ftol=tol, xtol=tol, gtol=tol)
+        c = float(sol.fun @ sol.fun)
+        if c <= best_c:
+            best_u[cont], best_c = sol.x, c
+        return best_u, best_c, sol.message
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        return best_u, best_c, f"least_squares failed: {exc}"
 
+
+def fit(specs: tuple[Param, ...], nominal: dict, residual: Callable[[dict], np.ndarray],
+        grid: int = 7, max_nfev: int = 40, tol: float = 1e-8) -> FitResult:
+    """Minimise |mean_c E_c(values)|^2 over the parameter box; `residual(values)` returns the
+    per-fit-cycle residual matrix E (N, n). Coarse grid, then the quantised parameters on their
+    grid, then the continuous ones (module docstring)."""
+    mp = _Map(specs)
+    obj = _Objective(specs, nominal, residual)
+    quant = [i for i, p in enumerate(specs) if p.step > 0]
+    cont = [i for i, p in enumerate(specs) if p.step <= 0]
+    axes = _grid_axes(specs, mp, nominal, grid)
+    best_u, best_c = mp.unit(nominal), obj.cost0
+    for u in itertools.product(*axes):
+        c = obj.cost(mp.value(np.array(u)))
+        if c < best_c:
+            best_u, best_c = np.array(u), c
+    best_u, best_c = _refine_quantised(specs, mp, nominal, obj, quant, best_u, best_c)
+    message = "grid"
+    if cont:
+        best_u, best_c, message = _refine_continuous(mp, obj, cont, axes, best_u, best_c,
+                                                     max_nfev, tol)
     values = mp.value(best_u)
-    r = res_of(values)
-    sigma = _sigma(specs, mp, best_u, mat_of, res_of)
-    return FitResult(values, sigma, float(r @ r), cost0, nfev[0], True, str(message))
+    r = obj.res_of(values)
+    sigma = _sigma(specs, mp, best_u, obj.mat_of, obj.res_of)
+    return FitResult(values, sigma, float(r @ r), obj.cost0, obj.nfev, True, str(message))
 
 
 def _sigma(specs, mp, best_u, mat_of, res_of) -> dict:

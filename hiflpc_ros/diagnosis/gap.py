@@ -39,11 +39,11 @@ import math
 
 import numpy as np
 
-from ..core.channels import SAMPLE_DT_S, SENSOR_NAMES
+from ..core.channels import PRESSURE_SENSORS, SAMPLE_DT_S, SENSOR_INDEX
 from .phases import PHASES, Cycle, aligned_labels
 
-GAP_SENSORS = ("combustion", "compression", "reservoir")
-_SI = [SENSOR_NAMES.index(s) for s in GAP_SENSORS]
+GAP_SENSORS = PRESSURE_SENSORS   # the three chamber sensors the rig logged at 10 kHz
+_SI = [SENSOR_INDEX[s] for s in GAP_SENSORS]
 _RES = GAP_SENSORS.index("reservoir")
 ANCHOR_SAMPLES = 50   # the reservoir residual is taken relative to its first 5 ms in each cycle
 FLOOR_MIN = 1e-3      # floor added in quadrature in the cell weights (0.1 % of the swing)

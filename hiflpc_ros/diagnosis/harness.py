@@ -60,8 +60,8 @@ def _ool_intake(rng, cfg):
 
 
 def _nonlinearity(sensor, k, p_atm):
-    from ..core.channels import SENSOR_NAMES
-    idx = SENSOR_NAMES.index(sensor)
+    from ..core.channels import SENSOR_INDEX
+    idx = SENSOR_INDEX[sensor]
     ref = fx.REFERENCE_PA[sensor]
 
     def fn(i, t_s, true, commands, x):
