@@ -1,6 +1,6 @@
 """The diagnosis: where the model misses, which candidate effect explains it, how far it closes.
 
-Steps (README: "Sim-to-real gap diagnosis"):
+Steps (docs/diagnosis.md):
 1. Replay the model with the run's commands and initial pressures (replay.py).
 2. Segment cycles into phases (phases.py). The first cycle starts from rest and is a warm-up:
    it is used by nothing. Of the rest, alternate cycles are *fit* cycles (1, 3, 5, ...) and
@@ -30,7 +30,7 @@ from .gap import GAP_SENSORS, GapModel, compare_figures, cycle_figures
 from .phases import PHASES, labels as phase_labels, segment
 from .replay import Replay
 
-# --- the decision rule's thresholds (README) ---------------------------------------------------
+# --- the decision rule's thresholds (docs/diagnosis.md) ---------------------------------------------------
 SIGNIFICANT_Z = 2.5        # a cell's gap is significant if > SIGNIFICANT_Z x its noise floor
 SIGNIFICANT_MIN = 2e-3     # ... and above 0.2 % of the sensor's swing (numerical agreement)
 EXPLAIN_NAME = 0.5         # the best candidate is named if it explains >= half of the gap,

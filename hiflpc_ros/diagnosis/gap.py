@@ -1,6 +1,6 @@
 """The gap between a recorded run and a model: normalised, per sensor and phase, on chosen cycles.
 
-Normalisation (README: "Sim-to-real gap diagnosis")
+Normalisation (docs/diagnosis.md)
 ---------------------------------------------------
 For sensor s, the residual r = measured - model is cut into cycles and aligned on the cycle
 start (offset tau = 0 .. L-1, L the shortest cycle used). Over a set H of cycles (the held-out

@@ -1,6 +1,6 @@
 """The withheld-effect study: does `diagnose` find an effect it is not told about?
 
-    python -m hiflpc_ros.diagnosis.harness --runs 3            # the full study (README numbers)
+    python -m hiflpc_ros.diagnosis.harness --runs 3            # the full study (docs/diagnosis_validation.md)
     python -m hiflpc_ros.diagnosis.harness --small             # the CI-sized one
 
 Each run simulates 16 cycles with one candidate effect switched on at a random magnitude
@@ -83,7 +83,7 @@ OUT_OF_LIBRARY = {
     "intake_restriction": (_ool_intake, "intake check valve area 4-15 % of nominal"),
     "sensor_nonlinearity": (_ool_nonlinear, "quadratic transducer nonlinearity, 15-30 % of the "
                             "reference pressure at (p - p_atm) = reference (weaker ones are "
-                            "within the noise of a calibration gain: README)"),
+                            "within the noise of a calibration gain: docs/diagnosis.md)"),
 }
 
 

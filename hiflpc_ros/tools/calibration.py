@@ -5,7 +5,7 @@
 
 The run: 4 Hz open loop, 14 cycles from a 542 kPa reservoir. The targets are the seed's
 measured figures; the objective weighs each by its accepted tolerance (issue 2's table). The
-tuned parameters are the ones the seed itself tuned or left ambiguous (README: calibration).
+tuned parameters are the ones the seed itself tuned or left ambiguous (docs/calibration.md).
 """
 from __future__ import annotations
 

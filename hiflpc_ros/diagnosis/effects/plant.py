@@ -40,7 +40,7 @@ def plant_library() -> list[Effect]:
                      [P("h_w_per_k", 0.05, 10.0, "W/K", "combustion chamber wall conductance",
                         draw_lo=0.5, draw_hi=5.0, log=True)],
                      "more heat loss through the combustion chamber wall than the model's "
-                     "0.05 W/K quench", "not in the seed (App. B has 0; README: quench)"),
+                     "0.05 W/K quench", "not in the seed (App. B has 0; docs/model.md: quench)"),
         ConfigEffect("reservoir_heat_loss", {"h_w_per_k": "reservoir.heat_loss_w_per_k"},
                      [P("h_w_per_k", 0.0, 3000.0, "W/K", "reservoir wall conductance H_res A_res")],
                      "reservoir heat loss differs from App. B's 200 W/K", "ch. 6 Eq 20",
@@ -69,6 +69,6 @@ def plant_library() -> list[Effect]:
         ConfigEffect("pump_valve_discharge", {"cd": "check_valve.cd"},
                      [P("cd", 0.02, 0.3, "", "discharge coefficient of the pump check valve port")],
                      "the pump check valve's port (wire mesh) restricts the flow differently",
-                     "README calibration (least certain decision), ch. 6 Fig 6-5",
+                     "docs/model.md calibration (least certain decision), ch. 6 Fig 6-5",
                      draw_fn=_rel(0.3, 0.7)),
     ]
