@@ -1,4 +1,4 @@
-"""`hiflpc`: the command-line front end (simulate, demo, record, export, diagnose).
+"""`hiflpc`: the command-line front end (simulate, demo, record, export, diagnose, study).
 
 Each subcommand lives in `hiflpc_ros.commands.<name>` with `add_arguments(parser)` and
 `run(args) -> int`; modules are imported only when their subcommand runs, so `hiflpc simulate`
@@ -16,6 +16,7 @@ SUBCOMMANDS = {
     "record": "record the ROS graph's topics to a rosbag2 bag",
     "export": "a recorded bag as the simulate CSV",
     "diagnose": "locate and explain the gap between recorded data and the model",
+    "study": "the seed's model-based design study (A2, L2, stiffness sweeps) on Dask",
 }
 
 
