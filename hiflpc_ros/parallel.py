@@ -153,6 +153,9 @@ def run_tasks(fn: Callable[[dict], Any], tasks: Sequence[dict], *, workers: int 
             out = _serial(fn, tasks, setup, update)
             stats["compute_wall_s"] = time.perf_counter() - t0
             return out
+        if not tasks:
+            stats.update(workers=0, scheduler=None, compute_wall_s=0.0)
+            return []
         return _on_dask(fn, tasks, workers, scheduler, setup, update, connect_timeout_s, stats)
     finally:
         close()
