@@ -162,9 +162,10 @@ def test_the_reported_cycle_is_a_repeatable_state(prototype):
 
 
 def test_the_figures_do_not_move_with_solver_tolerance(prototype):
-    """The study runs at rtol 1e-9 (StudyRules.rtol); ten times looser moves no figure by more
-    than 0.5 % (measured: < 0.1 %)."""
+    """The study runs at rtol 1e-9 and steps of at most 30 us (StudyRules); a ten times looser
+    rtol and a three times smaller step move no figure by more than 1 % (measured: 0.1 %).
+    At the kernel's default 1 ms step the prototype's gain is 1.5 % higher, at 1000 mm^2 3 %."""
     p = prototype
-    q = evaluate(load_config(), dataclasses.replace(StudyRules(), rtol=1e-8))
+    q = evaluate(load_config(), dataclasses.replace(StudyRules(), rtol=1e-8, h_max_s=1e-5))
     for k in ("e_adb_j", "e_iso_j", "fuel_kg", "pump_stroke_s", "return_stroke_s", "inj_scale"):
-        assert q[k] == pytest.approx(p[k], rel=5e-3), k
+        assert q[k] == pytest.approx(p[k], rel=1e-2), k

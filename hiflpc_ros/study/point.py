@@ -51,6 +51,8 @@ class StudyRules:
     inj_step: float = 1.25           # bracketing step of the injection scale (factor)
     inj_xtol: float = 1e-3           # injection scale resolution (relative)
     rtol: float = 1e-9               # solver tolerance the study runs at (at most the config's)
+    h_max_s: float = 3e-5            # largest solver step (at most the config's): the kernel's
+                                     # figures move with h_max at 1e-3 (docs/design_study.md)
     device_mass_kg: float = 2.6      # prototype as tested, ch. 6.3
     big_buffer_m3: float = 1.0e-2    # propane buffer for a constant supply pressure
 
@@ -75,6 +77,7 @@ def study_config(cfg: Config, inj_scale: float, rules: StudyRules) -> Config:
         "buffer.v_m3": rules.big_buffer_m3,
         "initial.p_res_pa": rules.p_res_pa,
         "numerics.rtol": min(cfg["numerics.rtol"], rules.rtol),
+        "numerics.h_max_s": min(cfg["numerics.h_max_s"], rules.h_max_s),
     })
     return cfg.with_values(ov)
 
