@@ -117,6 +117,12 @@ def plot(result: dict, path: str, title: str | None = None) -> None:
         ax.scatter([a for a, ok in zip(xs, full) if not ok],
                    [b for b, ok in zip(ys, full) if not ok], s=30, facecolors="none",
                    edgecolors=c, zorder=3)
+    rep = [p["settled"] and p["reservoir_held"] for p in pts]
+    if not all(rep):  # figures not from a repeating cycle (docs/design_study.md)
+        xs = [a for a, ok in zip(x, rep) if not ok]
+        ax.scatter(xs + xs, [b for b, ok in zip(eff, rep) if not ok]
+                   + [b for b, ok in zip(pd, rep) if not ok], marker="x", s=40, color="0.25",
+                   zorder=4, label="no repeating cycle (reservoir not held or not settled)")
     ax.plot([xp, xp], [100 * _nan(proto["eff_adb"]), _nan(proto["power_density_w_kg"])], "ks",
             ms=8, mfc="none", label="Prototype design point")
     ax.axhline(0.0, color="0.6", lw=0.6)
@@ -139,7 +145,7 @@ def plot(result: dict, path: str, title: str | None = None) -> None:
     ax2.grid(alpha=0.3)
     h1, l1 = ax2.get_legend_handles_labels()
     h2, l2 = ax3.get_legend_handles_labels()
-    ax2.legend(h1 + h2, l1 + l2, loc="upper center", fontsize=8)
+    ax2.legend(h1 + h2, l1 + l2, loc="upper right", fontsize=8)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
