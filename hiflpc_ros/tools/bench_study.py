@@ -136,9 +136,12 @@ def main(argv=None) -> int:
 def report(results: dict) -> str:
     lines = []
     if "study" in results:
-        lines.append(f"design study on {results['cores']} core(s), load average "
-                     f"{results['load_avg_start'][0]:.1f} at start, {results['load_avg_end'][0]:.1f} "
-                     f"at end: wall s (computing s), points/s")
+        load = ""
+        if "load_avg_start" in results:
+            load = (f", load average {results['load_avg_start'][0]:.1f} at start, "
+                    f"{results['load_avg_end'][0]:.1f} at end")
+        lines.append(f"design study on {results['cores']} core(s){load}: wall s (computing s), "
+                     f"points/s")
         lines.append(f"{'preset':9} {'points':>6}  {'1 worker':>17} {'2 workers':>17}  "
                      f"{'pts/s 1':>7} {'pts/s 2':>7}  scaling  identical")
         for name, s in results["study"].items():
@@ -157,9 +160,10 @@ def report(results: dict) -> str:
         k, c = b["kernel"], b["cvode"]
         desc = lambda r: (f"{1e3 * r['wall_s']:.1f} ms (rtol {r['rtol']:.0e}, h_max "  # noqa: E731
                           f"{r['h_max_s']:.0e})" if r else "not reached")
-        ratio = f"{b['cvode_over_kernel']:.0f}x" if b["cvode_over_kernel"] else "-"
+        verdict = (f"kernel faster by {b['cvode_over_kernel']:.0f}x" if b["cvode_over_kernel"]
+                   else "no comparison")
         lines.append(f"  within {float(target) * 100:g} %: kernel {desc(k)}, cvode {desc(c)}: "
-                     f"kernel faster by {ratio}")
+                     f"{verdict}")
     return "\n".join(lines)
 
 

@@ -156,21 +156,24 @@ def _forces(y, p):
 
 
 class _quiet_stderr:
-    """SUNDIALS prints its warnings (roots identically zero at a restart on a stop) to the C
-    stderr; keep them out of the bench's output."""
+    """SUNDIALS prints its warnings (roots identically zero at a restart on a stop) on the C
+    level stdout/stderr; keep them out of the bench's output."""
 
     def __enter__(self):
         import os
         import sys
+        sys.stdout.flush()
         sys.stderr.flush()
-        self.saved = os.dup(2)
+        self.saved = [os.dup(1), os.dup(2)]
         self.null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(self.null, 1)
         os.dup2(self.null, 2)
 
     def __exit__(self, *exc):
         import os
-        os.dup2(self.saved, 2)
-        os.close(self.saved)
+        for fd, saved in zip((1, 2), self.saved):
+            os.dup2(saved, fd)
+            os.close(saved)
         os.close(self.null)
 
 

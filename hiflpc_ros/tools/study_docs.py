@@ -1,11 +1,14 @@
 """Regenerate the design study's committed results: one command for all of them.
 
     python -m hiflpc_ros.tools.study_docs [--workers N | --scheduler ADDRESS]
+    python -m hiflpc_ros.tools.study_docs --bench out/bench_study.json --no-study
 
 Runs the three presets (hiflpc study --preset fig6-14|fig6-15|fig6-16) on the current model,
 writes docs/design_study/<preset>.json, .csv and .png, and rewrites the block between the
 `<!-- results:begin -->` and `<!-- results:end -->` markers of docs/design_study.md: for each
-preset the model's peak, the prototype's point, and the table of points.
+preset the model's peak, the prototype's point, and the table of points. With --bench, the
+block between `<!-- bench:begin -->` and `<!-- bench:end -->` gets that bench run's table
+(python -m hiflpc_ros.tools.bench_study writes it).
 """
 from __future__ import annotations
 
@@ -15,6 +18,13 @@ import sys
 from pathlib import Path
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+BENCH_BEGIN, BENCH_END = "<!-- bench:begin -->", "<!-- bench:end -->"
+
+
+def _replace_block(text: str, begin: str, end: str, body: str) -> str:
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    return head + begin + "\n" + body + "\n" + end + tail
 
 
 def _f(v, fmt):
@@ -49,7 +59,11 @@ def section(name: str, result: dict) -> str:
     rows = [(result["prototype_values"][key], proto, "**prototype**")]
     rows += [(p[key], p, "") for p in pts]
     for x, p, tag in rows:
-        note = " ".join(t for t in (tag, p["note"].split(";")[0]) if t)
+        flags = ("not fully pumped" if not p["fully_pumped"] else
+                 "reservoir not held (pumps less air than it draws)" if not p["reservoir_held"] else
+                 f"not settled (spread {100 * p['cycle_spread']:.1f} %)" if not p["settled"] else
+                 "period 2" if p["period"] == 2 else "")
+        note = " ".join(t for t in (tag, flags) if t)
         lines.append(
             f"| {x * f:g} | {'yes' if p['fully_pumped'] else '**no**'} | {p['inj_scale']:.3f} "
             f"| {_f(p['e_adb_j'], '.3f')} | {_f(p['e_iso_j'], '.3f')} "
@@ -67,6 +81,8 @@ def main(argv=None) -> int:
     g.add_argument("--workers", type=int, default=None)
     g.add_argument("--scheduler", default=None)
     ap.add_argument("--docs", default="docs", help="docs folder (default: docs)")
+    ap.add_argument("--bench", default=None, metavar="JSON", help="a bench_study result to show")
+    ap.add_argument("--no-study", action="store_true", help="do not re-run the presets")
     a = ap.parse_args(argv)
     from ..core.config import load_config
     from ..study import preset_sweep, report, run_study
@@ -76,6 +92,14 @@ def main(argv=None) -> int:
     if BEGIN not in text or END not in text:
         print(f"{page}: no {BEGIN} ... {END} block", file=sys.stderr)
         return 2
+    if a.bench:
+        import json
+        from .bench_study import report as bench_report
+        body = "```\n" + bench_report(json.loads(Path(a.bench).read_text())) + "\n```"
+        text = _replace_block(text, BENCH_BEGIN, BENCH_END, body)
+        page.write_text(text)
+    if a.no_study:
+        return 0
     out = docs / "design_study"
     out.mkdir(parents=True, exist_ok=True)
     base = load_config()
@@ -88,9 +112,7 @@ def main(argv=None) -> int:
         (out / f"{name}.csv").write_text(report.csv_text(r))
         report.plot(r, str(out / f"{name}.png"))
         blocks.append(section(name, r))
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    page.write_text(head + BEGIN + "\n" + "\n\n".join(blocks) + "\n" + END + tail)
+    page.write_text(_replace_block(text, BEGIN, END, "\n\n".join(blocks)))
     print(f"wrote {out}/ and the results block of {page}")
     return 0
 
