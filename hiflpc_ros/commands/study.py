@@ -101,13 +101,13 @@ def run(args) -> int:
     except TaskFailed as exc:
         print(f"hiflpc study: {exc}", file=sys.stderr)
         return 1
-    from .simulate import _Atomic
+    from ..io.files import AtomicFile
     pending = []
     try:
         for path, text in ((args.json, report.json_text(result) if args.json else None),
                            (args.out, report.csv_text(result) if args.out else None)):
             if path:
-                f = _Atomic(path)
+                f = AtomicFile(path)
                 pending.append(f)
                 f.fh.write(text)
         if args.plot:

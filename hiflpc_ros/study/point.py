@@ -27,8 +27,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..core.channels import C, O, SAMPLE_DT_S
-from ..core.config import Config, load_config
-from ..core.controller import CycleTiming, RtwController
+from ..core.config import Config
+from ..core.controller import Controller
 from ..core.model import SampleBlock, Simulator, sample_index
 from ..core.performance import CycleTracker
 
@@ -94,9 +94,10 @@ def _draw_rate(state: dict, cfg: Config, rules: StudyRules) -> float:
 def run_cycles(cfg: Config, rules: StudyRules, n_max: int | None = None):
     """Yield each study cycle's SampleBlock (true outputs and commands), one after another."""
     sim = Simulator(cfg)
-    ctl = RtwController(cfg, cycles=None)
+    ctl = Controller(cfg, cycles=None)
     period = ctl.timing.period
     k_on, k_off = sample_index(rules.draw_on_s), sample_index(rules.draw_off_s)
+    draws: list = []   # the holding draw: (sample, "draw_kg_s", kg/s), time order
     c = 0
     while n_max is None or c < n_max:
         k0 = c * period
@@ -105,9 +106,11 @@ def run_cycles(cfg: Config, rules: StudyRules, n_max: int | None = None):
             k = sim.next_sample
             end = min(sim.period_end(), k0 + period)
             if k == k0 + k_on:
-                ctl.set_draw(k, _draw_rate(sim.state(), cfg, rules))
-                ctl.set_draw(k0 + k_off, 0.0)
-            for e in ctl.plan(k, end, None):
+                draws += [(k, "draw_kg_s", _draw_rate(sim.state(), cfg, rules)),
+                          (k0 + k_off, "draw_kg_s", 0.0)]
+            now = [e for e in draws if e[0] < end]
+            draws = [e for e in draws if e[0] >= end]
+            for e in sorted(ctl.plan(k, end, None) + now, key=lambda e: e[0]):
                 sim.push(*e)
             blocks.append(sim.advance(end - k))
         yield SampleBlock.concat(blocks)
@@ -123,7 +126,7 @@ FIGURES = ("e_adb_j", "e_iso_j", "fuel_kg", "min_frac", "left_frac", "backflow_k
 def cycle_figures(block: SampleBlock, cfg: Config, rules: StudyRules) -> dict:
     """The seed's figures of one study cycle (docs/design_study.md gives each definition)."""
     tr = block.true
-    n = block.n
+
     k_meas = sample_index(rules.draw_on_s)
     tracker = CycleTracker(cfg)  # the seed's reservoir potential (ch. 6 Eq 2-12)
     p0, p1 = tr[0, O["p_res_pa"]], tr[k_meas, O["p_res_pa"]]

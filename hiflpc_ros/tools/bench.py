@@ -60,6 +60,9 @@ def main() -> int:
         print(f"diagnose: not measured ({exc})")
     else:
         results["diagnose"] = bench_diagnosis.run()
+    from . import bench_study  # the design study presets (1 vs 2 workers) and kernel vs CVODE
+    bench_study.main([])       # its own table and out/bench_study.json
+    results["study"] = json.loads((Path("out") / "bench_study.json").read_text())
     out = Path("out")
     out.mkdir(exist_ok=True)
     (out / "bench.json").write_text(json.dumps(results, indent=1))

@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from ..core import kernel as K
-from ..core.channels import N_OUTPUTS, O, SAMPLE_DT_S
+from ..core.channels import N_OUTPUTS, SAMPLE_DT_S
 from ..core.config import Config
 from ..core.controller import CycleTiming
 from ..core.model import Simulator, initial_state, pack_params, sample_index
