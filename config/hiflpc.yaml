@@ -116,6 +116,6 @@ sensors:
   buffer_bandwidth_hz:     {value: 0.0, min: 0.0, max: 5.0e4, source: "ideal by default"}
 
 numerics:
-  rtol:                {value: 1.0e-4, min: 1.0e-9, max: 1.0e-2, source: "decision: step-size control tolerance (README: solver)"}
+  rtol:                {value: 3.0e-4, min: 1.0e-9, max: 1.0e-2, source: "decision: step-size control tolerance (README: solver)"}
   laminar_ratio:       {value: 0.995, min: 0.9, max: 0.99999, source: "decision: orifice law blends to linear above this pressure ratio (Simscape practice)"}
-  h_max_s:             {value: 1.0e-3, min: 1.0e-6, max: 1.0e-2, source: "decision: largest step"}
+  h_max_s:             {value: 5.0e-3, min: 1.0e-6, max: 1.0e-2, source: "decision: largest step"}

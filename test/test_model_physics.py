@@ -20,7 +20,8 @@ def cfg():
 
 def _rhs(sim, y=None, u=None):
     dy, dg = np.zeros(N_STATES), np.zeros(N_STATES)
-    kernel.rhs(sim.y if y is None else y, sim.u if u is None else u, sim.params, dy, dg)
+    kernel.rhs(sim.y if y is None else y, sim.u if u is None else u, sim.params, dy, dg,
+               np.zeros((N_STATES, 3)))
     return dy
 
 
@@ -225,4 +226,4 @@ def test_piston_never_passes_its_stops(cfg):
 
 def test_state_names_cover_the_state_vector():
     assert len(STATE_NAMES) == N_STATES == len(set(STATE_NAMES))
-    assert len(kernel.ATOL) == N_STATES
+    assert len(kernel.ERR_SCALE) == N_STATES

@@ -116,18 +116,22 @@ O_E_RELEASE_J = O["e_release_j"]
 U_SPARK, U_AIR, U_FUEL, U_EXH, U_BFV, U_DRAW = (C["spark"], C["air_inj"], C["fuel_inj"],
                                                 C["exhaust"], C["buf_valve"], C["draw_kg_s"])
 
-# error-control absolute tolerances per state (SI); accumulators are not error-controlled
-ATOL = np.zeros(N_STATES)
-for _name, _tol in (("p_comb_pa", 10.0), ("m_comb_kg", 1e-10), ("m_fuel_comb_kg", 1e-11),
-                    ("m_prod_comb_kg", 1e-10), ("p_comp_pa", 10.0), ("m_comp_kg", 1e-10),
-                    ("p_res_pa", 10.0), ("m_res_kg", 1e-9), ("m_buf_kg", 1e-10),
-                    ("v_comb_m3", 1e-9), ("q_m3_s", 1e-6), ("x_check_m", 1e-6),
-                    ("v_check_m_s", 1e-4), ("a_air", 1e-4), ("da_air_1_s", 0.1),
-                    ("a_fuel", 1e-4), ("da_fuel_1_s", 0.1), ("a_exh", 1e-4),
-                    ("da_exh_1_s", 0.1), ("a_int", 1e-4), ("da_int_1_s", 0.1),
-                    ("a_bfv", 1e-4), ("da_bfv_1_s", 0.1), ("e_unburnt_j", 1e-3),
-                    ("e_flame_j", 1e-3)):
-    ATOL[S[_name]] = _tol
+# error control: each controlled state's error is measured against rtol x (its typical
+# magnitude + its size), so one tolerance governs every state and a tighter rtol converges all
+# of them (an absolute floor independent of rtol would cap the accuracy). Accumulators are not
+# error-controlled. The piston's volume is scaled by the smaller of the two chambers it bounds.
+ERR_SCALE = np.zeros(N_STATES)
+for _name, _sc in (("p_comb_pa", 1e5), ("m_comb_kg", 1e-5), ("m_fuel_comb_kg", 1e-6),
+                   ("m_prod_comb_kg", 1e-5), ("p_comp_pa", 1e5), ("m_comp_kg", 1e-5),
+                   ("p_res_pa", 1e4), ("m_res_kg", 1e-5), ("m_buf_kg", 1e-6),
+                   ("v_comb_m3", 1e-6), ("q_m3_s", 1e-3), ("x_check_m", 1e-3),
+                   ("v_check_m_s", 0.1), ("a_air", 1.0), ("da_air_1_s", 1e3),
+                   ("a_fuel", 1.0), ("da_fuel_1_s", 1e3), ("a_exh", 1.0),
+                   ("da_exh_1_s", 1e3), ("a_int", 1.0), ("da_int_1_s", 1e3),
+                   ("a_bfv", 1.0), ("da_bfv_1_s", 1e3), ("e_unburnt_j", 10.0),
+                   ("e_flame_j", 10.0)):
+    ERR_SCALE[S[_name]] = _sc
+ERR_MAX_NORM = True
 N_CTRL = FIRST_ACCUMULATOR  # states 0..N_CTRL-1 are error-controlled
 
 
@@ -231,8 +235,12 @@ def combustion_poles(tc, p):
 
 
 @njit(cache=True)
-def rhs(y, u, p, dy, dg):
-    """dy = f(y, u); dg = the diagonal of df/dy used as the W-matrix (stiff terms only)."""
+def rhs(y, u, p, dy, dg, wl):
+    """dy = f(y, u), and the W-matrix of the ROS2 steps: dg its diagonal (the stiff terms of
+    df/dy), wl[i, 0..2] the coupling of state i to the three pressures (p_comb, p_comp, p_res)
+    through the orifice flows, for every mass (and mass or enthalpy account) those flows feed.
+    A pressure relaxing stiffly through an open valve then carries the masses along with it
+    instead of leaving them to an explicit update (the W-matrix is lower block-triangular)."""
     gm1 = p[GAM] - 1.0
     cp = p[CP]
     p_atm = p[P_ATM]
@@ -363,6 +371,28 @@ def rhs(y, u, p, dy, dg):
     dg[DAB] = -2.0 * z * p[WN_BFV]
     dg[E1] = -p1
     dg[E2] = -p2
+    # couplings to the pressures: d(dy_i)/dP of the flows (temperatures held)
+    mc_i = 1.0 / mc
+    oc_c = ((dexh_c if m_exh > 0.0 else 0.0) - (dfu_c if m_fuel < 0.0 else 0.0)
+            - (dair_c if m_air < 0.0 else 0.0))
+    oc_r = -(dair_r if m_air < 0.0 else 0.0)
+    wl[MC, 0], wl[MC, 1], wl[MC, 2] = dair_c + dfu_c - dexh_c, 0.0, dair_r
+    wl[MFC, 0] = (dfu_c if m_fuel > 0.0 else 0.0) - y[MFC] * mc_i * oc_c
+    wl[MFC, 1], wl[MFC, 2] = 0.0, -y[MFC] * mc_i * oc_r
+    wl[MPC, 0], wl[MPC, 1], wl[MPC, 2] = -y[MPC] * mc_i * oc_c, 0.0, -y[MPC] * mc_i * oc_r
+    wl[MP, 0], wl[MP, 1], wl[MP, 2] = 0.0, dint_p - dpu_p, -dpu_r
+    wl[MR, 0], wl[MR, 1], wl[MR, 2] = -dair_c, dpu_p, dpu_r - dair_r - dlk_r
+    wl[MB, 0], wl[MB, 1], wl[MB, 2] = -dfu_c, 0.0, 0.0
+    wl[ACC_MF, 0], wl[ACC_MF, 1], wl[ACC_MF, 2] = dfu_c, 0.0, 0.0
+    wl[ACC_MA, 0], wl[ACC_MA, 1], wl[ACC_MA, 2] = dair_c, 0.0, dair_r
+    wl[ACC_MP, 0], wl[ACC_MP, 1], wl[ACC_MP, 2] = 0.0, dpu_p, dpu_r
+    wl[ACC_MX, 0], wl[ACC_MX, 1], wl[ACC_MX, 2] = dexh_c, 0.0, 0.0
+    wl[ACC_MI, 0], wl[ACC_MI, 1], wl[ACC_MI, 2] = 0.0, dint_p, 0.0
+    wl[ACC_MR, 0], wl[ACC_MR, 1], wl[ACC_MR, 2] = 0.0, 0.0, dlk_r
+    wl[ACC_HX, 0], wl[ACC_HX, 1], wl[ACC_HX, 2] = cp * tu_exh * dexh_c, 0.0, 0.0
+    wl[ACC_HI, 0], wl[ACC_HI, 1], wl[ACC_HI, 2] = 0.0, cp * tu_int * dint_p, 0.0
+    wl[ACC_HR, 0], wl[ACC_HR, 1], wl[ACC_HR, 2] = 0.0, 0.0, cp * tr * dlk_r
+    wl[ACC_HF, 0], wl[ACC_HF, 1], wl[ACC_HF, 2] = cp * tu_fuel * dfu_c, 0.0, 0.0
 
 
 @njit(cache=True)
@@ -389,43 +419,103 @@ def outputs(y, p, out):
     out[O_E_RELEASE_J] = y[ACC_QC]
 
 
+@njit(cache=True, inline="always")
+def _stop_tols(p):
+    """Contact tolerances: how close to a stop a body counts as on it (piston: a millionth of
+    the smaller chamber's end volume, so the snap moves no gas measurably; valve: of its lift)."""
+    return 1e-6 * min(p[V_COMB_MIN], p[V_COMP_MIN]), 1e-6 * p[CK_XMAX]
+
+
+@njit(cache=True)
+def _snap_volume(y, v_new, p):
+    """Put the piston at v_new, compressing or expanding both chambers' gas isentropically by
+    the (tolerance-sized) move, so pressure, mass and temperature stay consistent."""
+    vc = y[VC]
+    if v_new == vc:
+        return
+    g = p[GAM]
+    y[PC] *= (vc / v_new) ** g
+    y[PP] *= ((p[V_SUM] - vc) / (p[V_SUM] - v_new)) ** g
+    y[VC] = v_new
+
+
 @njit(cache=True)
 def project_stops(y, p):
-    """End stops as projections with restitution (App. B coefficients); losses are booked."""
-    dv = y[VC] - p[V_COMB_MIN]
-    vmax = p[V_SUM] - p[V_COMP_MIN]
-    if dv < 0.0 or y[VC] > vmax:
-        y[VC] = p[V_COMB_MIN] if dv < 0.0 else vmax
-        q0 = y[Q]
-        if (dv < 0.0 and q0 < 0.0) or (dv >= 0.0 and q0 > 0.0):
+    """End stops (App. B restitution coefficients), applied where a step ends on a stop.
+
+    A body within the contact tolerance of a stop, or past it, and moving into it, is put on
+    the stop with its velocity reversed times the restitution; the kinetic energy lost is
+    booked. Returns 1 if it changed a position or a velocity.
+    """
+    tol_v, tol_x = _stop_tols(p)
+    vmin, vmax = p[V_COMB_MIN], p[V_SUM] - p[V_COMP_MIN]
+    hit = 0
+    vc, q0 = y[VC], y[Q]
+    at_lo = vc < vmin + tol_v and (q0 < 0.0 or vc < vmin)
+    at_hi = vc > vmax - tol_v and (q0 > 0.0 or vc > vmax)
+    if at_lo or at_hi:
+        _snap_volume(y, vmin if at_lo else vmax, p)
+        if (at_lo and q0 < 0.0) or (at_hi and q0 > 0.0):
             y[Q] = -p[RESTI] * q0
             y[ACC_WD] += 0.5 * p[INERT] * (q0 * q0 - y[Q] * y[Q])
-    x = y[XK]
-    if x < 0.0 or x > p[CK_XMAX]:
-        y[XK] = 0.0 if x < 0.0 else p[CK_XMAX]
-        v0 = y[VK]
-        if (x < 0.0 and v0 < 0.0) or (x > 0.0 and v0 > 0.0):
+        hit = 1
+    x, v0 = y[XK], y[VK]
+    at_lo = x < tol_x and (v0 < 0.0 or x < 0.0)
+    at_hi = x > p[CK_XMAX] - tol_x and (v0 > 0.0 or x > p[CK_XMAX])
+    if at_lo or at_hi:
+        y[XK] = 0.0 if at_lo else p[CK_XMAX]
+        if (at_lo and v0 < 0.0) or (at_hi and v0 > 0.0):
             y[VK] = -p[CK_E] * v0
+        hit = 1
     for i in (AA, AF, AX, AI, AB, E1, E2, MFC, MPC):
         if y[i] < 0.0:
             y[i] = 0.0
+    return hit
+
+
+@njit(cache=True, inline="always")
+def _crossing(a, b, va, vb, h, s):
+    """First root in (0, 1] of the step's cubic Hermite position through (a, va), (b, vb)
+    minus the stop s, given a on the near side and b past it: secant start, Newton steps."""
+    th = (a - s) / (a - b)
+    for _ in range(6):
+        t2 = th * th
+        om = 1.0 - th
+        pos = ((1.0 + 2.0 * th) * om * om * a + th * om * om * h * va
+               + t2 * (3.0 - 2.0 * th) * b + t2 * (th - 1.0) * h * vb) - s
+        dpos = 6.0 * th * (th - 1.0) * (a - b) + h * (om * (1.0 - 3.0 * th) * va
+                                                     + th * (3.0 * th - 2.0) * vb)
+        if dpos == 0.0:
+            break
+        nt = th - pos / dpos
+        if not (0.0 < nt <= 1.0):
+            break
+        done = abs(nt - th) < 1e-12
+        th = nt
+        if done:
+            break
+    return min(max(th, 0.0), 1.0)
 
 
 @njit(cache=True)
-def _impact_fraction(y0, y1, p):
-    """Where in a step (0..1) the piston or the check valve first crosses a stop; 1 if none."""
+def _impact_fraction(y0, y1, h, p):
+    """Where in a step (0..1) the piston or the check valve first passes a stop by more than
+    its contact tolerance; 1 if none does (a landing within the tolerance is taken as is).
+    Positions move on a cubic through both ends' positions and velocities."""
+    tol_v, tol_x = _stop_tols(p)
     th = 1.0
     vmin, vmax = p[V_COMB_MIN], p[V_SUM] - p[V_COMP_MIN]
-    a, b = y0[VC], y1[VC]
-    if a > vmin and b < vmin:
-        th = min(th, (a - vmin) / (a - b))
-    if a < vmax and b > vmax:
-        th = min(th, (vmax - a) / (b - a))
-    a, b = y0[XK], y1[XK]
-    if a > 0.0 and b < 0.0:
-        th = min(th, a / (a - b))
-    if a < p[CK_XMAX] and b > p[CK_XMAX]:
-        th = min(th, (p[CK_XMAX] - a) / (b - a))
+    a, b, va, vb = y0[VC], y1[VC], y0[Q], y1[Q]
+    if a >= vmin and b < vmin - tol_v:
+        th = min(th, _crossing(a, b, va, vb, h, vmin))
+    if a <= vmax and b > vmax + tol_v:
+        th = min(th, _crossing(a, b, va, vb, h, vmax))
+    a, b, va, vb = y0[XK], y1[XK], y0[VK], y1[VK]
+    if a >= 0.0 and b < -tol_x:
+        th = min(th, _crossing(a, b, va, vb, h, 0.0))
+    xm = p[CK_XMAX]
+    if a <= xm and b > xm + tol_x:
+        th = min(th, _crossing(a, b, va, vb, h, xm))
     return th
 
 
@@ -453,13 +543,87 @@ def apply_event(y, u, ch, val, p):
 
 
 @njit(cache=True)
-def _err_norm(y0, y1, e, rtol):
+def _err_norm(y0, y1, e, rtol, p):
+    """The step's error relative to rtol x (typical magnitude + size), over the controlled
+    states (max or RMS norm)."""
     s = 0.0
+    vmax = p[V_SUM]
     for i in range(N_CTRL):
-        sc = ATOL[i] + rtol * max(abs(y0[i]), abs(y1[i]))
-        r = e[i] / sc
-        s += r * r
+        if i == VC:
+            mag = min(min(y0[i], vmax - y0[i]), min(y1[i], vmax - y1[i]))
+        elif i == PR or i == MR or i == MB:
+            mag = 0.0
+        else:
+            mag = max(abs(y0[i]), abs(y1[i]))
+        r = e[i] / (rtol * (ERR_SCALE[i] + mag))
+        if ERR_MAX_NORM:
+            s = max(s, abs(r))
+        else:
+            s += r * r
+    if ERR_MAX_NORM:
+        return s
     return math.sqrt(s / N_CTRL)
+
+
+@njit(cache=True, inline="always")
+def _w_solve(k, dg, wl, gh):
+    """k <- (I - gh W)^-1 k for W = diag(dg) + the pressure couplings wl (lower triangular:
+    the pressures first, then every other state from them)."""
+    kc = k[PC] / (1.0 - gh * dg[PC])
+    kp = k[PP] / (1.0 - gh * dg[PP])
+    kr = k[PR] / (1.0 - gh * dg[PR])
+    for i in range(k.shape[0]):
+        k[i] = (k[i] + gh * (wl[i, 0] * kc + wl[i, 1] * kp + wl[i, 2] * kr)) / (1.0 - gh * dg[i])
+    k[PC], k[PP], k[PR] = kc, kp, kr
+
+
+# ROS34PW2 (Rang & Angermann 2005): a 4-stage Rosenbrock-W method, third order for any W
+# (here the diagonal of the Jacobian plus the masses' couplings to the pressures), L-stable,
+# stiffly accurate, with an embedded second-order solution for the error estimate. Form of
+# Hairer & Wanner (IV.7): (I - g h W) k_i = h f(y + sum_j a_ij k_j) + h W sum_j c_ij k_j.
+RW_G = 4.3586652150845900e-01
+RW_A = np.zeros((4, 4))
+RW_A[1, 0] = 8.7173304301691801e-01
+RW_A[2, :2] = (8.4457060015369423e-01, -1.1299064236484185e-01)
+RW_A[3, 2] = 1.0
+RW_C = np.zeros((4, 4))
+RW_C[1, 0] = -8.7173304301691801e-01
+RW_C[2, :2] = (-9.0338057013044082e-01, 5.4180672388095326e-02)
+RW_C[3, :3] = (2.4212380706095346e-01, -1.2232505839045147e+00, 5.4526025533510214e-01)
+RW_B = np.array((2.4212380706095346e-01, -1.2232505839045147e+00, 1.5452602553351020e+00,
+                 4.3586652150845900e-01))
+RW_E = RW_B - np.array((3.7810903145819369e-01, -9.6042292212423178e-02, 0.5,
+                        2.1793326075422950e-01))  # third- minus second-order weights
+
+
+@njit(cache=True, inline="always")
+def _w_mul(v, dg, wl, out):
+    """out = W v for W = diag(dg) + the pressure couplings wl."""
+    vc, vp, vr = v[PC], v[PP], v[PR]
+    for i in range(v.shape[0]):
+        out[i] = dg[i] * v[i] + wl[i, 0] * vc + wl[i, 1] * vp + wl[i, 2] * vr
+
+
+# Dormand-Prince 5(4) (Dormand & Prince 1980; dense output of Shampine 1986, as in Hairer,
+# Norsett & Wanner's DOPRI5): the explicit method for the non-stiff part of the cycle.
+DP_A = np.zeros((7, 7))
+DP_A[1, 0] = 1.0 / 5.0
+DP_A[2, :2] = (3.0 / 40.0, 9.0 / 40.0)
+DP_A[3, :3] = (44.0 / 45.0, -56.0 / 15.0, 32.0 / 9.0)
+DP_A[4, :4] = (19372.0 / 6561.0, -25360.0 / 2187.0, 64448.0 / 6561.0, -212.0 / 729.0)
+DP_A[5, :5] = (9017.0 / 3168.0, -355.0 / 33.0, 46732.0 / 5247.0, 49.0 / 176.0,
+               -5103.0 / 18656.0)
+DP_A[6, :6] = (35.0 / 384.0, 0.0, 500.0 / 1113.0, 125.0 / 192.0, -2187.0 / 6784.0,
+               11.0 / 84.0)
+DP_E = np.array((71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17253.0 / 339200.0,
+                 22.0 / 525.0, -1.0 / 40.0))  # 5th- minus 4th-order weights
+DP_D = np.array((-12715105075.0 / 11282082432.0, 0.0, 87487479700.0 / 32700410799.0,
+                 -10690763975.0 / 1880347072.0, 701980252875.0 / 199316789632.0,
+                 -1453857185.0 / 822651844.0, 69997945.0 / 29380423.0))
+# largest h |lambda| at which a Dormand-Prince step is taken (its stability interval on the
+# negative real axis ends near 3.3); stiffer steps use ROS2
+DP_STAB = 1.5
+RO_GROW = 1.1
 
 
 @njit(cache=True)
@@ -469,8 +633,15 @@ def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
     y: state at sample 0 of this call (updated in place to the state at sample n).
     u: command levels in force (updated in place). ev_k/ev_ch/ev_val: events at relative sample
     indices 0..n-1, sorted by index. out[j] / cmd_out[j]: output row and command levels of
-    sample j (commands as applied at that sample). hstate[0]: step size carried between calls.
-    stats: [accepted steps, rejected steps, ignitions] accumulated.
+    sample j (commands as applied at that sample). hstate[0], hstate[1]: the step sizes the
+    two methods' controllers propose, carried between calls. stats: [accepted steps, rejected
+    steps, ignitions] accumulated.
+
+    Each step is either Dormand-Prince 5(4), explicit, which may step only while h |lambda| <=
+    DP_STAB for every diagonal Jacobian entry (it takes the non-stiff injection, combustion and
+    pump strokes in a few large steps), or ROS2 (the stiff relaxations through an open valve).
+    Each method keeps its own step-size proposal; a step uses the one that covers more time per
+    right-hand-side evaluation (6 for Dormand-Prince, 2 for ROS2).
     """
     g = 1.0 + 1.0 / math.sqrt(2.0)
     dt = SAMPLE_DT_S
@@ -480,21 +651,27 @@ def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
     f0 = np.empty(nst)
     dg = np.zeros(nst)
     dtmp = np.zeros(nst)
-    k1 = np.empty(nst)
-    k2 = np.empty(nst)
+    wl = np.zeros((nst, 3))
+    wv = np.zeros(nst)
+    wv2 = np.zeros(nst)
+    wtmp = np.zeros((nst, 3))
+    kk = np.empty((7, nst))
     y1 = np.empty(nst)
     ytmp = np.empty(nst)
     f1 = np.empty(nst)
     err = np.empty(nst)
     yi = np.empty(nst)
+    r5 = np.zeros(nst)
     row = np.empty(out.shape[1])
-    h = hstate[0]
+    h_dp = hstate[0]
+    h_ro = hstate[1]
     e_ptr = 0
     n_ev = ev_k.shape[0]
     t = 0.0
     j = 0  # next sample to emit
     stop_k = 0  # sample index at which the current integration leg ends
     at_stop = True  # t == stop_k * dt: commands may change here
+    rho = 0.0  # largest |diagonal Jacobian entry| at the step's start
     while True:
         if at_stop:
             if stop_k >= n:
@@ -507,40 +684,110 @@ def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             cmd_out[j, :] = u[:cmd_out.shape[1]]
             j += 1
             stop_k = ev_k[e_ptr] if e_ptr < n_ev else n
-            rhs(y, u, p, f0, dg)
+            rhs(y, u, p, f0, dg, wl)
+            rho = 0.0
+            for i in range(N_CTRL):
+                rho = max(rho, abs(dg[i]))
             at_stop = False
         t_stop = stop_k * dt
-        # --- one adaptive ROS2 step toward t_stop ---------------------------------------------
+        # --- one adaptive step toward t_stop ------------------------------------------------
         last = False
-        hh = min(h, hmax)
+        hd = min(h_dp, hmax, DP_STAB / rho if rho > 0.0 else hmax)
+        hr = min(h_ro, hmax)
+        explicit = hd >= 1.5 * hr
+        rho0 = rho
+        hh = hd if explicit else hr
+        h = hh
         if t + hh >= t_stop - 1e-12:
             hh = t_stop - t
             last = True
-        for i in range(nst):
-            k1[i] = f0[i] / (1.0 - g * hh * dg[i])
-            ytmp[i] = y[i] + hh * k1[i]
-        rhs(ytmp, u, p, f1, dtmp)
-        for i in range(nst):
-            k2[i] = (f1[i] - 2.0 * k1[i]) / (1.0 - g * hh * dg[i])
-            y1[i] = y[i] + hh * (1.5 * k1[i] + 0.5 * k2[i])
-            err[i] = 0.5 * hh * (k1[i] + k2[i])
-        en = _err_norm(y, y1, err, rtol)
+        if explicit:  # Dormand-Prince 5(4), first same as last
+            for i in range(nst):
+                kk[0, i] = f0[i]
+            for s in range(1, 7):
+                for i in range(nst):
+                    acc = 0.0
+                    for r in range(s):
+                        acc += DP_A[s, r] * kk[r, i]
+                    ytmp[i] = y[i] + hh * acc
+                if s < 6:
+                    rhs(ytmp, u, p, kk[s], dtmp, wtmp)
+            for i in range(nst):
+                y1[i] = ytmp[i]
+            rhs(y1, u, p, f1, dtmp, wtmp)
+            for i in range(nst):
+                kk[6, i] = f1[i]
+                acc = 0.0
+                for r in range(7):
+                    acc += DP_E[r] * kk[r, i]
+                err[i] = hh * acc
+            en = _err_norm(y, y1, err, rtol, p)
+            expo = 0.2
+        else:  # ROS34PW2, W = diagonal + the masses' couplings to the pressures
+            gh = RW_G * hh
+            for s in range(4):
+                for i in range(nst):
+                    acc = 0.0
+                    acw = 0.0
+                    for r in range(s):
+                        acc += RW_A[s, r] * kk[r, i]
+                        acw += RW_C[s, r] * kk[r, i]
+                    ytmp[i] = y[i] + acc
+                    wv[i] = acw
+                if s == 0:
+                    for i in range(nst):
+                        f1[i] = f0[i]
+                else:
+                    rhs(ytmp, u, p, f1, dtmp, wtmp)
+                _w_mul(wv, dg, wl, wv2)
+                for i in range(nst):
+                    kk[s, i] = hh * (f1[i] + wv2[i])
+                _w_solve(kk[s], dg, wl, gh)
+            for i in range(nst):
+                acc = 0.0
+                ace = 0.0
+                for r in range(4):
+                    acc += RW_B[r] * kk[r, i]
+                    ace += RW_E[r] * kk[r, i]
+                y1[i] = y[i] + acc
+                err[i] = ace
+            en = _err_norm(y, y1, err, rtol, p)
+            expo = 1.0 / 3.0
+        stats[3] += 6.0 if explicit else 3.0
         if not (en <= 1.0):
             stats[1] += 1
-            h = hh * max(0.2, 0.9 / math.sqrt(en)) if math.isfinite(en) else hh * 0.2
+            stats[5 if explicit else 6] += 1
+            h = hh * max(0.2, 0.9 * en ** -expo) if math.isfinite(en) else hh * 0.2
             if h < 1e-13:
                 raise FloatingPointError("step size underflow")
+            if explicit:
+                h_dp = h
+            else:
+                h_ro = h
             continue
-        # an end stop reached inside the step: shorten the step to land on it (secant)
-        th_hit = _impact_fraction(y, y1, p)
-        if th_hit < 1.0 and hh > 1e-6:
+        # an end stop passed inside the step: shorten the step to land on it (within the
+        # contact tolerance), where the impact is applied
+        th_hit = _impact_fraction(y, y1, hh, p)
+        if th_hit < 1.0 and hh * th_hit > 1e-13:
             stats[1] += 1
-            h = max(hh * th_hit, 1e-6)
+            stats[7] += 1
+            if explicit:
+                h_dp = hh * th_hit
+            else:
+                h_ro = hh * th_hit
             continue
         stats[0] += 1
-        project_stops(y1, p)
+        if explicit:
+            stats[4] += 1
         t_new = t_stop if last else t + hh
-        rhs(y1, u, p, f1, dtmp)
+        if explicit:  # the 4th-order continuous extension's quartic term
+            for i in range(nst):
+                acc = 0.0
+                for r in range(7):
+                    acc += DP_D[r] * kk[r, i]
+                r5[i] = hh * acc
+        else:
+            rhs(y1, u, p, f1, dtmp, wtmp)  # the step's end before any impact: samples inside use it
         # emit the samples inside (t, t_new]; the one at t_stop waits for its events
         while j < n and (j * dt < t_new - 1e-12 or (j * dt <= t_new + 1e-12 and j != stop_k)):
             th = (j * dt - t) / hh
@@ -550,8 +797,10 @@ def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             h10 = th * (1.0 - th) ** 2
             h01 = th * th * (3.0 - 2.0 * th)
             h11 = th * th * (th - 1.0)
+            q4 = th * th * (1.0 - th) ** 2 if explicit else 0.0
             for i in range(nst):
-                yi[i] = h00 * y[i] + hh * h10 * f0[i] + h01 * y1[i] + hh * h11 * f1[i]
+                yi[i] = (h00 * y[i] + hh * h10 * f0[i] + h01 * y1[i] + hh * h11 * f1[i]
+                         + q4 * r5[i])
             yi[VC] = min(max(yi[VC], p[V_COMB_MIN]), p[V_SUM] - p[V_COMP_MIN])
             yi[XK] = min(max(yi[XK], 0.0), p[CK_XMAX])
             outputs(yi, p, row)
@@ -562,8 +811,21 @@ def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             y[i] = y1[i]
             f0[i] = f1[i]
             dg[i] = dtmp[i]
+            wl[i, 0], wl[i, 1], wl[i, 2] = wtmp[i, 0], wtmp[i, 1], wtmp[i, 2]
+        if project_stops(y, p):  # an impact at the step's end: the next step starts after it
+            rhs(y, u, p, f0, dg, wl)
+        rho = 0.0
+        for i in range(N_CTRL):
+            rho = max(rho, abs(dg[i]))
         t = t_new
-        if not last or hh >= h:
-            h = hh * min(5.0, max(0.2, 0.9 / math.sqrt(max(en, 1e-10))))
+        if not last or hh >= h:  # a step cut short by t_stop leaves the proposal as it was
+            h = hh * min(5.0, max(0.2, 0.9 * max(en, 1e-10) ** -expo))
+            if explicit:
+                h_dp = h
+                if hh * rho0 > 0.5 * DP_STAB:  # held back by stability: let ROS2 try larger
+                    h_ro = min(RO_GROW * h_ro, hmax)
+            else:
+                h_ro = h
         at_stop = last
-    hstate[0] = h
+    hstate[0] = h_dp
+    hstate[1] = h_ro

@@ -168,8 +168,8 @@ class Simulator:
         self.u[kernel.U_ESCALE] = 1.0
         self.period = max(1, sample_index(self.cfg["controller.period_s"]))
         self.k = 0                      # global index of the next sample to integrate
-        self._hstate = np.array([1e-6])
-        self.stats = np.zeros(3)        # accepted steps, rejected steps, ignitions
+        self._hstate = np.array([1e-6, 1e-6])  # step-size proposals (kernel.advance)
+        self.stats = np.zeros(8)        # accepted steps, rejected steps, ignitions
         self._events: list[tuple[int, int, float]] = []  # (k, channel, value), time order
         self._last_k = 0                # latest command sample accepted
         self._spark_level = 0.0

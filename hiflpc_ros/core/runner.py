@@ -61,6 +61,6 @@ def run_open_loop(cfg: Config, cycles: int, *, p_res0: float | None = None, seed
             progress(end, n_total)
     tracker.finish()
     wall = time.perf_counter() - t0
-    acc, rej, ign = (int(x) for x in sim.stats)
+    acc, rej, ign = (int(x) for x in sim.stats[:3])
     return RunResult(tracker.cycles, mean_cycle(tracker.cycles), n_total * SAMPLE_DT_S, wall,
                      {"accepted_steps": acc, "rejected_steps": rej, "ignitions": ign})
