@@ -21,9 +21,25 @@ State, command and output indices come from `channels`; parameter indices are be
 import math
 
 import numpy as np
-from numba import njit
 
 from .channels import C, O, S, N_OUTPUTS, N_STATES, FIRST_ACCUMULATOR, SAMPLE_DT_S
+
+# --- compilation ---------------------------------------------------------------------------
+# Every function below marked @compiled is plain Python until the kernel is compiled. The
+# integrator `advance` comes from an ahead-of-time compiled extension module built once per
+# kernel version and machine (numba.pycc, cached next to this file like numba's own cache), so
+# a process that only simulates never imports numba; without a C compiler it falls back to
+# numba's JIT (same machine code target, same bits). See `advance` at the end of this file.
+_COMPILED: list = []  # (function, numba options), in definition order
+
+
+def compiled(**options):
+    """Mark a function as part of the compiled kernel (numba nopython mode)."""
+    def mark(fn):
+        _COMPILED.append((fn, options))
+        return fn
+    return mark
+
 
 # --- kernel parameter vector (filled by model.pack_params) -----------------------------------
 KPARAMS = (
@@ -135,12 +151,12 @@ ERR_MAX_NORM = True
 N_CTRL = FIRST_ACCUMULATOR  # states 0..N_CTRL-1 are error-controlled
 
 
-@njit(cache=True, inline="always")
+@compiled(inline="always")
 def _clip01(x):
     return 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
 
 
-@njit(cache=True)
+@compiled()
 def orifice(cda, p1, t1, p2, t2, gam, c1, c2, pcr, psi_lam, r_lam):
     """Isentropic orifice mass flow from side 1 to side 2 (Eq 30-31, Richer & Hurmuzlu).
 
@@ -181,7 +197,7 @@ def orifice(cda, p1, t1, p2, t2, gam, c1, c2, pcr, psi_lam, r_lam):
     return -m, -dmd, -dmu
 
 
-@njit(cache=True, inline="always")
+@compiled(inline="always")
 def flap(dp, crack, full):
     """Injector check-flap effective-area factor (Eq 34-36): 0 below cracking, linear, 1."""
     if dp <= crack:
@@ -191,7 +207,7 @@ def flap(dp, crack, full):
     return (dp - crack) / (full - crack)
 
 
-@njit(cache=True, inline="always")
+@compiled(inline="always")
 def diaphragm_pressure(dv, p):
     """Pressure held by the two diaphragms at displacement dv [m^3] (Eq 33, P = K_tot dV)."""
     x = dv * 1e9  # mm^3, the units of the Eq 33 fit
@@ -199,7 +215,7 @@ def diaphragm_pressure(dv, p):
     return 1e3 * k * x
 
 
-@njit(cache=True)
+@compiled()
 def diaphragm_energy(dv, p):
     """Energy stored in the diaphragms at displacement dv [J]: integral of P dV."""
     x = dv * 1e9
@@ -207,7 +223,7 @@ def diaphragm_energy(dv, p):
     return e * 1e-6  # kPa mm^3 = 1e-6 J
 
 
-@njit(cache=True)
+@compiled()
 def temperatures(y, p):
     """Gas temperatures of the three control volumes (Eq 19-21: T = P V / (m R))."""
     vc = y[VC]
@@ -218,14 +234,14 @@ def temperatures(y, p):
     return tc, tp, tr
 
 
-@njit(cache=True, inline="always")
+@compiled(inline="always")
 def _valve(y, dy, ia, ida, u, wn, zeta):
     """Second-order valve opening (Eq 32): a/u = wn^2 / (s^2 + 2 zeta wn s + wn^2)."""
     dy[ia] = y[ida]
     dy[ida] = wn * wn * (u - y[ia]) - 2.0 * zeta * wn * y[ida]
 
 
-@njit(cache=True)
+@compiled()
 def combustion_poles(tc, p):
     """The two real poles of Eq 28 with the Arrhenius-like rate of Eq 29, wc = K exp(-A/T)."""
     wc = p[COMB_K] * math.exp(-p[COMB_A] / max(tc, 1.0))
@@ -234,7 +250,7 @@ def combustion_poles(tc, p):
     return wc * (z - root), wc * (z + root)
 
 
-@njit(cache=True)
+@compiled()
 def rhs(y, u, p, dy, dg, wl):
     """dy = f(y, u), and the W-matrix of the ROS2 steps: dg its diagonal (the stiff terms of
     df/dy), wl[i, 0..2] the coupling of state i to the three pressures (p_comb, p_comp, p_res)
@@ -307,8 +323,11 @@ def rhs(y, u, p, dy, dg, wl):
     # --- liquid piston (Eq 17-18, 33) with its end stops ------------------------------------
     dv = vc - p[V_COMB_MIN]
     f = (pc - pp - diaphragm_pressure(dv, p) - p[FRIC] * abs(q) * q - p[DIA_DAMP] * q)
-    if (dv <= 0.0 and f <= 0.0) or (vp <= p[V_COMP_MIN] and f >= 0.0):
-        dy[VC] = 0.0  # resting on a stop: held there by the net force (the restitution
+    # resting on a stop (put there by project_stops, so not moving into it) and pressed onto
+    # it: held. A trial stage past a stop while still moving into it flies on, so that the
+    # impact is located on a smooth path.
+    if (dv <= 0.0 and f <= 0.0 and q >= 0.0) or (vp <= p[V_COMP_MIN] and f >= 0.0 and q <= 0.0):
+        dy[VC] = 0.0  # held there by the net force (the restitution
         dy[Q] = 0.0   # rebound, 1e-4 of the impact speed, is not integrated)
     else:
         dy[VC] = q
@@ -316,7 +335,8 @@ def rhs(y, u, p, dy, dg, wl):
 
     # --- pump check valve (Eq 37-38) ----------------------------------------------------------
     fk = (pp - pr) * p[CK_A] - p[CK_K] * (x + p[CK_X0]) - p[CK_B] * y[VK]
-    if (x <= 0.0 and fk <= 0.0) or (x >= p[CK_XMAX] and fk >= 0.0):
+    if (x <= 0.0 and fk <= 0.0 and y[VK] >= 0.0) or (x >= p[CK_XMAX] and fk >= 0.0
+                                                      and y[VK] <= 0.0):
         dy[XK] = 0.0  # on its seat or its lift stop, held there
         dy[VK] = 0.0
     else:
@@ -395,7 +415,7 @@ def rhs(y, u, p, dy, dg, wl):
     wl[ACC_HF, 0], wl[ACC_HF, 1], wl[ACC_HF, 2] = cp * tu_fuel * dfu_c, 0.0, 0.0
 
 
-@njit(cache=True)
+@compiled()
 def outputs(y, p, out):
     """The per-sample output row (channels.OUTPUTS) from a state vector."""
     tc, tp, tr = temperatures(y, p)
@@ -410,7 +430,7 @@ def outputs(y, p, out):
     out[O_T_COMB_K] = tc
     out[O_T_COMP_K] = tp
     out[O_T_RES_K] = tr
-    out[O_QDOT_COMB_W] = combustion_poles(tc, p)[1] * y[E2]
+    out[O_QDOT_COMB_W] = combustion_poles(tc, p)[1] * y[E2] if y[E2] != 0.0 else 0.0
     out[O_A_AIR] = y[AA]
     out[O_A_FUEL] = y[AF]
     out[O_A_EXH] = y[AX]
@@ -419,14 +439,15 @@ def outputs(y, p, out):
     out[O_E_RELEASE_J] = y[ACC_QC]
 
 
-@njit(cache=True, inline="always")
+@compiled(inline="always")
 def _stop_tols(p):
-    """Contact tolerances: how close to a stop a body counts as on it (piston: a millionth of
-    the smaller chamber's end volume, so the snap moves no gas measurably; valve: of its lift)."""
-    return 1e-6 * min(p[V_COMB_MIN], p[V_COMP_MIN]), 1e-6 * p[CK_XMAX]
+    """Contact tolerances: how close to a stop a body counts as on it. Piston: a millionth of
+    the end volume of the chamber that stop closes (so the isentropic snap onto it moves no gas
+    measurably); check valve: a millionth of its lift."""
+    return 1e-6 * p[V_COMB_MIN], 1e-6 * p[V_COMP_MIN], 1e-6 * p[CK_XMAX]
 
 
-@njit(cache=True)
+@compiled()
 def _snap_volume(y, v_new, p):
     """Put the piston at v_new, compressing or expanding both chambers' gas isentropically by
     the (tolerance-sized) move, so pressure, mass and temperature stay consistent."""
@@ -439,7 +460,7 @@ def _snap_volume(y, v_new, p):
     y[VC] = v_new
 
 
-@njit(cache=True)
+@compiled()
 def project_stops(y, p):
     """End stops (App. B restitution coefficients), applied where a step ends on a stop.
 
@@ -447,12 +468,12 @@ def project_stops(y, p):
     the stop with its velocity reversed times the restitution; the kinetic energy lost is
     booked. Returns 1 if it changed a position or a velocity.
     """
-    tol_v, tol_x = _stop_tols(p)
+    tol_lo, tol_hi, tol_x = _stop_tols(p)
     vmin, vmax = p[V_COMB_MIN], p[V_SUM] - p[V_COMP_MIN]
     hit = 0
     vc, q0 = y[VC], y[Q]
-    at_lo = vc < vmin + tol_v and (q0 < 0.0 or vc < vmin)
-    at_hi = vc > vmax - tol_v and (q0 > 0.0 or vc > vmax)
+    at_lo = vc < vmin + tol_lo and (q0 < 0.0 or vc < vmin)
+    at_hi = vc > vmax - tol_hi and (q0 > 0.0 or vc > vmax)
     if at_lo or at_hi:
         _snap_volume(y, vmin if at_lo else vmax, p)
         if (at_lo and q0 < 0.0) or (at_hi and q0 > 0.0):
@@ -473,7 +494,7 @@ def project_stops(y, p):
     return hit
 
 
-@njit(cache=True, inline="always")
+@compiled(inline="always")
 def _crossing(a, b, va, vb, h, s):
     """First root in (0, 1] of the step's cubic Hermite position through (a, va), (b, vb)
     minus the stop s, given a on the near side and b past it: secant start, Newton steps."""
@@ -497,18 +518,18 @@ def _crossing(a, b, va, vb, h, s):
     return min(max(th, 0.0), 1.0)
 
 
-@njit(cache=True)
+@compiled()
 def _impact_fraction(y0, y1, h, p):
     """Where in a step (0..1) the piston or the check valve first passes a stop by more than
     its contact tolerance; 1 if none does (a landing within the tolerance is taken as is).
     Positions move on a cubic through both ends' positions and velocities."""
-    tol_v, tol_x = _stop_tols(p)
+    tol_lo, tol_hi, tol_x = _stop_tols(p)
     th = 1.0
     vmin, vmax = p[V_COMB_MIN], p[V_SUM] - p[V_COMP_MIN]
     a, b, va, vb = y0[VC], y1[VC], y0[Q], y1[Q]
-    if a >= vmin and b < vmin - tol_v:
+    if a >= vmin and b < vmin - tol_lo:
         th = min(th, _crossing(a, b, va, vb, h, vmin))
-    if a <= vmax and b > vmax + tol_v:
+    if a <= vmax and b > vmax + tol_hi:
         th = min(th, _crossing(a, b, va, vb, h, vmax))
     a, b, va, vb = y0[XK], y1[XK], y0[VK], y1[VK]
     if a >= 0.0 and b < -tol_x:
@@ -519,7 +540,7 @@ def _impact_fraction(y0, y1, h, p):
     return th
 
 
-@njit(cache=True)
+@compiled()
 def apply_event(y, u, ch, val, p):
     """A command taking effect at a sample instant. Returns 1 if it ignited a charge."""
     if ch == U_IGNITE:
@@ -542,7 +563,7 @@ def apply_event(y, u, ch, val, p):
     return 0
 
 
-@njit(cache=True)
+@compiled()
 def _err_norm(y0, y1, e, rtol, p):
     """The step's error relative to rtol x (typical magnitude + size), over the controlled
     states (max or RMS norm)."""
@@ -565,7 +586,7 @@ def _err_norm(y0, y1, e, rtol, p):
     return math.sqrt(s / N_CTRL)
 
 
-@njit(cache=True, inline="always")
+@compiled(inline="always")
 def _w_solve(k, dg, wl, gh):
     """k <- (I - gh W)^-1 k for W = diag(dg) + the pressure couplings wl (lower triangular:
     the pressures first, then every other state from them)."""
@@ -596,7 +617,7 @@ RW_E = RW_B - np.array((3.7810903145819369e-01, -9.6042292212423178e-02, 0.5,
                         2.1793326075422950e-01))  # third- minus second-order weights
 
 
-@njit(cache=True, inline="always")
+@compiled(inline="always")
 def _w_mul(v, dg, wl, out):
     """out = W v for W = diag(dg) + the pressure couplings wl."""
     vc, vp, vr = v[PC], v[PP], v[PR]
@@ -604,74 +625,53 @@ def _w_mul(v, dg, wl, out):
         out[i] = dg[i] * v[i] + wl[i, 0] * vc + wl[i, 1] * vp + wl[i, 2] * vr
 
 
-# Dormand-Prince 5(4) (Dormand & Prince 1980; dense output of Shampine 1986, as in Hairer,
-# Norsett & Wanner's DOPRI5): the explicit method for the non-stiff part of the cycle.
-DP_A = np.zeros((7, 7))
-DP_A[1, 0] = 1.0 / 5.0
-DP_A[2, :2] = (3.0 / 40.0, 9.0 / 40.0)
-DP_A[3, :3] = (44.0 / 45.0, -56.0 / 15.0, 32.0 / 9.0)
-DP_A[4, :4] = (19372.0 / 6561.0, -25360.0 / 2187.0, 64448.0 / 6561.0, -212.0 / 729.0)
-DP_A[5, :5] = (9017.0 / 3168.0, -355.0 / 33.0, 46732.0 / 5247.0, 49.0 / 176.0,
-               -5103.0 / 18656.0)
-DP_A[6, :6] = (35.0 / 384.0, 0.0, 500.0 / 1113.0, 125.0 / 192.0, -2187.0 / 6784.0,
-               11.0 / 84.0)
-DP_E = np.array((71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17253.0 / 339200.0,
-                 22.0 / 525.0, -1.0 / 40.0))  # 5th- minus 4th-order weights
-DP_D = np.array((-12715105075.0 / 11282082432.0, 0.0, 87487479700.0 / 32700410799.0,
-                 -10690763975.0 / 1880347072.0, 701980252875.0 / 199316789632.0,
-                 -1453857185.0 / 822651844.0, 69997945.0 / 29380423.0))
-# largest h |lambda| at which a Dormand-Prince step is taken (its stability interval on the
-# negative real axis ends near 3.3); stiffer steps use ROS2
-DP_STAB = 1.5
-RO_GROW = 1.1
+# states the output row is computed from (the dense output interpolates only these)
+OUT_STATES = np.array(sorted({PC, PP, PR, MB, VC, Q, XK, MC, MP, MR, AA, AF, AX, AI, E2,
+                              ACC_MF, ACC_QC}), dtype=np.int64)
 
 
-@njit(cache=True)
-def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
+@compiled()
+def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
     """Integrate n samples from the current state.
 
     y: state at sample 0 of this call (updated in place to the state at sample n).
     u: command levels in force (updated in place). ev_k/ev_ch/ev_val: events at relative sample
     indices 0..n-1, sorted by index. out[j] / cmd_out[j]: output row and command levels of
-    sample j (commands as applied at that sample). hstate[0], hstate[1]: the step sizes the
-    two methods' controllers propose, carried between calls. stats: [accepted steps, rejected
-    steps, ignitions] accumulated.
+    sample j (commands as applied at that sample). hstate[0]: the step size proposed by the
+    controller, carried between calls. stats: [accepted steps, rejected steps, ignitions,
+    right-hand-side evaluations, steps rejected for a stop passed inside them] accumulated.
 
-    Each step is either Dormand-Prince 5(4), explicit, which may step only while h |lambda| <=
-    DP_STAB for every diagonal Jacobian entry (it takes the non-stiff injection, combustion and
-    pump strokes in a few large steps), or ROS2 (the stiff relaxations through an open valve).
-    Each method keeps its own step-size proposal; a step uses the one that covers more time per
-    right-hand-side evaluation (6 for Dormand-Prince, 2 for ROS2).
+    Steps are ROS34PW2 steps with the error of the embedded second-order solution held below
+    the tolerance (max norm, _err_norm); a step always ends at a command sample and on an end
+    stop it reaches (within the contact tolerance); samples in between come from the cubic
+    Hermite interpolant of the step's ends (third order, as the method).
     """
-    g = 1.0 + 1.0 / math.sqrt(2.0)
     dt = SAMPLE_DT_S
     rtol = p[RTOL]
     hmax = p[H_MAX]
     nst = N_STATES
     f0 = np.empty(nst)
     dg = np.zeros(nst)
-    dtmp = np.zeros(nst)
     wl = np.zeros((nst, 3))
-    wv = np.zeros(nst)
-    wv2 = np.zeros(nst)
+    dtmp = np.zeros(nst)
     wtmp = np.zeros((nst, 3))
-    kk = np.empty((7, nst))
+    kk = np.empty((4, nst))
     y1 = np.empty(nst)
     ytmp = np.empty(nst)
     f1 = np.empty(nst)
     err = np.empty(nst)
-    yi = np.empty(nst)
-    r5 = np.zeros(nst)
+    wv = np.empty(nst)
+    wv2 = np.empty(nst)
+    yi = y.copy()
     row = np.empty(out.shape[1])
-    h_dp = hstate[0]
-    h_ro = hstate[1]
+    n_out = OUT_STATES.shape[0]
+    h = hstate[0]
     e_ptr = 0
     n_ev = ev_k.shape[0]
     t = 0.0
     j = 0  # next sample to emit
     stop_k = 0  # sample index at which the current integration leg ends
     at_stop = True  # t == stop_k * dt: commands may change here
-    rho = 0.0  # largest |diagonal Jacobian entry| at the step's start
     while True:
         if at_stop:
             if stop_k >= n:
@@ -685,109 +685,62 @@ def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             j += 1
             stop_k = ev_k[e_ptr] if e_ptr < n_ev else n
             rhs(y, u, p, f0, dg, wl)
-            rho = 0.0
-            for i in range(N_CTRL):
-                rho = max(rho, abs(dg[i]))
+            stats[3] += 1
             at_stop = False
         t_stop = stop_k * dt
-        # --- one adaptive step toward t_stop ------------------------------------------------
+        # --- one adaptive ROS34PW2 step toward t_stop -----------------------------------------
         last = False
-        hd = min(h_dp, hmax, DP_STAB / rho if rho > 0.0 else hmax)
-        hr = min(h_ro, hmax)
-        explicit = hd >= 1.5 * hr
-        rho0 = rho
-        hh = hd if explicit else hr
-        h = hh
+        hh = min(h, hmax)
         if t + hh >= t_stop - 1e-12:
             hh = t_stop - t
             last = True
-        if explicit:  # Dormand-Prince 5(4), first same as last
-            for i in range(nst):
-                kk[0, i] = f0[i]
-            for s in range(1, 7):
-                for i in range(nst):
-                    acc = 0.0
-                    for r in range(s):
-                        acc += DP_A[s, r] * kk[r, i]
-                    ytmp[i] = y[i] + hh * acc
-                if s < 6:
-                    rhs(ytmp, u, p, kk[s], dtmp, wtmp)
-            for i in range(nst):
-                y1[i] = ytmp[i]
-            rhs(y1, u, p, f1, dtmp, wtmp)
-            for i in range(nst):
-                kk[6, i] = f1[i]
-                acc = 0.0
-                for r in range(7):
-                    acc += DP_E[r] * kk[r, i]
-                err[i] = hh * acc
-            en = _err_norm(y, y1, err, rtol, p)
-            expo = 0.2
-        else:  # ROS34PW2, W = diagonal + the masses' couplings to the pressures
-            gh = RW_G * hh
-            for s in range(4):
-                for i in range(nst):
-                    acc = 0.0
-                    acw = 0.0
-                    for r in range(s):
-                        acc += RW_A[s, r] * kk[r, i]
-                        acw += RW_C[s, r] * kk[r, i]
-                    ytmp[i] = y[i] + acc
-                    wv[i] = acw
-                if s == 0:
-                    for i in range(nst):
-                        f1[i] = f0[i]
-                else:
-                    rhs(ytmp, u, p, f1, dtmp, wtmp)
-                _w_mul(wv, dg, wl, wv2)
-                for i in range(nst):
-                    kk[s, i] = hh * (f1[i] + wv2[i])
-                _w_solve(kk[s], dg, wl, gh)
+        gh = RW_G * hh
+        for s in range(4):
             for i in range(nst):
                 acc = 0.0
-                ace = 0.0
-                for r in range(4):
-                    acc += RW_B[r] * kk[r, i]
-                    ace += RW_E[r] * kk[r, i]
-                y1[i] = y[i] + acc
-                err[i] = ace
-            en = _err_norm(y, y1, err, rtol, p)
-            expo = 1.0 / 3.0
-        stats[3] += 6.0 if explicit else 3.0
+                acw = 0.0
+                for r in range(s):
+                    acc += RW_A[s, r] * kk[r, i]
+                    acw += RW_C[s, r] * kk[r, i]
+                ytmp[i] = y[i] + acc
+                wv[i] = acw
+            if s == 0:
+                for i in range(nst):
+                    f1[i] = f0[i]
+            else:
+                rhs(ytmp, u, p, f1, dtmp, wtmp)
+            _w_mul(wv, dg, wl, wv2)
+            for i in range(nst):
+                kk[s, i] = hh * (f1[i] + wv2[i])
+            _w_solve(kk[s], dg, wl, gh)
+        for i in range(nst):
+            acc = 0.0
+            ace = 0.0
+            for r in range(4):
+                acc += RW_B[r] * kk[r, i]
+                ace += RW_E[r] * kk[r, i]
+            y1[i] = y[i] + acc
+            err[i] = ace
+        stats[3] += 3
+        en = _err_norm(y, y1, err, rtol, p)
         if not (en <= 1.0):
             stats[1] += 1
-            stats[5 if explicit else 6] += 1
-            h = hh * max(0.2, 0.9 * en ** -expo) if math.isfinite(en) else hh * 0.2
+            h = hh * max(0.2, 0.9 * en ** (-1.0 / 3.0)) if math.isfinite(en) else hh * 0.2
             if h < 1e-13:
                 raise FloatingPointError("step size underflow")
-            if explicit:
-                h_dp = h
-            else:
-                h_ro = h
             continue
         # an end stop passed inside the step: shorten the step to land on it (within the
         # contact tolerance), where the impact is applied
         th_hit = _impact_fraction(y, y1, hh, p)
         if th_hit < 1.0 and hh * th_hit > 1e-13:
             stats[1] += 1
-            stats[7] += 1
-            if explicit:
-                h_dp = hh * th_hit
-            else:
-                h_ro = hh * th_hit
+            stats[4] += 1
+            h = hh * th_hit
             continue
         stats[0] += 1
-        if explicit:
-            stats[4] += 1
         t_new = t_stop if last else t + hh
-        if explicit:  # the 4th-order continuous extension's quartic term
-            for i in range(nst):
-                acc = 0.0
-                for r in range(7):
-                    acc += DP_D[r] * kk[r, i]
-                r5[i] = hh * acc
-        else:
-            rhs(y1, u, p, f1, dtmp, wtmp)  # the step's end before any impact: samples inside use it
+        rhs(y1, u, p, f1, dtmp, wtmp)  # the step's end before any impact: samples inside use it
+        stats[3] += 1
         # emit the samples inside (t, t_new]; the one at t_stop waits for its events
         while j < n and (j * dt < t_new - 1e-12 or (j * dt <= t_new + 1e-12 and j != stop_k)):
             th = (j * dt - t) / hh
@@ -797,10 +750,9 @@ def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             h10 = th * (1.0 - th) ** 2
             h01 = th * th * (3.0 - 2.0 * th)
             h11 = th * th * (th - 1.0)
-            q4 = th * th * (1.0 - th) ** 2 if explicit else 0.0
-            for i in range(nst):
-                yi[i] = (h00 * y[i] + hh * h10 * f0[i] + h01 * y1[i] + hh * h11 * f1[i]
-                         + q4 * r5[i])
+            for m in range(n_out):
+                i = OUT_STATES[m]
+                yi[i] = h00 * y[i] + hh * h10 * f0[i] + h01 * y1[i] + hh * h11 * f1[i]
             yi[VC] = min(max(yi[VC], p[V_COMB_MIN]), p[V_SUM] - p[V_COMP_MIN])
             yi[XK] = min(max(yi[XK], 0.0), p[CK_XMAX])
             outputs(yi, p, row)
@@ -814,18 +766,160 @@ def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             wl[i, 0], wl[i, 1], wl[i, 2] = wtmp[i, 0], wtmp[i, 1], wtmp[i, 2]
         if project_stops(y, p):  # an impact at the step's end: the next step starts after it
             rhs(y, u, p, f0, dg, wl)
-        rho = 0.0
-        for i in range(N_CTRL):
-            rho = max(rho, abs(dg[i]))
+            stats[3] += 1
         t = t_new
         if not last or hh >= h:  # a step cut short by t_stop leaves the proposal as it was
-            h = hh * min(5.0, max(0.2, 0.9 * max(en, 1e-10) ** -expo))
-            if explicit:
-                h_dp = h
-                if hh * rho0 > 0.5 * DP_STAB:  # held back by stability: let ROS2 try larger
-                    h_ro = min(RO_GROW * h_ro, hmax)
-            else:
-                h_ro = h
+            h = hh * min(5.0, max(0.2, 0.9 * max(en, 1e-10) ** (-1.0 / 3.0)))
         at_stop = last
-    hstate[0] = h_dp
-    hstate[1] = h_ro
+    hstate[0] = h
+
+
+# --- loading the compiled kernel ---------------------------------------------------------------
+_AOT_SIGNATURE = ("void(f8[::1], f8[::1], f8[::1], i8, i8[::1], i8[::1], f8[::1], f8[:, ::1], "
+                  "f8[:, ::1], f8[::1], f8[::1])")
+_jitted = False
+
+
+def jit_compile() -> None:
+    """Replace every @compiled function of this module by its numba-compiled version (JIT,
+    with numba's on-disk cache). Needed only without the ahead-of-time module, or to build it."""
+    global _jitted
+    if _jitted:
+        return
+    from numba import njit
+    g = globals()
+    for fn, options in _COMPILED:
+        g[fn.__name__] = njit(cache=True, **options)(fn)
+    _jitted = True
+
+
+def _cpu_fingerprint() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            lines = [ln for ln in fh.read().splitlines()
+                     if ln.startswith(("model name", "flags"))][:2]
+        return "\n".join(lines)
+    except OSError:
+        import platform
+        return platform.machine() + platform.processor()
+
+
+def aot_key() -> str:
+    """What the compiled module depends on: this file and the channel indices it freezes, the
+    numba and Python versions, the CPU (it is compiled for the host's instruction set)."""
+    import hashlib
+    import importlib.util
+    import sys
+    from pathlib import Path
+    here = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in (here / "kernel.py", here / "channels.py"):
+        h.update(f.read_bytes())
+    spec = importlib.util.find_spec("numba")
+    if spec is not None and spec.origin:
+        ver = Path(spec.origin).with_name("_version.py")
+        h.update(ver.read_bytes() if ver.exists() else spec.origin.encode())
+    h.update(sys.version.encode())
+    h.update(_cpu_fingerprint().encode())
+    return h.hexdigest()[:16]
+
+
+def _aot_paths():
+    """(module name, candidate directories) of the ahead-of-time module."""
+    import os
+    from pathlib import Path
+    name = f"_hiflpc_kernel_{aot_key()}"
+    dirs = []
+    if os.environ.get("HIFLPC_KERNEL_CACHE"):
+        dirs.append(Path(os.environ["HIFLPC_KERNEL_CACHE"]))
+    dirs.append(Path(__file__).resolve().parent / "__pycache__")
+    dirs.append(Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "hiflpc_ros")
+    return name, dirs
+
+
+def _load_extension(name, path):
+    import importlib.machinery
+    import importlib.util
+    loader = importlib.machinery.ExtensionFileLoader(name, str(path))
+    spec = importlib.util.spec_from_file_location(name, str(path), loader=loader)
+    mod = importlib.util.module_from_spec(spec)
+    loader.exec_module(mod)
+    return mod
+
+
+def build_aot(directory) -> "Path":
+    """Compile `advance` ahead of time into `directory` (atomically); returns the module path."""
+    import os
+    import shutil
+    import tempfile
+    import warnings
+    from pathlib import Path
+    jit_compile()
+    name, _ = _aot_paths()
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".aot-", dir=directory))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # numba.pycc is pending deprecation (numba 0.57+)
+            from numba.pycc import CC
+            cc = CC(name)
+            cc.output_dir = str(tmp)
+            cc.target_cpu = "host"  # the JIT's target: the same machine code, the same bits
+            cc.verbose = False
+            cc.export("advance", _AOT_SIGNATURE)(_advance.py_func)
+            cc.compile()
+        built = next(tmp.glob(name + "*"))
+        dest = directory / built.name
+        os.replace(built, dest)
+        for old in directory.glob("_hiflpc_kernel_*"):  # earlier kernel versions' modules
+            if not old.name.startswith(name):
+                try:
+                    old.unlink()
+                except OSError:
+                    pass
+        return dest
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def load_advance(build: bool = True):
+    """The compiled integrator: the ahead-of-time module if there is one for this kernel
+    version (built now if `build` and possible), else numba's JIT. HIFLPC_KERNEL_AOT=0 forces
+    the JIT."""
+    import os
+    import sys
+    if os.environ.get("HIFLPC_KERNEL_AOT", "1") != "0":
+        name, dirs = _aot_paths()
+        for d in dirs:
+            for f in sorted(d.glob(name + ".*")) if d.is_dir() else []:
+                if f.suffix in (".so", ".pyd"):
+                    try:
+                        return _load_extension(name, f).advance
+                    except ImportError:
+                        pass
+        if build:
+            for d in dirs:
+                if (d / f"{name}.failed").exists():
+                    break
+                try:
+                    return _load_extension(name, build_aot(d)).advance
+                except (OSError, PermissionError):
+                    continue  # not writable: try the next directory
+                except Exception as exc:  # noqa: BLE001 - no compiler, pycc unavailable, ...
+                    print(f"hiflpc_ros: ahead-of-time kernel build failed ({exc}); using the "
+                          "JIT", file=sys.stderr)
+                    try:
+                        (d / f"{name}.failed").write_text(repr(exc))
+                    except OSError:
+                        pass
+                    break
+    jit_compile()
+    return globals()["_advance"]
+
+
+def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
+    """Integrate n samples (see `_advance`); replaced by the compiled kernel on its first call."""
+    fn = load_advance()
+    globals()["advance"] = fn
+    return fn(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats)

@@ -168,8 +168,8 @@ class Simulator:
         self.u[kernel.U_ESCALE] = 1.0
         self.period = max(1, sample_index(self.cfg["controller.period_s"]))
         self.k = 0                      # global index of the next sample to integrate
-        self._hstate = np.array([1e-6, 1e-6])  # step-size proposals (kernel.advance)
-        self.stats = np.zeros(8)        # accepted steps, rejected steps, ignitions
+        self._hstate = np.array([1e-6])  # the step-size proposal (kernel.advance)
+        self.stats = np.zeros(5)        # kernel.advance: steps, rejections, ignitions, ...
         self._events: list[tuple[int, int, float]] = []  # (k, channel, value), time order
         self._last_k = 0                # latest command sample accepted
         self._spark_level = 0.0
@@ -196,12 +196,19 @@ class Simulator:
                                f"(a command at {self._last_k * SAMPLE_DT_S:.4f} s is already scheduled)")
         self._last_k = k
         ch = C[channel]
-        self._events.append((k, ch, v))
+        self._schedule((k, ch, v))
         if channel == "spark":
             if v > 0.0 and self._spark_level == 0.0:
-                self._events.append((k + self._ign_delay, kernel.U_IGNITE, 1.0))
-                self._events.sort(key=lambda e: e[0])  # stable: keeps push order per sample
+                self._schedule((k + self._ign_delay, kernel.U_IGNITE, 1.0))
             self._spark_level = v
+
+    def _schedule(self, event: tuple[int, int, float]) -> None:
+        """Add an event, keeping the schedule in time order (stable: push order per sample).
+        An ignition delayed past the spark's end sits ahead of later pushes."""
+        ev = self._events
+        ev.append(event)
+        if len(ev) > 1 and ev[-2][0] > event[0]:
+            ev.sort(key=lambda e: e[0])
 
     def push_internal(self, k: int, name: str, value: float) -> None:
         """Schedule an internal input ('energy_scale': multiplies the combustion energy of
@@ -213,19 +220,26 @@ class Simulator:
             raise CommandError(f"energy_scale {value} must lie in [0, 10]")
         if int(k) < self.k:
             raise CommandError(f"internal input at sample {k} is in the past")
-        self._events.append((int(k), kernel.U_ESCALE, float(value)))
-        self._events.sort(key=lambda e: e[0])
+        self._schedule((int(k), kernel.U_ESCALE, float(value)))
 
     # --- integration -----------------------------------------------------------------------
+    _NO_EVENTS = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0))
+
     def _run_period(self) -> SampleBlock:
         n = self.period - (self.k % self.period)
         end = self.k + n
-        # stable sort: an ignition delayed past the spark's end lands after later pushes
-        now = sorted((e for e in self._events if e[0] < end), key=lambda e: e[0])
-        self._events = [e for e in self._events if e[0] >= end]
-        ev_k = np.array([e[0] - self.k for e in now], dtype=np.int64)
-        ev_ch = np.array([e[1] for e in now], dtype=np.int64)
-        ev_val = np.array([e[2] for e in now], dtype=np.float64)
+        ev = self._events
+        if ev and ev[0][0] < end:  # the schedule is in time order (_schedule)
+            i = 1
+            while i < len(ev) and ev[i][0] < end:
+                i += 1
+            now, self._events = ev[:i], ev[i:]
+            k0 = self.k
+            ev_k = np.array([e[0] - k0 for e in now], dtype=np.int64)
+            ev_ch = np.array([e[1] for e in now], dtype=np.int64)
+            ev_val = np.array([e[2] for e in now], dtype=np.float64)
+        else:  # nothing falls in this period
+            ev_k, ev_ch, ev_val = self._NO_EVENTS
         true = np.empty((n, N_OUTPUTS))
         cmds = np.empty((n, N_COMMANDS))
         kernel.advance(self.y, self.u, self.params, n, ev_k, ev_ch, ev_val, true, cmds,
@@ -238,6 +252,8 @@ class Simulator:
         """The next n samples (integrating whole controller periods as needed)."""
         if n <= 0:
             raise ValueError("advance needs a positive number of samples")
+        if not self._buffer and n == self.period - (self.k % self.period):
+            return self._run_period()  # exactly the next period: no buffering
         while self._buffered < n:
             b = self._run_period()
             self._buffer.append(b)

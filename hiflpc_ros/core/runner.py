@@ -45,20 +45,28 @@ def run_open_loop(cfg: Config, cycles: int, *, p_res0: float | None = None, seed
     n_total = cycles * ctl.timing.period
     p_buf = None
     done = 0
+    pending: list[SampleBlock] = []  # the tracker takes a cycle's periods at once (same result)
+    per_feed = max(1, ctl.timing.period // sim.period)
+    push = sim.push
     while sim.next_sample < n_total:
         k = sim.next_sample
         end = min(sim.period_end(), n_total)
         events = ctl.plan(k, end, p_buf)
         for e in events:
-            sim.push(*e)
+            push(*e)
         block = sim.advance(end - k)
-        tracker.feed(block)
+        pending.append(block)
+        if len(pending) >= per_feed:
+            tracker.feed(SampleBlock.concat(pending) if len(pending) > 1 else pending[0])
+            pending = []
         p_buf = float(block.measured[-1, _BUF])
         if on_block is not None:
             on_block(block, events)
         if progress is not None and end * 20 // n_total > done:
             done = end * 20 // n_total
             progress(end, n_total)
+    if pending:
+        tracker.feed(SampleBlock.concat(pending) if len(pending) > 1 else pending[0])
     tracker.finish()
     wall = time.perf_counter() - t0
     acc, rej, ign = (int(x) for x in sim.stats[:3])

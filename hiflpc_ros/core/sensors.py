@@ -13,7 +13,6 @@ import math
 from typing import Callable
 
 import numpy as np
-from numba import njit
 
 from .channels import O, SAMPLE_DT_S, SENSORS
 
@@ -21,8 +20,7 @@ from .channels import O, SAMPLE_DT_S, SENSORS
 Transform = Callable[[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
-@njit(cache=True)
-def lowpass(x, a, z):
+def _lowpass_py(x, a, z):
     """First-order low pass y[n] = a y[n-1] + (1 - a) x[n]; z[0] carries y across calls."""
     y = np.empty_like(x)
     s = z[0]
@@ -31,6 +29,18 @@ def lowpass(x, a, z):
         y[i] = s
     z[0] = s
     return y
+
+
+_lowpass_jit = None
+
+
+def lowpass(x, a, z):
+    """`_lowpass_py` compiled by numba (imported only when a sensor has a bandwidth)."""
+    global _lowpass_jit
+    if _lowpass_jit is None:
+        from numba import njit
+        _lowpass_jit = njit(cache=True)(_lowpass_py)
+    return _lowpass_jit(x, a, z)
 
 
 class SensorBank:
@@ -47,12 +57,17 @@ class SensorBank:
         self._rngs = [np.random.default_rng(ss) for ss in np.random.SeedSequence(seed).spawn(len(SENSORS))]
         self.transforms: list[Transform] = []
         self._k = 0
+        self._cols = np.array(self.columns)
+        self._ideal = not any(self.alpha) and not self.noise.any()
 
     def add_transform(self, fn: Transform) -> None:
         self.transforms.append(fn)
 
     def measure(self, true: np.ndarray, commands: np.ndarray) -> np.ndarray:
         n = true.shape[0]
+        if self._ideal and not self.transforms:  # ideal transducers: the true pressures
+            self._k += n
+            return true.take(self._cols, axis=1)
         out = np.empty((n, len(SENSORS)))
         t_s = (self._k + np.arange(n)) * SAMPLE_DT_S
         for i, col in enumerate(self.columns):
