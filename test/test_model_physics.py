@@ -21,7 +21,7 @@ def cfg():
 def _rhs(sim, y=None, u=None):
     dy, dg = np.zeros(N_STATES), np.zeros(N_STATES)
     kernel.rhs(sim.y if y is None else y, sim.u if u is None else u, sim.params, dy, dg,
-               np.zeros((N_STATES, 3)))
+               np.zeros((N_STATES, 3)), True)
     return dy
 
 

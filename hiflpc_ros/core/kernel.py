@@ -180,7 +180,7 @@ def orifice(cda, p1, t1, p2, t2, gam, c1, c2, pcr, psi_lam, r_lam):
         dmd = 0.0
     elif r < r_lam:  # subsonic
         a = r ** (1.0 / gam)
-        b = r ** ((gam - 1.0) / gam)
+        b = r / a  # r ** ((gam - 1) / gam)
         s = math.sqrt(1.0 - b)
         psi = a * s
         dpsi = a * s / (gam * r) - a * b * (gam - 1.0) / (gam * r) / (2.0 * s)
@@ -251,12 +251,12 @@ def combustion_poles(tc, p):
 
 
 @compiled()
-def rhs(y, u, p, dy, dg, wl):
-    """dy = f(y, u), and the W-matrix of the ROS2 steps: dg its diagonal (the stiff terms of
-    df/dy), wl[i, 0..2] the coupling of state i to the three pressures (p_comb, p_comp, p_res)
-    through the orifice flows, for every mass (and mass or enthalpy account) those flows feed.
-    A pressure relaxing stiffly through an open valve then carries the masses along with it
-    instead of leaving them to an explicit update (the W-matrix is lower block-triangular)."""
+def rhs(y, u, p, dy, dg, wl, jac):
+    """dy = f(y, u) and, if jac, the W-matrix of the Rosenbrock steps: dg its diagonal (the
+    stiff terms of df/dy), wl[i, 0..2] the coupling of state i to the three pressures (p_comb,
+    p_comp, p_res) through the orifice flows, for every mass (and mass or enthalpy account)
+    those flows feed. A pressure relaxing stiffly through an open valve then carries the masses
+    along with it instead of leaving them to an explicit update (W is lower block-triangular)."""
     gm1 = p[GAM] - 1.0
     cp = p[CP]
     p_atm = p[P_ATM]
@@ -372,6 +372,8 @@ def rhs(y, u, p, dy, dg, wl):
     dy[ACC_MR] = m_draw + m_leak
     dy[ACC_MB] = m_fill
 
+    if not jac:
+        return
     # --- W-matrix diagonal: d(dP/dt)/dP through the orifices, combustion poles, dampers -------
     tu_air = tr if m_air > 0.0 else tc
     tu_fuel = t_amb if m_fuel > 0.0 else tc
@@ -586,18 +588,6 @@ def _err_norm(y0, y1, e, rtol, p):
     return math.sqrt(s / N_CTRL)
 
 
-@compiled(inline="always")
-def _w_solve(k, dg, wl, gh):
-    """k <- (I - gh W)^-1 k for W = diag(dg) + the pressure couplings wl (lower triangular:
-    the pressures first, then every other state from them)."""
-    kc = k[PC] / (1.0 - gh * dg[PC])
-    kp = k[PP] / (1.0 - gh * dg[PP])
-    kr = k[PR] / (1.0 - gh * dg[PR])
-    for i in range(k.shape[0]):
-        k[i] = (k[i] + gh * (wl[i, 0] * kc + wl[i, 1] * kp + wl[i, 2] * kr)) / (1.0 - gh * dg[i])
-    k[PC], k[PP], k[PR] = kc, kp, kr
-
-
 # ROS34PW2 (Rang & Angermann 2005): a 4-stage Rosenbrock-W method, third order for any W
 # (here the diagonal of the Jacobian plus the masses' couplings to the pressures), L-stable,
 # stiffly accurate, with an embedded second-order solution for the error estimate. Form of
@@ -617,12 +607,28 @@ RW_E = RW_B - np.array((3.7810903145819369e-01, -9.6042292212423178e-02, 0.5,
                         2.1793326075422950e-01))  # third- minus second-order weights
 
 
+RW_A21, RW_A31, RW_A32 = RW_A[1, 0], RW_A[2, 0], RW_A[2, 1]  # RW_A[3] = (0, 0, 1)
+RW_C21, RW_C31, RW_C32 = RW_C[1, 0], RW_C[2, 0], RW_C[2, 1]
+RW_C41, RW_C42, RW_C43 = RW_C[3, 0], RW_C[3, 1], RW_C[3, 2]
+# the states with a coupling to the pressures in W (rhs sets wl only for these)
+COUPLED = np.array(sorted({MC, MFC, MPC, MP, MR, MB, ACC_MF, ACC_MA, ACC_MP, ACC_MX, ACC_MI,
+                           ACC_MR, ACC_HX, ACC_HI, ACC_HR, ACC_HF}), dtype=np.int64)
+
+
 @compiled(inline="always")
-def _w_mul(v, dg, wl, out):
-    """out = W v for W = diag(dg) + the pressure couplings wl."""
+def _stage(k, f, v, dg, wl, inv, hh, gh):
+    """One Rosenbrock-W stage: k = (I - gh W)^-1 hh (f + W v), W = diag(dg) + the pressure
+    couplings wl (lower triangular: the pressures first, then the states coupled to them);
+    inv = 1 / (1 - gh dg)."""
+    n = k.shape[0]
     vc, vp, vr = v[PC], v[PP], v[PR]
-    for i in range(v.shape[0]):
-        out[i] = dg[i] * v[i] + wl[i, 0] * vc + wl[i, 1] * vp + wl[i, 2] * vr
+    for i in range(n):
+        k[i] = hh * (f[i] + dg[i] * v[i]) * inv[i]
+    kc, kp, kr = k[PC], k[PP], k[PR]
+    for m in range(COUPLED.shape[0]):
+        i = COUPLED[m]
+        k[i] += (hh * (wl[i, 0] * vc + wl[i, 1] * vp + wl[i, 2] * vr)
+                 + gh * (wl[i, 0] * kc + wl[i, 1] * kp + wl[i, 2] * kr)) * inv[i]
 
 
 # states the output row is computed from (the dense output interpolates only these)
@@ -655,13 +661,16 @@ def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
     wl = np.zeros((nst, 3))
     dtmp = np.zeros(nst)
     wtmp = np.zeros((nst, 3))
-    kk = np.empty((4, nst))
+    k0 = np.empty(nst)
+    k1 = np.empty(nst)
+    k2 = np.empty(nst)
+    k3 = np.empty(nst)
+    inv = np.empty(nst)
     y1 = np.empty(nst)
     ytmp = np.empty(nst)
     f1 = np.empty(nst)
     err = np.empty(nst)
     wv = np.empty(nst)
-    wv2 = np.empty(nst)
     yi = y.copy()
     row = np.empty(out.shape[1])
     n_out = OUT_STATES.shape[0]
@@ -684,7 +693,7 @@ def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             cmd_out[j, :] = u[:cmd_out.shape[1]]
             j += 1
             stop_k = ev_k[e_ptr] if e_ptr < n_ev else n
-            rhs(y, u, p, f0, dg, wl)
+            rhs(y, u, p, f0, dg, wl, True)
             stats[3] += 1
             at_stop = False
         t_stop = stop_k * dt
@@ -695,32 +704,29 @@ def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             hh = t_stop - t
             last = True
         gh = RW_G * hh
-        for s in range(4):
-            for i in range(nst):
-                acc = 0.0
-                acw = 0.0
-                for r in range(s):
-                    acc += RW_A[s, r] * kk[r, i]
-                    acw += RW_C[s, r] * kk[r, i]
-                ytmp[i] = y[i] + acc
-                wv[i] = acw
-            if s == 0:
-                for i in range(nst):
-                    f1[i] = f0[i]
-            else:
-                rhs(ytmp, u, p, f1, dtmp, wtmp)
-            _w_mul(wv, dg, wl, wv2)
-            for i in range(nst):
-                kk[s, i] = hh * (f1[i] + wv2[i])
-            _w_solve(kk[s], dg, wl, gh)
         for i in range(nst):
-            acc = 0.0
-            ace = 0.0
-            for r in range(4):
-                acc += RW_B[r] * kk[r, i]
-                ace += RW_E[r] * kk[r, i]
-            y1[i] = y[i] + acc
-            err[i] = ace
+            inv[i] = 1.0 / (1.0 - gh * dg[i])
+            wv[i] = 0.0
+        _stage(k0, f0, wv, dg, wl, inv, hh, gh)
+        for i in range(nst):
+            ytmp[i] = y[i] + RW_A21 * k0[i]
+            wv[i] = RW_C21 * k0[i]
+        rhs(ytmp, u, p, f1, dtmp, wtmp, False)
+        _stage(k1, f1, wv, dg, wl, inv, hh, gh)
+        for i in range(nst):
+            ytmp[i] = y[i] + RW_A31 * k0[i] + RW_A32 * k1[i]
+            wv[i] = RW_C31 * k0[i] + RW_C32 * k1[i]
+        rhs(ytmp, u, p, f1, dtmp, wtmp, False)
+        _stage(k2, f1, wv, dg, wl, inv, hh, gh)
+        for i in range(nst):
+            ytmp[i] = y[i] + k2[i]
+            wv[i] = RW_C41 * k0[i] + RW_C42 * k1[i] + RW_C43 * k2[i]
+        rhs(ytmp, u, p, f1, dtmp, wtmp, False)
+        _stage(k3, f1, wv, dg, wl, inv, hh, gh)
+        for i in range(nst):
+            y1[i] = y[i] + (RW_B[0] * k0[i] + RW_B[1] * k1[i] + RW_B[2] * k2[i]
+                            + RW_B[3] * k3[i])
+            err[i] = RW_E[0] * k0[i] + RW_E[1] * k1[i] + RW_E[2] * k2[i] + RW_E[3] * k3[i]
         stats[3] += 3
         en = _err_norm(y, y1, err, rtol, p)
         if not (en <= 1.0):
@@ -739,7 +745,7 @@ def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             continue
         stats[0] += 1
         t_new = t_stop if last else t + hh
-        rhs(y1, u, p, f1, dtmp, wtmp)  # the step's end before any impact: samples inside use it
+        rhs(y1, u, p, f1, dtmp, wtmp, True)  # the step's end before any impact: samples inside use it
         stats[3] += 1
         # emit the samples inside (t, t_new]; the one at t_stop waits for its events
         while j < n and (j * dt < t_new - 1e-12 or (j * dt <= t_new + 1e-12 and j != stop_k)):
@@ -765,7 +771,7 @@ def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             dg[i] = dtmp[i]
             wl[i, 0], wl[i, 1], wl[i, 2] = wtmp[i, 0], wtmp[i, 1], wtmp[i, 2]
         if project_stops(y, p):  # an impact at the step's end: the next step starts after it
-            rhs(y, u, p, f0, dg, wl)
+            rhs(y, u, p, f0, dg, wl, True)
             stats[3] += 1
         t = t_new
         if not last or hh >= h:  # a step cut short by t_stop leaves the proposal as it was
