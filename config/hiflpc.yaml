@@ -19,7 +19,7 @@ piston:
   a2_m2:               {value: 2.8502e-4, min: 1.0e-5, max: 1.0e-2, source: "Table 6-1 A2 = 285.02 mm^2"}
   l2_m:                {value: 1.8288, min: 0.1, max: 10.0, source: "Table 6-1 L2 = 1828.8 mm"}
   rho_kg_m3:           {value: 996.0, min: 500.0, max: 2000.0, source: "App. B water at 30 C"}
-  friction_factor:     {value: 0.134, min: 0.0, max: 1.0, source: "tuned within the seed's spread (Table 5-2 0.15; ch. 2-4 0.02-0.025)"}
+  friction_factor:     {value: 0.1488, min: 0.0, max: 1.0, source: "tuned within the seed's spread (Table 5-2 0.15; ch. 2-4 0.02-0.025); re-fitted like for like (docs/calibration.md, issue 8) after the convergence fix, was 0.134"}
   diaphragm_damping_pa_s_m3: {value: 0.0, min: 0.0, max: 1.0e9, source: "not in the seed (diagnosis candidate); 0 = the seed's model"}
   restitution:         {value: 1.0e-4, min: 0.0, max: 1.0, source: "App. B coeff_restitution1/2"}
   residual_flow_m3_s:  {value: 0.0, min: 0.0, max: 5.0e-3, source: "not in the seed: piston flow left at injection start (ch. 6.5 suspects it); 0 = the seed's model"}
@@ -30,11 +30,11 @@ diaphragm:
   c2_kpa_mm9:          {value: -3.2e-12, min: -1.0e-9, max: 1.0e-9, source: "ch. 5 Eq 33"}
   c1_kpa_mm6:          {value: 2.4e-7, min: -1.0e-4, max: 1.0e-4, source: "ch. 5 Eq 33"}
   c0_kpa_mm3:          {value: 0.0074, min: 0.0, max: 1.0, source: "ch. 5 Eq 33"}
-  stiffness_scale:     {value: 0.29, min: 0.01, max: 10.0, source: "tuned (README calibration): read literally, Eq 33 holds ~1 MPa at full stroke, Fig 5-8 about a fifth of that"}
+  stiffness_scale:     {value: 0.3205, min: 0.01, max: 10.0, source: "tuned: read literally, Eq 33 holds ~1 MPa at full stroke, Fig 5-8 about a fifth of that; re-fitted like for like (docs/calibration.md, issue 8) after the convergence fix, was 0.29"}
 
 chambers:
-  v_comb_min_m3:       {value: 8.76e-06, min: 1.0e-7, max: 1.0e-4, source: "tuned: the seed's V_comb,i (App. B VC1_min = 6000 mm^3 TUNED, ch. 6: plastic deformation and residual motion)"}
-  v_comb_init_m3:      {value: 8.76e-06, min: 1.0e-7, max: 1.0e-4, source: "tuned with v_comb_min_m3 (the piston starts at rest on its stop)"}
+  v_comb_min_m3:       {value: 8.83e-06, min: 1.0e-7, max: 1.0e-4, source: "tuned: the seed's V_comb,i (App. B VC1_min = 6000 mm^3 TUNED, ch. 6: plastic deformation and residual motion); re-fitted like for like (docs/calibration.md, issue 8) after the convergence fix, was 8.76e-6"}
+  v_comb_init_m3:      {value: 8.83e-06, min: 1.0e-7, max: 1.0e-4, source: "tuned with v_comb_min_m3 (the piston starts at rest on its stop)"}
   v_comp_init_m3:      {value: 4.9182e-5, min: 1.0e-6, max: 1.0e-3, source: "App. B VP01 = hemisphere + 9.7 mm cylinder - 0.8 VC01 (Table 6-2 prints 5.398e4 mm^3 before the 0.8 VC01)"}
   v_comp_min_m3:       {value: 2.0e-8, min: 1.0e-9, max: 1.0e-5, source: "App. B VP1_min = 20 mm^3"}
   v_res_m3:            {value: 5.17e-4, min: 1.0e-5, max: 1.0e-1, source: "Tables 5-3, 6-1 (5.17e5 mm^3)"}
@@ -67,13 +67,13 @@ check_valve:
   x_max_m:             {value: 5.9e-3, min: 1.0e-4, max: 0.1, source: "App. B max_travel_check1"}
   restitution:         {value: 1.0e-4, min: 0.0, max: 1.0, source: "App. B check1_restitution"}
   leak_area_m2:        {value: 0.0, min: 0.0, max: 1.0e-5, source: "not in the seed (diagnosis candidate)"}
-  cd:                  {value: 0.0535, min: 0.01, max: 1.0, source: "tuned: the port's wire mesh (ch. 6) restricts the flow; App. B Cd2 = 0.5 is for bare orifices"}
+  cd:                  {value: 0.0519, min: 0.01, max: 1.0, source: "tuned: the port's wire mesh (ch. 6) restricts the flow; App. B Cd2 = 0.5 is for bare orifices; re-fitted like for like (docs/calibration.md, issue 8) after the convergence fix, was 0.0535"}
 
 combustion:
   k_1_s:               {value: 2600.0, min: 10.0, max: 1.0e6, source: "Table 6-2 K"}
   a_k:                 {value: 27.5, min: 0.0, max: 1.0e4, source: "Table 6-2 A"}
   zeta:                {value: 1.0, min: 1.0, max: 10.0, source: "ch. 5 Eq 28 (zeta >= 1), App. B zeta_comb"}
-  c_hr:                {value: 0.874, min: 0.0, max: 1.5, source: "tuned (README calibration): E_c counts burnable propane only; the seed's 0.62 multiplied all chamber mass"}
+  c_hr:                {value: 0.917, min: 0.0, max: 1.5, source: "tuned: E_c counts burnable propane only; the seed's 0.62 (Table 6-2) multiplied all chamber mass; re-fitted like for like (docs/calibration.md, issue 8) after the convergence fix, was 0.874"}
   ignition_delay_s:    {value: 0.0, min: 0.0, max: 0.01, source: "not in the seed (diagnosis candidate)"}
   wall_h_w_per_k:      {value: 0.05, min: 0.0, max: 100.0, source: "decision (README): quench of the hot residual while the exhaust is open; App. B has 0"}
 
@@ -87,21 +87,21 @@ buffer:
 
 initial:
   p_res_pa:            {value: 542000.0, min: 1.0e5, max: 1.5e6, source: "ch. 6 Fig 6-10: 542 kPa at the start of the run"}
-  p_buf_pa:            {value: 226100.0, min: 1.0e5, max: 9.0e5, source: "ch. 6 Fig 6-12 P_propane,i"}
+  p_buf_pa:            {value: 234500.0, min: 1.0e5, max: 9.0e5, source: "decision (docs/calibration.md): Fig 6-12's 226.1 kPa is the buffer at the start of the example cycle, the model's cycle 4 (the one starting nearest 558.63 kPa); 4 earlier injections of ~2.1 kPa (Fig 6-12) put the run's start at 226.1 + 4 x 2.1 = 234.5 kPa"}
 
 controller:
   # The Real-Time Workshop blocks (App. C) as pulses in each cycle, times from cycle start.
   freq_hz:             {value: 4.0, min: 0.2, max: 20.0, source: "ch. 6.4: 4 Hz open loop"}
   fuel_start_s:        {value: 0.0, min: 0.0, max: 0.2, source: "decision (README): propane first, it cannot flow once air lifts the chamber"}
-  fuel_dur_s:          {value: 0.0141, min: 0.0, max: 0.2, source: "tuned to ~1.56e-6 kg propane per cycle (ch. 6 Eq 14)"}
-  air_start_s:         {value: 0.0176, min: 0.0, max: 0.2, source: "tuned (README): air follows the propane, which cannot flow once air lifts the chamber"}
+  fuel_dur_s:          {value: 0.0122, min: 0.0, max: 0.2, source: "tuned: ~1.56e-6 kg propane in the cycle that starts at 558.63 kPa with the buffer at 226.1 kPa (ch. 6 Eq 14, Fig 6-12); re-fitted like for like (docs/calibration.md, issue 8) after the convergence fix, was 14.1 ms"}
+  air_start_s:         {value: 0.0176, min: 0.0, max: 0.2, source: "tuned: air follows the propane, which cannot flow once air lifts the chamber; re-fitted like for like (docs/calibration.md, issue 8) after the convergence fix (unchanged)"}
   air_dur_s:           {value: 0.0195, min: 0.0, max: 0.2, source: "App. B T_inj = 19.5 ms (TUNED)"}
   spark_delay_s:       {value: 0.002, min: 0.0, max: 0.1, source: "App. B T_delay: after the last injector closes"}
   spark_dur_s:         {value: 0.001, min: 1.0e-4, max: 0.01, source: "decision: 1 ms coil pulse"}
   exhaust_delay_s:     {value: 0.031, min: 0.0, max: 0.2, source: "App. B T_X_delay: after the spark"}
   exhaust_dur_s:       {value: 0.17, min: 0.001, max: 1.0, source: "App. B T_X = 0.2 s, shortened so it closes before the next 4 Hz injection (Fig 6-9)"}
-  buf_on_pa:           {value: 2.0e5, min: 1.0e5, max: 9.0e5, source: "decision: on/off band wide enough that ten cycles pass without refill (ch. 6.4)"}
-  buf_off_pa:          {value: 2.28e5, min: 1.0e5, max: 9.0e5, source: "decision: just above the seed's 226.1 kPa"}
+  buf_on_pa:           {value: 2.125e5, min: 1.0e5, max: 9.0e5, source: "decision (docs/calibration.md): ch. 6.4, the first ten cycles (0-2.5 s) ran with the valve shut, so it opened in cycle 10; 212.5 kPa lies inside cycle 10's injection drop (213.5 -> 211.7 kPa)"}
+  buf_off_pa:          {value: 2.345e5, min: 1.0e5, max: 9.0e5, source: "decision (docs/calibration.md): the top of the band is where the run started (initial.p_buf_pa); one 10 ms opening of the fill valve overshoots it (~5 MPa/s from the 940 kPa supply)"}
   period_s:            {value: 0.01, min: 1.0e-4, max: 0.1, source: "decision: controller update and command horizon (100 samples)"}
 
 sensors:

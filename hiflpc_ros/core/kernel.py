@@ -631,6 +631,8 @@ def _stage(k, f, v, dg, wl, inv, hh, gh):
                  + gh * (wl[i, 0] * kc + wl[i, 1] * kp + wl[i, 2] * kr)) * inv[i]
 
 
+H_RESTART = 1e-6  # [s] first step after an impact
+
 # states the output row is computed from (the dense output interpolates only these)
 OUT_STATES = np.array(sorted({PC, PP, PR, MB, VC, Q, XK, MC, MP, MR, AA, AF, AX, AI, E2,
                               ACC_MF, ACC_QC}), dtype=np.int64)
@@ -770,12 +772,17 @@ def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             f0[i] = f1[i]
             dg[i] = dtmp[i]
             wl[i, 0], wl[i, 1], wl[i, 2] = wtmp[i, 0], wtmp[i, 1], wtmp[i, 2]
-        if project_stops(y, p):  # an impact at the step's end: the next step starts after it
+        hit = project_stops(y, p)
+        if hit:  # an impact at the step's end: the next step starts after it
             rhs(y, u, p, f0, dg, wl, True)
             stats[3] += 1
         t = t_new
         if not last or hh >= h:  # a step cut short by t_stop leaves the proposal as it was
             h = hh * min(5.0, max(0.2, 0.9 * max(en, 1e-10) ** (-1.0 / 3.0)))
+        if hit:
+            # restart small: the jump in velocity starts stiff transients (a chamber venting
+            # through an open valve) that an L-stable step would damp over unseen
+            h = min(h, H_RESTART)
         at_stop = last
     hstate[0] = h
 
