@@ -227,3 +227,131 @@ def test_piston_never_passes_its_stops(cfg):
 def test_state_names_cover_the_state_vector():
     assert len(STATE_NAMES) == N_STATES == len(set(STATE_NAMES))
     assert len(kernel.ERR_SCALE) == N_STATES
+
+
+# --- component laws against independent numbers (hand calculations, analytic solutions) ----
+# Isentropic orifice, textbook form (not the code's C1/C2 form): choked
+#   mdot = Cd a pu sqrt(g / (R Tu)) (2 / (g + 1))^((g + 1) / (2 (g - 1))),
+# subsonic, r = pd / pu,
+#   mdot = Cd a pu sqrt(2 g / (R Tu (g - 1)) (r^(2/g) - r^((g + 1)/g))).
+# Air g = 1012 / 723.7 = 1.398369, R = 288.3 J/(kg K); propane g = 1.13, R = 188.56 J/(kg K).
+HAND_ORIFICE = (
+    # (gas, Cd a [m^2], pu [Pa], Tu [K], pd [Pa], mdot [kg/s] by hand)
+    ("air", 0.5 * 1.82e-6, 560e3, 297.0, 101353.0, 1.191995e-3),    # choked, r = 0.181
+    ("air", 0.5 * 7.854e-5, 150e3, 900.0, 101353.0, 7.525163e-3),   # subsonic, r = 0.676
+    ("propane", 0.5 * 1.82e-6, 226.1e3, 297.0, 101353.0, 5.517239e-4),  # choked, r = 0.448
+    ("propane", 0.5 * 1.82e-6, 226.1e3, 297.0, 180e3, 4.767202e-4),     # subsonic, r = 0.796
+)
+
+
+@pytest.mark.parametrize("gas, cda, pu, tu, pd, mdot", HAND_ORIFICE)
+def test_orifice_law_against_hand_computed_flows(cfg, gas, cda, pu, tu, pd, mdot):
+    """Eq 30-31 with the model's own constants (pack_params) against the textbook numbers."""
+    p = pack_params(cfg)
+    if gas == "air":
+        consts = (p[kernel.GAM], p[kernel.C1_AIR], p[kernel.C2_AIR], p[kernel.PCR_AIR],
+                  p[kernel.PSI_LAM_AIR], p[kernel.R_LAM])
+    else:
+        consts = (p[kernel.GAM_PROP], p[kernel.C1_PROP], p[kernel.C2_PROP], p[kernel.PCR_PROP],
+                  p[kernel.PSI_LAM_PROP], p[kernel.R_LAM])
+    assert kernel.orifice(cda, pu, tu, pd, 300.0, *consts)[0] == pytest.approx(mdot, rel=1e-5)
+    # and backwards: the same flow, negative
+    assert kernel.orifice(cda, pd, 300.0, pu, tu, *consts)[0] == pytest.approx(-mdot, rel=1e-5)
+
+
+def _state(sim, **kw):
+    """A copy of the state with pressures and temperatures set (masses from P V = m R T)."""
+    y = sim.y.copy()
+    p = sim.params
+    r_air = p[kernel.R_AIR]
+    vc = kw.get("vc", y[S["v_comb_m3"]])
+    y[S["v_comb_m3"]] = vc
+    vp = p[kernel.V_SUM] - vc
+    for pk, mk, v, tk in (("p_comb_pa", "m_comb_kg", vc, "tc"), ("p_comp_pa", "m_comp_kg", vp, "tp"),
+                          ("p_res_pa", "m_res_kg", p[kernel.V_RES], "tr")):
+        if pk in kw:
+            y[S[pk]] = kw[pk]
+        y[S[mk]] = y[S[pk]] * v / (r_air * kw.get(tk, 297.0))
+    if "p_buf_pa" in kw:
+        y[S["m_buf_kg"]] = kw["p_buf_pa"] * p[kernel.BUF_V] / (p[kernel.R_PROP] * p[kernel.T_AMB])
+    for k in ("a_air", "a_fuel", "a_exh", "x_check_m", "v_check_m_s", "q_m3_s"):
+        if k in kw:
+            y[S[k]] = kw[k]
+    return y
+
+
+def test_injector_and_exhaust_flows_in_the_model_equal_hand_numbers(cfg):
+    """Through the right-hand side: the air injector wide open from a 560 kPa reservoir into
+    the chamber at atmosphere (choked, flaps fully open above 393 kPa), the exhaust venting a
+    900 K chamber at 150 kPa (subsonic), the propane injector from the 226.1 kPa buffer (flap
+    factor (226.1 - 101.353 - 27.58) / (393 - 27.58) = 0.265905, Eq 34-36)."""
+    sim = Simulator(cfg)
+    y = _state(sim, p_res_pa=560e3, a_air=1.0)
+    dy = _rhs(sim, y)
+    assert dy[S["m_comb_kg"]] == pytest.approx(1.191995e-3, rel=1e-5)
+    assert dy[S["m_res_kg"]] == pytest.approx(-1.191995e-3, rel=1e-5)
+    y = _state(sim, p_comb_pa=150e3, tc=900.0, a_exh=1.0)
+    assert _rhs(sim, y)[S["m_comb_kg"]] == pytest.approx(-7.525163e-3, rel=1e-5)
+    y = _state(sim, p_buf_pa=226.1e3, a_fuel=1.0)
+    dy = _rhs(sim, y)
+    assert dy[S["m_fuel_comb_kg"]] == pytest.approx(0.265905 * 5.517239e-4, rel=1e-5)
+    assert dy[S["m_buf_kg"]] == pytest.approx(-0.265905 * 5.517239e-4, rel=1e-5)
+
+
+def test_check_valve_flow_area_and_force_balance_at_a_lift(cfg):
+    """Eq 37-38 at 1 mm lift, 700 kPa / 400 K in the compression chamber, 600 kPa reservoir:
+    area 2 pi r x = 2 pi 5.56 mm 1 mm = 3.49345e-5 m^2 (below Av); subsonic flow per unit Cd
+    0.0354212 kg/s (textbook form); force (700 - 600) kPa x 97.0 mm^2 - 583.3 N/m (1 + 6.5) mm
+    - 2 x 0.05 sqrt(583.3 x 0.0184) x 0.5 m/s = 5.16144 N, i.e. 280.513 m/s^2 on 18.4 g.
+    At 5 mm the area is capped at Av = 1.1084e-4 m^2 (2 pi r x would be 1.747e-4)."""
+    sim = Simulator(cfg)
+    cd = cfg["check_valve.cd"]
+    y = _state(sim, p_comp_pa=700e3, tp=400.0, p_res_pa=600e3, x_check_m=1e-3, v_check_m_s=0.5)
+    dy = _rhs(sim, y)
+    assert -dy[S["m_comp_kg"]] == pytest.approx(cd * 0.0354212, rel=1e-5)
+    assert dy[S["m_res_kg"]] == pytest.approx(cd * 0.0354212, rel=1e-5)
+    assert dy[S["v_check_m_s"]] == pytest.approx(280.513, rel=1e-5)
+    assert dy[S["x_check_m"]] == 0.5
+    y5 = _state(sim, p_comp_pa=700e3, tp=400.0, p_res_pa=600e3, x_check_m=5e-3)
+    assert _rhs(sim, y5)[S["m_comp_kg"]] == pytest.approx(
+        -cd * 0.0354212 * 1.1084e-4 / 3.49345e-5, rel=1e-5)
+
+
+# Eq 33 read literally, by hand: K_tot/2 = 4.3e-18 dV^3 - 3.2e-12 dV^2 + 2.4e-7 dV + 0.0074
+# [kPa/mm^3], P = K_tot dV; the model multiplies by diaphragm.stiffness_scale.
+HAND_EQ33 = ((1e4, 189.686e3), (3e4, 710.166e3), (5e4, 1193.75e3))  # (dV mm^3, P Pa)
+
+
+@pytest.mark.parametrize("dv_mm3, p_literal", HAND_EQ33)
+def test_diaphragm_pressure_against_eq33_by_hand(cfg, dv_mm3, p_literal):
+    """The diaphragm law and its place in the piston's force balance (Eq 17, 33): with equal
+    chamber pressures and the piston at rest, I dQ/dt = -P_dia."""
+    sim = Simulator(cfg)
+    scale = cfg["diaphragm.stiffness_scale"]
+    dv = dv_mm3 * 1e-9
+    assert kernel.diaphragm_pressure(dv, sim.params) == pytest.approx(scale * p_literal, rel=1e-9)
+    y = _state(sim, vc=cfg["chambers.v_comb_min_m3"] + dv)
+    assert _rhs(sim, y)[S["q_m3_s"]] == pytest.approx(
+        -scale * p_literal / cfg["piston.inertance_kg_m4"], rel=1e-9)
+
+
+def test_reservoir_cools_along_its_analytic_curve(cfg):
+    """ch. 6 Eq 20 in a closed reservoir (every valve shut): m cv dT/dt = -H (T - T_amb), so
+    T = T_amb + (T0 - T_amb) exp(-t H / (m cv)) and P = m R T / V (V, m constant)."""
+    sim = Simulator(cfg)
+    p = sim.params
+    t0, p0 = 350.0, 600e3
+    sim.y[S["p_res_pa"]] = p0
+    sim.y[S["m_res_kg"]] = m = p0 * p[kernel.V_RES] / (p[kernel.R_AIR] * t0)
+    b = sim.advance(500)  # 50 ms, about five time constants
+    h, t_amb, cv = cfg["reservoir.heat_loss_w_per_k"], cfg["gas.t_amb_k"], cfg["gas.cv_air_j_kg_k"]
+    tau = m * cv / h
+    assert tau == pytest.approx(11.1e-3, rel=0.01)  # by hand: 3.0738 g x 723.7 / 200 W/K
+    t = b.t_s
+    p_exact = m * p[kernel.R_AIR] * (t_amb + (t0 - t_amb) * np.exp(-t / tau)) / p[kernel.V_RES]
+    drop = p0 - p_exact[-1]
+    assert np.abs(b.true[:, O["p_res_pa"]] - p_exact).max() < 1e-3 * drop
+    # the heat it lost by the end (t = 50 ms): m cv (T0 - T(t))
+    t_end = 500 * 1e-4
+    assert sim.y[S["acc_q_res_loss_j"]] == pytest.approx(
+        m * cv * (t0 - t_amb) * (1 - math.exp(-t_end / tau)), rel=1e-3)

@@ -1,5 +1,11 @@
-"""The default config against the prototype's measured run (seed ch. 6): 4 Hz open loop,
-14 cycles from a 542 kPa reservoir. Ranges from issue 2's acceptance table."""
+"""The default config against the prototype's measured run (seed ch. 6.4), like for like: each
+seed figure beside the model's figure over the same cycles (hiflpc_ros.calibration,
+docs/calibration.md). 4 Hz open loop, 14 cycles from a 542 kPa reservoir.
+
+Two kinds of bound: the issue-8 targets around the seed's figures (10 %, efficiencies 0.3
+points, 5 kPa on the reservoir) and, tighter, the figures this calibration achieves with a 2 %
+margin (0.1 points on efficiencies), so that a changed coefficient shows even where the model
+would still be inside the seed's band."""
 import json
 import subprocess
 import sys
@@ -7,8 +13,20 @@ import sys
 import numpy as np
 import pytest
 
+from hiflpc_ros.calibration import LIKE_FOR_LIKE, band, like_for_like
 from hiflpc_ros.core.config import load_config
 from hiflpc_ros.core.runner import run_open_loop
+
+# what the calibrated default config gives (python -m hiflpc_ros.calibration)
+ACHIEVED = {
+    "eff_adb_10_pct": 3.267, "eff_iso_10_pct": 6.287, "power_adb_10_w": 9.472,
+    "power_iso_10_w": 18.229, "one_gain_kpa": 3.442, "one_e_adb_j": 2.503,
+    "one_e_iso_j": 4.819, "one_fuel_kg": 1.583e-6, "one_eff_adb_pct": 3.412,
+    "one_eff_iso_pct": 6.568, "p_res_14_kpa": 587.64,
+}
+MARGIN_REL = 0.02
+MARGIN_PTS = 0.1  # efficiencies, percentage points
+MARGIN_KPA = 2.0  # the reservoir after 14 cycles
 
 
 @pytest.fixture(scope="module")
@@ -18,23 +36,37 @@ def run():
     return run_open_loop(cfg, 14)
 
 
-def test_reservoir_after_14_cycles(run):
+@pytest.fixture(scope="module")
+def fig(run):
+    return like_for_like(run.cycles)
+
+
+@pytest.mark.parametrize("name", list(LIKE_FOR_LIKE))
+def test_like_for_like_figure_within_the_seed_target(fig, name):
+    lo, hi = band(name)
+    assert lo <= fig[name] <= hi
+
+
+@pytest.mark.parametrize("name", list(LIKE_FOR_LIKE))
+def test_like_for_like_figure_as_calibrated(fig, name):
+    if name.endswith("_pct"):
+        tol = MARGIN_PTS
+    elif name == "p_res_14_kpa":
+        tol = MARGIN_KPA
+    else:
+        tol = MARGIN_REL * abs(ACHIEVED[name])
+    assert fig[name] == pytest.approx(ACHIEVED[name], abs=tol)
+
+
+def test_the_spans_are_the_seeds(run, fig):
+    """Ten cycles with the buffer valve shut (Eq 13 valid in every one), the first refill in
+    the eleventh; the single-cycle example is the cycle that starts nearest 558.63 kPa."""
     assert run.cycles[0]["p_res_start_pa"] == 542e3
-    assert 579e3 <= run.cycles[-1]["p_res_end_pa"] <= 599e3
-
-
-def test_propane_per_cycle(run):
-    assert run.mean["fuel_kg"] == pytest.approx(1.562e-6, rel=0.15)
-
-
-def test_mean_efficiency(run):
-    assert 100 * run.mean["eff_adb"] == pytest.approx(3.35, abs=0.5)
-    assert 100 * run.mean["eff_iso"] == pytest.approx(6.26, abs=0.85)
-
-
-def test_mean_power(run):
-    assert run.mean["e_adb_j"] * 4.0 == pytest.approx(9.6, abs=1.6)
-    assert run.mean["e_iso_j"] * 4.0 == pytest.approx(17.9, abs=3.0)
+    assert fig["refilled_cycles_0_9"] == []
+    assert [c["fuel_method"] for c in run.cycles[:10]] == ["eq13"] * 10
+    assert run.cycles[10]["fuel_method"] == "flow"
+    assert fig["one_cycle_index"] == 4
+    assert abs(fig["one_p_res_start_kpa"] - 558.63) < 2.0
 
 
 def test_peak_pressures(run):
