@@ -432,7 +432,8 @@ def outputs(y, p, out):
     out[O_T_COMB_K] = tc
     out[O_T_COMP_K] = tp
     out[O_T_RES_K] = tr
-    out[O_QDOT_COMB_W] = combustion_poles(tc, p)[1] * y[E2] if y[E2] != 0.0 else 0.0
+    # (a flame stage below 1e-30 J, long burnt out, releases nothing worth an exp per sample)
+    out[O_QDOT_COMB_W] = combustion_poles(tc, p)[1] * y[E2] if y[E2] > 1e-30 else 0.0
     out[O_A_AIR] = y[AA]
     out[O_A_FUEL] = y[AF]
     out[O_A_EXH] = y[AX]
@@ -771,6 +772,8 @@ def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             y[i] = y1[i]
             f0[i] = f1[i]
             dg[i] = dtmp[i]
+        for m in range(COUPLED.shape[0]):
+            i = COUPLED[m]
             wl[i, 0], wl[i, 1], wl[i, 2] = wtmp[i, 0], wtmp[i, 1], wtmp[i, 2]
         hit = project_stops(y, p)
         if hit:  # an impact at the step's end: the next step starts after it
