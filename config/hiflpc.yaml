@@ -116,6 +116,6 @@ sensors:
   buffer_bandwidth_hz:     {value: 0.0, min: 0.0, max: 5.0e4, source: "ideal by default"}
 
 numerics:
-  rtol:                {value: 3.0e-4, min: 1.0e-9, max: 1.0e-2, source: "decision: step-size control tolerance (README: solver)"}
+  rtol:                {value: 3.0e-4, min: 1.0e-9, max: 1.0e-2, source: "decision: step-size control tolerance, every state against rtol x (typical magnitude + size); the 14-cycle figures within 0.15 % of rtol 1e-7 (docs/calibration.md); was 1e-4 with fixed absolute floors"}
   laminar_ratio:       {value: 0.995, min: 0.9, max: 0.99999, source: "decision: orifice law blends to linear above this pressure ratio (Simscape practice)"}
-  h_max_s:             {value: 5.0e-3, min: 1.0e-6, max: 1.0e-2, source: "decision: largest step"}
+  h_max_s:             {value: 5.0e-3, min: 1.0e-6, max: 1.0e-2, source: "decision: largest step; the figures no longer depend on it (h_max 10 us changes them by < 0.001 %, docs/calibration.md); was 1 ms"}

@@ -101,3 +101,40 @@ def test_the_ahead_of_time_kernel_is_the_jit_kernel():
 
 def test_sample_clock_is_the_sample_index():
     assert SAMPLE_DT_S == 1e-4
+
+
+def test_rosenbrock_w_coefficients_have_their_orders():
+    """The kernel's ROS34PW2 tables on y' = f(y) (a nonlinear 3-state problem) with a random W
+    (not the Jacobian): global order 3 for the solution whatever W, local order 3 (error
+    ~h^3) for the embedded estimate. A wrong coefficient drops an order."""
+    from scipy.integrate import solve_ivp
+    g, a, c = kernel.RW_G, kernel.RW_A, kernel.RW_C
+    b, bh = kernel.RW_B, kernel.RW_B - kernel.RW_E
+    w = np.random.default_rng(1).normal(size=(3, 3))
+
+    def f(y):
+        return np.array([-y[1] * y[2] + 0.3 * np.sin(y[0]), y[0] * y[2] - 0.5 * y[1],
+                         -0.5 * y[0] * y[1] + 0.1 * y[2] ** 2])
+
+    def step(y, h):
+        m = np.eye(3) - g * h * w
+        k = np.zeros((4, 3))
+        for i in range(4):
+            k[i] = np.linalg.solve(m, h * f(y + a[i, :i] @ k[:i]) + h * w @ (c[i, :i] @ k[:i]))
+        return y + b @ k, y + bh @ k
+
+    y0 = np.array([1.0, 0.5, -0.3])
+    exact = solve_ivp(lambda t, y: f(y), (0, 1), y0, method="DOP853", rtol=1e-13, atol=1e-13)
+    errs = []
+    for n in (20, 40, 80):
+        y = y0.copy()
+        for _ in range(n):
+            y = step(y, 1.0 / n)[0]
+        errs.append(np.linalg.norm(y - exact.y[:, -1]))
+    assert np.log2(errs[0] / errs[1]) == pytest.approx(3.0, abs=0.15)
+    assert np.log2(errs[1] / errs[2]) == pytest.approx(3.0, abs=0.15)
+    local = []
+    for h in (0.05, 0.025):
+        ref = solve_ivp(lambda t, y: f(y), (0, h), y0, method="DOP853", rtol=1e-13, atol=1e-13)
+        local.append(np.linalg.norm(step(y0, h)[1] - ref.y[:, -1]))
+    assert np.log2(local[0] / local[1]) == pytest.approx(3.0, abs=0.15)

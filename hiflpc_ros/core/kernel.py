@@ -1,20 +1,23 @@
 """The compiled hot path: right-hand side of the HIFLPC model and its integrator.
 
-Numba-compiled, SI units, no Python objects. `rhs` is the model (ch. 5 Eq 13-38, ch. 6 Eq 20);
-`advance` integrates it over whole 1e-4 s samples with an adaptive two-stage Rosenbrock-W
-method (ROS2, Verwer et al. 1999) whose W-matrix is the analytic diagonal of the Jacobian:
+Compiled (numba, ahead of time where possible), SI units, no Python objects. `rhs` is the model
+(ch. 5 Eq 13-38, ch. 6 Eq 20); `advance` integrates it over whole 1e-4 s samples with an
+adaptive four-stage Rosenbrock-W method (ROS34PW2, Rang & Angermann 2005):
 
-    (I - g h D) k1 = f(y_n)
-    (I - g h D) k2 = f(y_n + h k1) - 2 k1,        g = 1 + 1/sqrt(2)
-    y_{n+1} = y_n + h (3/2 k1 + 1/2 k2)
+    (I - g h W) k_i = h f(y_n + sum_j a_ij k_j) + h W sum_j c_ij k_j,   i = 1..4
+    y_{n+1} = y_n + sum_i b_i k_i,   error estimate sum_i (b_i - b^_i) k_i (second order)
 
-ROS2 is second order for *any* matrix D (a W-method), so D only has to capture the stiff modes
-for stability: here those are the small chambers' pressures relaxing through orifices (the
-sqrt(dP) flow law near equal pressures, the 20 mm^3 end volume with the pump valve open) and
-the combustion poles. The embedded estimate is the linearly implicit Euler solution y_n + h k1.
-Samples between steps come from cubic Hermite interpolation; commands change only at sample
-instants, where a step always ends. End stops (piston, pump check valve) are projections with
-the seed's restitution coefficients.
+ROS34PW2 is third order for *any* W (a W-method), L-stable and stiffly accurate, so W only has
+to capture the stiff modes: the Jacobian's diagonal (the small chambers' pressures relaxing
+through orifices - the sqrt(dP) flow law near equal pressures, the 20 mm^3 end volume with the
+pump valve open - the combustion poles, the valve and damper rates) plus the couplings of the
+masses (and mass or enthalpy accounts) to the three pressures through the orifice flows, so that
+a mass follows its chamber's stiff pressure instead of being updated explicitly beside it. W is
+lower block-triangular: one pass solves it. The error is measured per state against rtol x
+(typical magnitude + size) in the max norm (`_err_norm`). Samples between steps come from cubic
+Hermite interpolation; commands change only at sample instants, where a step always ends. End
+stops (piston, pump check valve) are located inside a step to within a contact tolerance and
+applied there with the seed's restitution coefficients (`_impact_fraction`, `project_stops`).
 
 State, command and output indices come from `channels`; parameter indices are below.
 """

@@ -69,6 +69,7 @@ def run_open_loop(cfg: Config, cycles: int, *, p_res0: float | None = None, seed
         tracker.feed(SampleBlock.concat(pending) if len(pending) > 1 else pending[0])
     tracker.finish()
     wall = time.perf_counter() - t0
-    acc, rej, ign = (int(x) for x in sim.stats[:3])
+    acc, rej, ign, nfev, impacts = (int(x) for x in sim.stats)
     return RunResult(tracker.cycles, mean_cycle(tracker.cycles), n_total * SAMPLE_DT_S, wall,
-                     {"accepted_steps": acc, "rejected_steps": rej, "ignitions": ign})
+                     {"accepted_steps": acc, "rejected_steps": rej, "ignitions": ign,
+                      "rhs_evaluations": nfev, "steps_cut_at_stops": impacts})
