@@ -138,7 +138,9 @@ U_SPARK, U_AIR, U_FUEL, U_EXH, U_BFV, U_DRAW = (C["spark"], C["air_inj"], C["fue
 # error control: each controlled state's error is measured against rtol x (its typical
 # magnitude + its size), so one tolerance governs every state and a tighter rtol converges all
 # of them (an absolute floor independent of rtol would cap the accuracy). Accumulators are not
-# error-controlled. The piston's volume is scaled by the smaller of the two chambers it bounds.
+# error-controlled. The piston's volume is scaled by the smaller of the two chambers it bounds;
+# the reservoir's and the buffer's pressure and masses by their typical change alone (a cycle
+# moves the reservoir by 0.6 %, and that change is the figure of merit).
 ERR_SCALE = np.zeros(N_STATES)
 for _name, _sc in (("p_comb_pa", 1e5), ("m_comb_kg", 1e-5), ("m_fuel_comb_kg", 1e-6),
                    ("m_prod_comb_kg", 1e-5), ("p_comp_pa", 1e5), ("m_comp_kg", 1e-5),
@@ -150,7 +152,6 @@ for _name, _sc in (("p_comb_pa", 1e5), ("m_comb_kg", 1e-5), ("m_fuel_comb_kg", 1
                    ("a_bfv", 1.0), ("da_bfv_1_s", 1e3), ("e_unburnt_j", 10.0),
                    ("e_flame_j", 10.0)):
     ERR_SCALE[S[_name]] = _sc
-ERR_MAX_NORM = True
 N_CTRL = FIRST_ACCUMULATOR  # states 0..N_CTRL-1 are error-controlled
 
 
@@ -571,8 +572,8 @@ def apply_event(y, u, ch, val, p):
 
 @compiled()
 def _err_norm(y0, y1, e, rtol, p):
-    """The step's error relative to rtol x (typical magnitude + size), over the controlled
-    states (max or RMS norm)."""
+    """The step's error in the max norm over the controlled states, each relative to
+    rtol x (typical magnitude + size); 1 is the tolerance."""
     s = 0.0
     vmax = p[V_SUM]
     for i in range(N_CTRL):
@@ -582,14 +583,8 @@ def _err_norm(y0, y1, e, rtol, p):
             mag = 0.0
         else:
             mag = max(abs(y0[i]), abs(y1[i]))
-        r = e[i] / (rtol * (ERR_SCALE[i] + mag))
-        if ERR_MAX_NORM:
-            s = max(s, abs(r))
-        else:
-            s += r * r
-    if ERR_MAX_NORM:
-        return s
-    return math.sqrt(s / N_CTRL)
+        s = max(s, abs(e[i]) / (rtol * (ERR_SCALE[i] + mag)))
+    return s
 
 
 # ROS34PW2 (Rang & Angermann 2005): a 4-stage Rosenbrock-W method, third order for any W
@@ -751,7 +746,7 @@ def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             continue
         stats[0] += 1
         t_new = t_stop if last else t + hh
-        rhs(y1, u, p, f1, dtmp, wtmp, True)  # the step's end before any impact: samples inside use it
+        rhs(y1, u, p, f1, dtmp, wtmp, True)  # the end before any impact: samples use it
         stats[3] += 1
         # emit the samples inside (t, t_new]; the one at t_stop waits for its events
         while j < n and (j * dt < t_new - 1e-12 or (j * dt <= t_new + 1e-12 and j != stop_k)):
