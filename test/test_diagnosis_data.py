@@ -84,15 +84,14 @@ def test_simulate_csv_round_trip(tmp_path):
 
 
 def test_bag_of_the_graph_loads(tmp_path):
-    pytest.importorskip("rosbags")
+    # rosbags is a pinned requirement and `simulate --bag` a documented option: neither may
+    # be missing, so nothing here skips
     import subprocess
     import sys
     bag = tmp_path / "bag"
     r = subprocess.run([sys.executable, "-m", "hiflpc_ros.cli", "simulate", "--cycles", "2",
                         "--bag", str(bag), "--quiet", "--out", str(tmp_path / "r.csv")],
-                       capture_output=True, text=True)
-    if r.returncode != 0 and "--bag" in r.stderr:
-        pytest.skip("simulate --bag not available")
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     run = load_run(bag)
     csv = load_csv(tmp_path / "r.csv")

@@ -185,3 +185,90 @@ def test_simulate_effect_what_if(tmp_path):
     r = hiflpc("simulate", "--cycles", "1", "--out", str(c), "--quiet",
                "--effect", "sensor_gain:combustion=gain=1.5")
     assert r.returncode == 2 and "outside its bounds" in r.stderr and not c.exists()
+
+
+# --- the entry-point group hiflpc_ros.effects ------------------------------------------------
+#
+# A throwaway distribution on sys.path (a .dist-info with entry_points.txt, as pip installs
+# one) publishing an effect in each of the four forms the group accepts: an Effect, a list of
+# them, a function returning them and a module that registers them on import; plus one entry
+# point in another group, which must not load.
+
+_EP_MODULE = '''
+from hiflpc_ros.diagnosis.effects import ConfigEffect, Param, register_effect
+
+
+def _exhaust(eid):
+    return ConfigEffect(eid, {"area_m2": "valves.exh_area_m2"},
+                        [Param("area_m2", 1e-5, 7.854e-5, "m^2")], "exhaust valve smaller")
+
+
+EFFECT = _exhaust("ep_object")
+EFFECTS = [_exhaust("ep_list_a"), _exhaust("ep_list_b")]
+OTHER_GROUP = _exhaust("ep_other_group")
+
+
+def effects():
+    return [_exhaust("ep_function")]
+'''
+_EP_REGISTERING = '''
+from hiflpc_test_effects import _exhaust
+from hiflpc_ros.diagnosis.effects import register_effect
+register_effect(_exhaust("ep_module"))
+'''
+_EP_CHECK = r'''
+import json
+from hiflpc_ros.diagnosis import effects as fx
+names = fx.load_entry_points()
+lib = fx.library()
+print(json.dumps({"names": sorted(names), "again": fx.load_entry_points(),
+                  "added": sorted(set(lib) - set(fx.BUILTIN_IDS)),
+                  "builtins_first": list(lib)[:len(fx.BUILTIN_IDS)] == list(fx.BUILTIN_IDS),
+                  "candidates": [c.label for c in fx.candidates(["ep_object", "ep_module"])]}))
+'''
+
+
+def _effects_distribution(root):
+    (root / "hiflpc_test_effects.py").write_text(_EP_MODULE)
+    (root / "hiflpc_test_effects_registering.py").write_text(_EP_REGISTERING)
+    info = root / "hiflpc_test_effects-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: hiflpc-test-effects\n"
+                                   "Version: 0.1\n")
+    (info / "entry_points.txt").write_text(
+        "[hiflpc_ros.effects]\n"
+        "object = hiflpc_test_effects:EFFECT\n"
+        "list = hiflpc_test_effects:EFFECTS\n"
+        "function = hiflpc_test_effects:effects\n"
+        "module = hiflpc_test_effects_registering\n"
+        "\n[hiflpc_ros.not_effects]\n"
+        "other = hiflpc_test_effects:OTHER_GROUP\n")
+    import os
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(root)
+    return env
+
+
+def test_effect_entry_points_are_loaded(tmp_path):
+    import json
+    env = _effects_distribution(tmp_path)
+    r = subprocess.run([sys.executable, "-c", _EP_CHECK], capture_output=True, text=True,
+                       env=env, cwd=tmp_path, timeout=300)
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout)
+    assert got["names"] == ["function", "list", "module", "object"]
+    assert got["again"] == []                         # loaded once per process
+    assert got["added"] == ["ep_function", "ep_list_a", "ep_list_b", "ep_module", "ep_object"]
+    assert got["builtins_first"]
+    assert got["candidates"] == ["ep_object", "ep_module"]
+    # and the CLI finds one: a what-if run with the published effect is the run with its key
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    for out, extra in ((a, ["--effect", "ep_object=area_m2=2e-5"]),
+                       (b, ["--set", "valves.exh_area_m2=2e-5"])):
+        r = subprocess.run([sys.executable, "-m", "hiflpc_ros.cli", "simulate", "--cycles", "1",
+                            "--out", str(out), "--quiet", *extra], capture_output=True,
+                           text=True, env=env, cwd=tmp_path, timeout=300)
+        assert r.returncode == 0, r.stderr
+    assert a.read_bytes() == b.read_bytes()
+    r = hiflpc("simulate", "--cycles", "1", "--quiet", "--effect", "ep_object=area_m2=2e-5")
+    assert r.returncode == 2 and "unknown effect 'ep_object'" in r.stderr   # not installed here

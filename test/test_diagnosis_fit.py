@@ -44,11 +44,17 @@ def test_sensor_gain_recovered_exactly_on_clean_data():
 
 def test_plant_parameter_recovered_with_noise_and_cycle_spread():
     true = 8e-8
-    r = _fit("reservoir_leak", None, {"area_m2": true}, noise=None, cycles=12, c2c=0.02)
+    # the rig-like sensor noise of synthetic runs (synth.DEFAULT_NOISE_PA) and a 2 % spread
+    # of the combustion energy from cycle to cycle
+    r = _fit("reservoir_leak", None, {"area_m2": true}, noise=synth.DEFAULT_NOISE_PA,
+             cycles=12, c2c=0.02)
+    assert len(r["fits"]) == 2                       # one per fold
     for f in r["fits"]:
         est, sig = f.values["area_m2"], f.sigma["area_m2"]
+        # measured (seed 4): errors -8.4 % and -0.4 % of the true area, sigma 13 % and 17.5 %
         assert sig is not None and 0 < sig < 0.2 * true
-        assert abs(est - true) < max(4 * sig, 0.05 * true)
+        assert abs(est - true) < 0.12 * true         # 8.4 % measured, a 40 % margin
+        assert abs(est - true) < 2 * sig             # covered by 2 sigma (0.63 sigma measured)
 
 
 def test_quantised_ignition_delay_found_on_its_grid():

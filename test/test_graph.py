@@ -6,9 +6,11 @@ being tuned, so no model numbers are hard-coded here.
 """
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -93,12 +95,26 @@ def test_sample_continuity(fast_run, core):
 
 
 def test_10khz_against_clock(fast_run, core):
+    """Two fields the plant fills separately: the samples' own times (the t_s row of every
+    `pressures` message) and the /clock stamps (sec + nanosec). Each batch's /clock is the
+    time of the sample after its last one; between two /clock stamps lie exactly
+    (their difference) x 10 kHz samples, judged by each sample's t_s alone."""
     lis = fast_run["listener"]
-    clk = np.array(lis.clock_ns)
-    assert clk.size == lis.batches
-    np.testing.assert_array_equal(np.sort(clk), np.array([k for k, _ in lis.recv]) * 100000)
-    # samples per second of /clock time: exactly 10 kHz
-    assert (lis.n_samples - lis.k_first) / ((clk.max() - 0) * 1e-9) == pytest.approx(1e4, rel=1e-12)
+    clk = np.sort(np.array(lis.clock_ns, dtype=np.int64))
+    batches = sorted(lis.samples, key=lambda rows: rows[0, 0])   # one per message
+    assert clk.size == len(batches) == lis.batches
+    assert np.unique(clk).size == clk.size and clk[0] > 0
+    # the stamp of each batch = its last sample's t_s + one 10 kHz period, to 1 ns (a
+    # sample is 100000 ns: a stamp or a t_s off by any fraction of a sample fails)
+    t_after = np.array([rows[-1, 0] for rows in batches]) + 1e-4
+    np.testing.assert_allclose(t_after * 1e9, clk, rtol=0, atol=1.0)
+    # samples counted per /clock interval (each t_s placed with half a sample of slack)
+    t_ns = np.concatenate([rows[:, 0] for rows in batches]) * 1e9
+    edges = np.concatenate([[0], clk])
+    counts, _ = np.histogram(t_ns + 50000.0, bins=edges)
+    assert counts.sum() == t_ns.size == core[0].n
+    np.testing.assert_array_equal(counts * 100000, np.diff(edges))   # 10 kHz of /clock time
+    assert np.all(np.abs(np.diff(t_ns) - 100000.0) < 1.0)            # evenly, 0.1 ms apart
 
 
 def test_fluid_pressure_in_pa(fast_run, core):
@@ -222,6 +238,91 @@ def test_realtime_with_bad_input(cfg, core, ros_env, tmp_path, request):
     assert wall == pytest.approx(sim, rel=0.15)
 
 
+# --- realtime: a controller that stalls, and the plant catching up ------------------------------
+
+class _StatusListener(Listener):
+    """A Listener that keeps every plant_status (wall time of receipt, status)."""
+
+    def __init__(self, *a, **kw):
+        self.statuses: list[tuple[int, dict]] = []
+        super().__init__(*a, **kw)
+
+    def _on_status(self, msg) -> None:
+        super()._on_status(msg)
+        self.statuses.append((time.monotonic_ns(), self.status))
+
+
+def test_realtime_plant_catches_up_after_a_stalled_controller(cfg, ros_env, tmp_path, request):
+    """The controller is frozen (SIGSTOP) for 1.5 s of a realtime run, then resumed: the plant,
+    which never integrates past the commands it holds, waits and says so, then publishes the
+    late samples at once and is back on its wall-clock schedule (no re-anchoring: every sample
+    stays due at anchor + k * 0.1 ms); no sample is lost or changed."""
+    ns = ns_for(request)
+    stall_s = 1.5
+    lis = _StatusListener("lag_listener", keep_samples=True, namespace=ns,
+                          topics=("pressures", "plant_status"))
+    t_cont = None
+
+    def lateness(recv, anchor):
+        """Seconds from each batch's due time (its last sample's, on the plant's anchor) to its
+        receipt here, both on CLOCK_MONOTONIC (the clock the plant paces with)."""
+        k, rx = np.asarray(recv, dtype=np.float64).T
+        return (rx - (anchor + k * 1e5)) * 1e-9
+
+    def back_on_time():
+        """The last 50 batches (0.5 s) arrived after the resume, each < 50 ms late, and a status
+        sent since says the lag is gone."""
+        anchor = (lis.status or {}).get("anchor_monotonic_ns")
+        if anchor is None or len(lis.recv) < 50 or lis.recv[-50][1] < t_cont:
+            return False
+        if lateness(lis.recv[-50:], anchor).max() >= 0.05:
+            return False
+        t_st, st = lis.statuses[-1]
+        return t_st > lis.recv[-50][1] and st["lag_s"] < 0.05
+    with Graph(tmp_path, env=ros_env, namespace=ns) as g:
+        ctl = g.start("controller", {"wait_for_subscribers": 1})
+        plant = g.start("plant", {"mode": "realtime", "end_s": 60.0, "wait_for_subscribers": 1})
+        assert lis.spin_until(lambda: lis.n_samples >= 5000, 60), g.logs()
+        os.kill(ctl.pid, signal.SIGSTOP)
+        t_stop = time.monotonic_ns()
+        try:
+            lis.spin_for(stall_s)
+        finally:
+            os.kill(ctl.pid, signal.SIGCONT)
+        t_cont = time.monotonic_ns()
+        # measured: back on time 0.2-0.5 s after the resume; up to 4.2 s when the DDS's
+        # reliable-delivery repair holds the first commands after the resume back (~3 s)
+        recovered = lis.spin_until(back_on_time, 20)
+        t_ok = time.monotonic_ns()
+        assert plant.stop() == 0 and plant.poll() == 0, g.logs()
+        ctl.stop()
+        log = plant.log()
+    lis.close()
+    assert recovered, (lis.statuses[-3:], g.logs()[-3000:])
+    # nothing lost, nothing repeated, nothing changed by the wait
+    got = lis.all_samples()
+    n = got.shape[0]
+    assert lis.gaps == 0 and lis.repeats == 0 and lis.k_first == 0
+    assert n > 5000 + (t_ok - t_stop) * 1e-9 * 1e4 - 1000     # the stall and the catch-up
+    blocks = []
+    run_open_loop(cfg, -(-n // CycleTiming.from_config(cfg).period),
+                  on_block=lambda b, _e: blocks.append(b))
+    ref = SampleBlock.concat(blocks)
+    np.testing.assert_array_equal(got[:, 0], ref.t_s[:n])
+    for j, s in enumerate(codec.PRESSURE_SENSORS, start=1):
+        np.testing.assert_array_equal(got[:, j], ref.measured[:n, SI[s]])
+    # during the stall the samples waited for the controller: the batch due just before it
+    # resumed came stall_s late less the <= 0.1 s of look-ahead commands the plant held
+    # (measured 1.4-1.5 s); bound stall_s - 0.5 s. The plant warned (throttled: the warning
+    # may be an earlier, smaller lag's on a loaded machine).
+    anchor = lis.status["anchor_monotonic_ns"]
+    late = lateness(lis.recv, anchor)
+    due = anchor + np.array([k for k, _ in lis.recv]) * 1e5
+    stalled = (due > t_stop + 0.2e9) & (due < t_cont)
+    assert stalled.sum() > 50 and late[stalled].max() > stall_s - 0.5, late[stalled].max()
+    assert "controller lags" in log, log[-3000:]
+
+
 # --- the recorder stopped by a signal ----------------------------------------------------------
 
 def test_recorder_signals_leave_readable_bags(ros_env, tmp_path, request):
@@ -250,6 +351,57 @@ def test_recorder_signals_leave_readable_bags(ros_env, tmp_path, request):
         with open(tmp_path / b / f"{b}_0.mcap", "rb") as fh:
             summary = make_reader(fh).get_summary()
         assert summary is not None and summary.statistics.message_count > 0
+
+
+# --- the recorder stopping by itself ------------------------------------------------------------
+
+def _log_time(log: str, words: str) -> float:
+    """The wall time (s) of the first ROS log line holding `words` ([LEVEL] [sec.nsec] ...)."""
+    m = re.search(r"^\[\w+\] \[(\d+\.\d+)\] \[[^]]+\]: " + re.escape(words), log, re.M)
+    assert m, (words, log[-2000:])
+    return float(m.group(1))
+
+
+def test_recorder_idle_timeout_and_duration(ros_env, tmp_path, request):
+    """`idle_timeout_s`: the recorder stops once nothing has arrived for that long after the
+    first message; `duration_s`: it stops by itself after that much wall time. Both close a
+    readable bag and exit 0 with no signal sent."""
+    from hiflpc_ros.io.bag import bag_samples, read_messages
+    ns = ns_for(request)
+    t_end, idle, dur = 2.5, 1.5, 4.0
+    lis = Listener("rec_listener", topics=("pressures",), namespace=ns)
+    with Graph(tmp_path / "logs", env=ros_env, namespace=ns) as g:
+        t_launch = time.time()            # the duration recorder's process starts (wall)
+        r_dur = g.start("recorder", {"output": str(tmp_path / "b_dur"), "duration_s": dur},
+                        label="rec_dur")
+        r_idle = g.start("recorder", {"output": str(tmp_path / "b_idle"), "idle_timeout_s": idle},
+                         label="rec_idle")
+        g.start("controller", {"wait_for_subscribers": 1})
+        plant = g.start("plant", {"mode": "realtime", "end_s": t_end, "wait_for_subscribers": 2})
+        assert lis.spin_until(lambda: plant.poll() is not None, 60), g.logs()
+        # no signal: both recorders end on their own
+        assert lis.spin_until(lambda: r_idle.poll() is not None and r_dur.poll() is not None,
+                              30), g.logs()
+        assert r_idle.poll() == 0 and r_dur.poll() == 0, g.logs()
+        logs = {r.name: r.log() for r in (r_idle, r_dur)}
+    lis.close()
+    # the idle recorder heard the whole run (it did not stop while samples came) ...
+    cols = bag_samples(tmp_path / "b_idle")
+    assert cols["t_s"].size == int(round(t_end / 1e-4)) and cols["t_s"][0] == 0.0
+    last_rx = max(t for _, t, _ in read_messages(tmp_path / "b_idle")) * 1e-9
+    # ... and closed its bag idle_timeout_s after the last message arrived (log times and
+    # receipt times: both the wall clock); measured 1.72-1.79 s for 1.5 s, bound [1.5, 2.5] s
+    quiet = _log_time(logs["rec_idle"], "bag ") - last_rx
+    assert idle <= quiet < idle + 1.0, quiet
+    # the duration recorder closed its bag, readable, at least duration_s after its launch
+    # (the run it heard, if any, depends on this machine's start-up and discovery times;
+    # duration_s is well above the node's start-up, which it must not be shorter than)
+    from mcap.reader import make_reader
+    ran = _log_time(logs["rec_dur"], "bag ") - t_launch
+    assert ran >= dur, ran
+    with open(tmp_path / "b_dur" / "b_dur_0.mcap", "rb") as fh:
+        assert make_reader(fh).get_summary() is not None
+    read_messages(tmp_path / "b_dur")
 
 
 # --- the installed executables, found the way `ros2 run` finds them ---------------------------
@@ -298,16 +450,66 @@ def test_installed_executables_on_the_graph(install_env, install_prefix, tmp_pat
 
 # --- closed loop, run-time parameters, fire on demand -----------------------------------------
 
-def test_closed_loop_holds_setpoint_under_changing_draw(cfg, tmp_path, request):
-    from hiflpc_ros.tools.bench_graph import bench_closed_loop
+def _lockstep_p_res(cfg, sp, n, gain=None):
+    """The reservoir sensor of the in-process closed loop (hiflpc_ros.lockstep), no draw."""
+    from hiflpc_ros.lockstep import ClosedLoopSettings, ControllerLogic, run_lockstep
+    closed = ClosedLoopSettings(sp) if gain is None else ClosedLoopSettings(sp, gain=gain)
+    p = []
+    run_lockstep(cfg, n, ControllerLogic(cfg, mode="closed_loop", closed=closed), lookahead=9,
+                 on_step=lambda s: p.append(s.block.measured[:, SI["reservoir"]]))
+    return np.concatenate(p)
+
+
+def test_closed_loop_holds_setpoint_under_changing_draw(cfg, ros_env, tmp_path, request):
+    from hiflpc_ros.lockstep import setpoint_error
+    ns = ns_for(request)
     sp = cfg["initial.p_res_pa"]
-    e = bench_closed_loop(sim_s=14.0, setpoint_pa=sp, p_res0=sp - 30e3, settle_s=5.0,
-                          draws=[(0.0, 0.0), (7.0, 3e-5)], workdir=tmp_path,
-                          namespace=ns_for(request), quiet=True)
-    assert "error" not in e, e.get("log")
-    assert e["gaps"] == 0 and e["cycles"] > 0
-    assert [v for _, v in e["draws_applied"]][-1] == 3e-5
-    assert e["rms_pa"] < 0.05 * sp, e
+    sim_s, t_draw, draw = 14.0, 7.0, 3e-5
+    cfg0 = cfg.with_values({"initial.p_res_pa": sp - 30e3})
+    lis = Listener("closed_loop_listener", keep_samples=True, namespace=ns,
+                   topics=("pressures", "/clock", "cycle_report"))
+    pub = lis.publisher("reservoir/draw")
+    sent = []
+
+    def step():   # the draw changes once /clock passes t_draw (and the plant hears it)
+        if (not sent and lis.clock_ns and lis.clock_ns[-1] >= t_draw * 1e9
+                and pub.get_subscription_count() > 0):
+            pub.publish(codec.encode_float(lis.B, draw))
+            sent.append(lis.clock_ns[-1])
+        return plant.poll() is not None
+    with Graph(tmp_path, env=ros_env, namespace=ns) as g:
+        ctl = g.start("controller", {"mode": "closed_loop", "setpoint_pa": float(sp)})
+        plant = g.start("plant", {"mode": "fast", "end_s": sim_s, "wait_for_subscribers": 1,
+                                  "initial.p_res_pa": float(sp - 30e3)})
+        assert lis.spin_until(step, 150), g.logs()
+        lis.spin_for(0.3)
+        wait_rc(plant, 10, g)
+        ctl.stop()
+        log = plant.log()
+    got = lis.all_samples()
+    lis.close()
+    assert lis.gaps == 0 and got.shape[0] == int(round(sim_s / 1e-4)) and lis.cycles
+    applied = re.findall(r"reservoir draw ([\d.e+-]+) kg/s from t = ([\d.]+) s", log)
+    assert len(applied) == 1 and float(applied[0][0]) == draw, (sent, log[-3000:])
+    k_draw = int(round(float(applied[0][1]) / 1e-4))
+    # applied from the plant's horizon once /clock passed 7 s: measured 7.01-7.11 s; by 11 s
+    # (a listener ~1 s of wall time late), so that >= 3 s of the run has the draw
+    assert 70000 <= k_draw <= 110000, applied
+    t, p_res = got[:, 0], got[:, 3]
+    # up to the draw the graph run is the in-process lockstep closed loop, sample for sample
+    # (same decisions, same injection scaling)
+    ref = _lockstep_p_res(cfg0, sp, k_draw)
+    np.testing.assert_array_equal(p_res[:k_draw], ref)
+    # the injection scaling speeds the climb from 30 kPa below the setpoint: reached at
+    # 1.32 s, at 1.57 s with injection_gain 0 (0.84 of it); bound 0.92 of the gain-0 time
+    ref0 = _lockstep_p_res(cfg0, sp, k_draw, gain=0.0)
+    reach, reach0 = int(np.argmax(p_res >= sp)), int(np.argmax(ref0 >= sp))
+    assert p_res[reach] >= sp and ref0[reach0] >= sp and reach < 0.92 * reach0, (reach, reach0)
+    # measured after 5 s: 2.07 kPa rms overall, 2.27 kPa rms in the draw's segment (from 2 s
+    # after it); bounds 2.5 and 2.8 kPa (20 % margins; the draw's time varies by ~0.1 s)
+    e = setpoint_error(t, p_res, sp, 5.0, [(0.0, 0.0), (k_draw * 1e-4, draw)])
+    assert e["rms_pa"] < 2.5e3, e
+    assert e["segments"][-1]["draw_kg_s"] == draw and e["segments"][-1]["rms_pa"] < 2.8e3, e
 
 
 def test_runtime_parameters_and_fire_on_demand(cfg, ros_env, tmp_path, request):
@@ -342,14 +544,82 @@ def test_runtime_parameters_and_fire_on_demand(cfg, ros_env, tmp_path, request):
     assert set(sizes) == {200}                                   # the new batch size
 
 
-def test_demo_runs_on_the_graph(ros_env, tmp_path):
-    res = subprocess.run([sys.executable, "-m", "hiflpc_ros.cli", "demo", "--cycles", "3",
-                          "--out-dir", str(tmp_path / "out")], env=ros_env, capture_output=True,
+def test_demo_runs_on_the_graph(cfg, ros_env, tmp_path):
+    """`hiflpc demo`'s artefacts checked here, not its own "yes": the bag (read with the
+    independent mcap reader and with the project's), its metadata, the printed report and the
+    plot, each against the core run."""
+    import json
+    import yaml
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from matplotlib.colors import to_rgb
+    import matplotlib.image as mpimg
+    from hiflpc_ros.io.bag import bag_samples
+    cycles = 3
+    out = tmp_path / "out"
+    res = subprocess.run([sys.executable, "-m", "hiflpc_ros.cli", "demo", "--cycles", str(cycles),
+                          "--out-dir", str(out)], env=ros_env, capture_output=True,
                          text=True, timeout=300, cwd=tmp_path)
     assert res.returncode == 0, res.stdout + res.stderr
-    out = res.stdout
-    assert "as heard on cycle_report" in out
-    assert "same samples and cycle figures as the core run (hiflpc simulate): yes" in out
-    assert "model vs the prototype" in out
-    assert (tmp_path / "out" / "demo.png").stat().st_size > 0
-    assert (tmp_path / "out" / "demo_bag" / "metadata.yaml").exists()
+    blocks = []
+    ref_res = run_open_loop(cfg, cycles, on_block=lambda b, _e: blocks.append(b))
+    ref = SampleBlock.concat(blocks)
+    n = cycles * CycleTiming.from_config(cfg).period
+    assert ref.n == n == 7500
+
+    bag = out / "demo_bag"
+    assert sorted(p.name for p in bag.iterdir()) == ["demo_bag_0.mcap", "metadata.yaml"]
+    rows, reports, counts, last_clock = [], [], {}, 0
+    with open(bag / "demo_bag_0.mcap", "rb") as fh:
+        for _s, ch, _m, msg in make_reader(fh, decoder_factories=[DecoderFactory()]
+                                           ).iter_decoded_messages():
+            counts[ch.topic] = counts.get(ch.topic, 0) + 1
+            if ch.topic == "/pressures":
+                k = msg.layout.dim[1].size
+                rows.append(np.asarray(msg.data).reshape(4, k).T)
+            elif ch.topic == "/cycle_report":
+                reports.append(json.loads(msg.data))
+            elif ch.topic == "/clock":
+                last_clock = max(last_clock, msg.clock.sec * 10**9 + msg.clock.nanosec)
+    got = np.concatenate(sorted(rows, key=lambda r: r[0, 0]))
+    assert got.shape == (n, 4)
+    np.testing.assert_array_equal(got[:, 0], ref.t_s)
+    for j, s in enumerate(codec.PRESSURE_SENSORS, start=1):
+        np.testing.assert_array_equal(got[:, j], ref.measured[:, SI[s]])
+    assert last_clock == n * 100000                       # /clock reached the run's end
+    assert [c["index"] for c in reports] == list(range(cycles))
+    assert reports == ref_res.cycles                      # the JSON, figure for figure
+    # the project's reader: every topic the bag holds, and the same samples
+    cols = bag_samples(bag)
+    assert cols["t_s"].size == n
+    np.testing.assert_array_equal(cols["p_res_pa"], ref.measured[:, SI["reservoir"]])
+    # metadata.yaml counts what the MCAP file holds
+    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["message_count"] == sum(counts.values())
+    assert {t["topic_metadata"]["name"]: t["message_count"]
+            for t in info["topics_with_message_count"] if t["message_count"]} == counts
+    assert counts["/pressures"] == counts["/clock"] == n // 100   # 100 samples a message
+
+    # the per-cycle report printed as heard: the core run's figures, row by row
+    printed = re.findall(r"^\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.e+-]+)\s", res.stdout, re.M)
+    assert [(int(i), float(a), float(b), float(f)) for i, a, b, f in printed] == [
+        (c["index"], round(c["p_res_start_pa"] / 1e3, 2), round(c["p_res_end_pa"] / 1e3, 2),
+         float(f"{c['fuel_kg']:.4e}")) for c in ref_res.cycles]
+    assert f"{n} samples heard on pressures (0 gaps, 0 repeats)" in res.stdout
+    assert f"model {ref_res.cycles[-1]['p_res_end_pa'] / 1e3:.1f} kPa" in res.stdout
+
+    # the plot: 10 x 10 in at 90 dpi; top third the three sensors over the run (C0-C2 lines),
+    # bottom third the two chamber volumes (C0, C1 only). Measured: 4.8 % of pixels inked;
+    # top-third line pixels 229 / 134 / 189, bottom 989 / 1087 / 0
+    img = mpimg.imread(out / "demo.png")[:, :, :3]
+    assert img.shape == (900, 900, 3)
+    assert (img.min(axis=2) < 0.95).mean() > 0.02
+
+    def line_pixels(part, colour):
+        return int(np.all(np.abs(part - np.array(to_rgb(colour))) < 0.12, axis=2).sum())
+    top, bottom = img[:300], img[600:]
+    assert min(line_pixels(top, c) for c in ("C0", "C1", "C2")) > 50
+    assert min(line_pixels(bottom, c) for c in ("C0", "C1")) > 300
+    assert line_pixels(bottom, "C2") == 0
+    assert {p.name for p in (out / "demo_logs").iterdir()} == {
+        "plant.log", "controller.log", "recorder.log"}

@@ -145,20 +145,33 @@ def test_fire_on_demand():
     assert ctl.fired == fired_at
 
 
+def _closed_loop_run(cfg, sp, gain=None, lookahead=9, draws=((0.0, 0.0), (6.0, 2e-5))):
+    closed = ClosedLoopSettings(sp) if gain is None else ClosedLoopSettings(sp, gain=gain)
+    ctl = ControllerLogic(cfg, mode="closed_loop", closed=closed)
+    p = []
+    res = run_lockstep(cfg, 120000, ctl, lookahead=lookahead, draws=draws,
+                       on_step=lambda s: p.append(s.block.measured[:, 2]))
+    return res, np.concatenate(p)
+
+
 def test_closed_loop_holds_the_setpoint():
     cfg = load_config(overrides={"initial.p_res_pa": 4.0e5})
     sp = 4.4e5
-    ctl = ControllerLogic(cfg, mode="closed_loop", closed=ClosedLoopSettings(sp))
-    p = []
-    res = run_lockstep(cfg, 120000, ctl, lookahead=9, draws=[(0.0, 0.0), (6.0, 2e-5)],
-                       on_step=lambda s: p.append(s.block.measured[:, 2]))
-    p = np.concatenate(p)
+    res, p = _closed_loop_run(cfg, sp)
     late = p[40000:] - sp                # after the climb from 400 kPa
     assert res.fired > 0
-    assert np.sqrt(np.mean(late ** 2)) < 0.05 * sp
+    # measured: 1.26 kPa rms over 4-12 s (the ripple of firing a cycle whenever the reservoir
+    # reads below the setpoint); bound 1.5 kPa, a 20 % margin for calibration changes
+    assert np.sqrt(np.mean(late ** 2)) < 1.5e3
+    # the injection scaling (durations x 1 + gain * error / setpoint, up to 1.32 here) makes
+    # the climb's cycles larger: the setpoint is first reached at 3.07 s, at 3.82 s with
+    # injection_gain 0 (0.80 of it); bound 0.9 of the gain-0 run's time
+    _, p0 = _closed_loop_run(cfg, sp, gain=0.0)
+    reach, reach0 = int(np.argmax(p >= sp)), int(np.argmax(p0 >= sp))
+    assert p[reach] >= sp and p0[reach0] >= sp
+    assert reach < 0.9 * reach0, (reach, reach0)
     # with look-ahead the decisions are the same as without
-    ctl0 = ControllerLogic(cfg, mode="closed_loop", closed=ClosedLoopSettings(sp))
-    res0 = run_lockstep(cfg, 120000, ctl0, lookahead=0, draws=[(0.0, 0.0), (6.0, 2e-5)])
+    res0, _ = _closed_loop_run(cfg, sp, lookahead=0)
     assert res0.decisions == res.decisions and res0.cycles == res.cycles
 
 

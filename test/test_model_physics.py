@@ -224,3 +224,87 @@ def test_piston_never_passes_its_stops(cfg):
 def test_state_names_cover_the_state_vector():
     assert len(STATE_NAMES) == N_STATES == len(set(STATE_NAMES))
     assert len(kernel.ATOL) == N_STATES
+
+
+# --- a sensor of finite bandwidth: a first-order low pass ----------------------------------
+#
+# `sensors.<id>_bandwidth_hz` = fc makes the transducer a first-order low pass 1 / (1 + s / wc),
+# wc = 2 pi fc, discretised exactly at 10 kHz for an input held over each sample interval (the
+# interval ending at the sample): after a step first read at sample k0 the reading at sample
+# k0 + m is the continuous step response at t = (m + 1) * 1e-4 s, 1 - exp(-wc t).
+
+DT = 1e-4
+
+
+def _step_response(fc, m):
+    return 1.0 - np.exp(-2 * np.pi * fc * (np.asarray(m) + 1) * DT)
+
+
+def test_sensor_bandwidth_step_response_is_first_order(cfg):
+    from hiflpc_ros.core.channels import N_COMMANDS, N_OUTPUTS, SENSORS
+    from hiflpc_ros.core.sensors import SensorBank
+    fc = 500.0
+    bank = SensorBank(cfg.with_values({"sensors.compression_bandwidth_hz": fc}))
+    n, k0, lo, hi = 400, 50, 1.0e5, 3.0e5
+    true = np.full((n, N_OUTPUTS), 2.0e5)
+    true[:, O["p_comp_pa"]] = np.where(np.arange(n) >= k0, hi, lo)
+    cmds = np.zeros((n, N_COMMANDS))
+    # two calls: the filter carries its state from one block to the next
+    got = np.concatenate([bank.measure(true[:123], cmds[:123]),
+                          bank.measure(true[123:], cmds[123:])])
+    comp = [s[0] for s in SENSORS].index("compression")
+    y = got[:, comp]
+    assert np.all(y[:k0] == lo)                        # settled on its first reading
+    m = np.arange(n - k0)
+    np.testing.assert_allclose((y[k0:] - lo) / (hi - lo), _step_response(fc, m),
+                               rtol=0, atol=1e-12)
+    # one time constant (0.318 ms) after the step: 1 - 1/e of the way, between samples 3, 4
+    assert (y[k0 + 2] - lo) / (hi - lo) < 1 - math.exp(-1) < (y[k0 + 3] - lo) / (hi - lo)
+    for i, s in enumerate(SENSORS):                  # the other sensors read as ideal
+        if i != comp:
+            assert np.array_equal(got[:, i], true[:, O[s[1]]])
+
+
+def test_sensor_bandwidth_attenuates_as_a_low_pass(cfg):
+    """Sines through the filter: amplitude |H| = 1 / sqrt(1 + (f / fc)^2) of the continuous
+    first-order low pass (-3 dB at fc). The exact discretisation is within 0.05 % of it at
+    fc / 4 and 0.4 % at fc (10 kHz sampling); bound 1 %."""
+    from hiflpc_ros.core.channels import N_COMMANDS, N_OUTPUTS
+    from hiflpc_ros.core.sensors import SensorBank
+    fc = 500.0
+    n = 20000
+    t = np.arange(n) * DT
+    for f in (fc / 4, fc):
+        bank = SensorBank(cfg.with_values({"sensors.reservoir_bandwidth_hz": fc}))
+        true = np.full((n, N_OUTPUTS), 1.0e5)
+        true[:, O["p_res_pa"]] = 5.0e5 + 1.0e4 * np.sin(2 * np.pi * f * t)
+        y = bank.measure(true, np.zeros((n, N_COMMANDS)))[:, 2] - 5.0e5
+        late = slice(n // 2, n)                        # long after the start transient
+        amp = np.sqrt(2 * np.mean(y[late] ** 2))
+        assert amp / 1.0e4 == pytest.approx(1 / math.sqrt(1 + (f / fc) ** 2), rel=0.01), f
+
+
+def test_sensor_bandwidth_in_a_model_run(cfg):
+    """In a run: the combustion sensor with a 300 Hz bandwidth reads the superposition of the
+    step responses of every sample-to-sample change of the true chamber pressure; the run
+    itself, the other sensors and the true outputs are as with an ideal sensor."""
+    from hiflpc_ros.core.channels import SENSORS
+    fc = 300.0
+
+    def run(bw):
+        blocks = []
+        run_open_loop(cfg.with_values({"sensors.combustion_bandwidth_hz": bw}), 1,
+                      on_block=lambda b, _e: blocks.append(b))
+        return blocks
+    from hiflpc_ros.core.model import SampleBlock
+    ideal, filt = SampleBlock.concat(run(0.0)), SampleBlock.concat(run(fc))
+    assert np.array_equal(filt.true, ideal.true)
+    assert np.array_equal(filt.measured[:, 1:], ideal.measured[:, 1:])
+    x = ideal.true[:, O[SENSORS[0][1]]]
+    want = x[0] + np.convolve(np.diff(x), _step_response(fc, np.arange(x.size)))[:x.size - 1]
+    y = filt.measured[:, 0]
+    assert y[0] == x[0]
+    np.testing.assert_allclose(y[1:], want, rtol=1e-9, atol=1e-3)
+    # the ~2.3 MPa combustion peak (a few ms wide) comes out lower (measured 0.96 of it) and
+    # later
+    assert y.max() < 0.98 * x.max() and np.argmax(y) > np.argmax(x)

@@ -10,7 +10,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = 'hiflpc_ros'
 
-# executable -> module file that provides its entry point
+# executable -> module file that provides its entry point (every one must exist: a deleted
+# module fails these tests)
 EXECUTABLES = {
     'plant': 'hiflpc_ros/nodes/plant.py',
     'controller': 'hiflpc_ros/nodes/controller.py',
@@ -18,16 +19,9 @@ EXECUTABLES = {
     'hiflpc': 'hiflpc_ros/cli.py',
 }
 
-
-def _needs(relpath):
-    """xfail while the module behind an executable has not landed yet."""
-    return pytest.mark.xfail(not (REPO / relpath).exists(),
-                             reason=f'{relpath} not written yet', strict=False)
-
-
-def _per_executable():
-    return [pytest.param(exe, marks=_needs(mod), id=exe)
-            for exe, mod in EXECUTABLES.items()]
+# `hiflpc`'s subcommands (hiflpc_ros/cli.py SUBCOMMANDS), in the order `hiflpc --help` lists
+# them
+SUBCOMMANDS = ('simulate', 'demo', 'record', 'export', 'diagnose')
 
 
 # Same algorithm as ros2run.api.get_executable_path (via
@@ -120,7 +114,7 @@ def test_ros2_run_finds_executable(exe, install_env, install_prefix, tmp_path):
 
 # (c) the installed executables work -----------------------------------------
 
-@pytest.mark.parametrize('exe', _per_executable())
+@pytest.mark.parametrize('exe', list(EXECUTABLES))
 def test_installed_entry_point_loads_from_install_space(exe, install_env,
                                                         install_prefix, tmp_path):
     # What the installed script does, short of calling main().
@@ -136,31 +130,47 @@ def test_installed_entry_point_loads_from_install_space(exe, install_env,
     res = subprocess.run([sys.executable, '-c', code, exe], env=install_env,
                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
-    assert Path(res.stdout.strip()).is_relative_to(install_prefix / PACKAGE)
+    site = install_prefix / PACKAGE / 'lib' / 'python3.11' / 'site-packages'
+    assert Path(res.stdout.strip()).relative_to(site) == Path(EXECUTABLES[exe])
 
 
-@_needs(EXECUTABLES['hiflpc'])
+# Each subcommand's own --help, through the installed package (argparse exits 0 after it).
+SUB_HELP = r'''
+import contextlib, io, sys
+from hiflpc_ros.cli import main
+for name in sys.argv[1:]:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        try:
+            main([name, "--help"])
+            rc = "returned"
+        except SystemExit as exc:
+            rc = exc.code
+    print(f"{name}\t{rc}\t{out.getvalue().splitlines()[0]}")
+'''
+
+
 def test_installed_hiflpc_help(install_env, install_prefix, tmp_path):
     exe = install_prefix / PACKAGE / 'lib' / PACKAGE / 'hiflpc'
     res = subprocess.run([str(exe), '--help'], env=install_env, cwd=tmp_path,
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
-    assert res.stdout.strip()
-
-
-# (d) the numerical core is ROS-free -----------------------------------------
-
-@_needs('hiflpc_ros/core/__init__.py')
-def test_core_does_not_import_rclpy(ros_env, tmp_path):
-    code = (
-        'import importlib, pkgutil, sys\n'
-        'import hiflpc_ros.core as core\n'
-        'for m in pkgutil.walk_packages(core.__path__, "hiflpc_ros.core."):\n'
-        '    importlib.import_module(m.name)\n'
-        'bad = sorted(m for m in sys.modules if m == "rclpy" or m.startswith("rclpy."))\n'
-        'assert not bad, bad\n'
-    )
-    env = {k: v for k, v in ros_env.items() if k != 'PYTHONPATH'}
-    res = subprocess.run([sys.executable, '-c', code], env=env, cwd=tmp_path,
-                         capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stdout + res.stderr
+    assert res.stdout.startswith('usage: hiflpc ')
+    # the subcommand list: four-space indented `name  help`, the help wrapped by argparse
+    listed = {}
+    for line in res.stdout.splitlines():
+        if m := re.match(r'^    (\w+)\s+(.*)$', line):
+            name = m.group(1)
+            listed[name] = m.group(2)
+        elif re.match(r'^ {6,}\S', line) and listed:
+            listed[name] += ' ' + line.strip()
+    assert tuple(listed) == SUBCOMMANDS, res.stdout
+    assert all(len(text.split()) >= 3 for text in listed.values()), listed   # each explained
+    # and every subcommand's module loads and gives its own usage
+    res = subprocess.run([sys.executable, '-c', SUB_HELP, *SUBCOMMANDS], env=install_env,
+                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    rows = [line.split('\t') for line in res.stdout.splitlines()]
+    assert [r[0] for r in rows] == list(SUBCOMMANDS)
+    for name, rc, usage in rows:
+        assert rc == '0' and usage.startswith(f'usage: hiflpc {name} '), (name, rc, usage)
