@@ -42,8 +42,10 @@ def test_topics_defined_once_with_types_from_the_allowed_packages():
     names = [t.name for t in codec.TOPICS]
     assert len(names) == len(set(names))
     for t in codec.TOPICS:
-        assert t.msgtype.split("/")[0] in ("std_msgs", "sensor_msgs", "rosgraph_msgs")
-        assert t.name == "/clock" or not t.name.startswith("/"), "relative names (namespaces)"
+        assert t.msgtype.split("/")[0] in ("std_msgs", "sensor_msgs", "rosgraph_msgs",
+                                           "diagnostic_msgs")
+        assert t.name in ("/clock", "/diagnostics") or not t.name.startswith("/"), \
+            "relative names (namespaces)"
     required = {"pressures": codec.FLOAT64_MULTI_ARRAY, "combustion/pressure": codec.FLUID_PRESSURE,
                 "compression/pressure": codec.FLUID_PRESSURE,
                 "reservoir/pressure": codec.FLUID_PRESSURE, "/clock": codec.CLOCK,

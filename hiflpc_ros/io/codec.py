@@ -68,6 +68,10 @@ fire (std_msgs/Int32) -> controller: n > 0 fire n cycles, 0 stop (the cycle unde
     completes), n < 0 fire until stopped.
 plant_status (std_msgs/String): JSON, about once a second: mode, simulated time, realtime
     anchor and lag, refused-message counts.
+/diagnostics (diagnostic_msgs/DiagnosticArray, absolute name as ROS tools expect it): 1 Hz
+    from each node; one DiagnosticStatus per node (level OK 0 / WARN 1 / ERROR 2 / STALE 3,
+    name "<node's full name>: <part>", values as strings). Built by `encode_diagnostics` from
+    plain dicts, read back by `decode_diagnostics`.
 """
 from __future__ import annotations
 
@@ -92,6 +96,7 @@ CLOCK = "rosgraph_msgs/msg/Clock"
 STRING = "std_msgs/msg/String"
 FLOAT64 = "std_msgs/msg/Float64"
 INT32 = "std_msgs/msg/Int32"
+DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 
 
 @dataclass(frozen=True)
@@ -122,6 +127,8 @@ TOPICS: tuple[Topic, ...] = (
           "actuation events stamped in simulated time, complete through t_until_s"),
     Topic("reservoir/draw", FLOAT64, "robot", "control", "air drawn from the reservoir, kg/s"),
     Topic("fire", INT32, "robot", "control", "fire n cycles (n>0), stop (0), run (n<0)"),
+    Topic("/diagnostics", DIAGNOSTIC_ARRAY, "nodes", "control",
+          "health of each node (OK / WARN / ERROR with key-values), 1 Hz, as ROS tools read it"),
 )
 TOPIC = {t.name: t for t in TOPICS}
 MSGTYPES = sorted({t.msgtype for t in TOPICS})
@@ -170,13 +177,15 @@ class MsgBackend:
 
 
 _HELPER_TYPES = ("std_msgs/msg/MultiArrayDimension", "std_msgs/msg/MultiArrayLayout",
-                 "std_msgs/msg/Header", "builtin_interfaces/msg/Time")
+                 "std_msgs/msg/Header", "builtin_interfaces/msg/Time",
+                 "diagnostic_msgs/msg/DiagnosticStatus", "diagnostic_msgs/msg/KeyValue")
 
 
 def rclpy_backend() -> MsgBackend:
     """The rclpy (rosidl-generated) message classes."""
     import array
     from builtin_interfaces.msg import Time
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import FluidPressure
     from std_msgs.msg import (Float64, Float64MultiArray, Header, Int32, MultiArrayDimension,
@@ -185,7 +194,10 @@ def rclpy_backend() -> MsgBackend:
                CLOCK: Clock, STRING: String, FLOAT64: Float64, INT32: Int32,
                "std_msgs/msg/MultiArrayDimension": MultiArrayDimension,
                "std_msgs/msg/MultiArrayLayout": MultiArrayLayout,
-               "std_msgs/msg/Header": Header, "builtin_interfaces/msg/Time": Time}
+               "std_msgs/msg/Header": Header, "builtin_interfaces/msg/Time": Time,
+               DIAGNOSTIC_ARRAY: DiagnosticArray,
+               "diagnostic_msgs/msg/DiagnosticStatus": DiagnosticStatus,
+               "diagnostic_msgs/msg/KeyValue": KeyValue}
 
     def farray(x: np.ndarray):
         a = array.array("d")
@@ -484,3 +496,131 @@ def encode_string(B: MsgBackend, text: str):
 
 def encode_int(B: MsgBackend, value: int):
     return B[INT32](data=int(value))
+
+
+# --- diagnostics --------------------------------------------------------------------------
+
+DIAG_LEVELS = {"OK": 0, "WARN": 1, "ERROR": 2, "STALE": 3}
+DIAG_LEVEL_NAMES = {v: k for k, v in DIAG_LEVELS.items()}
+
+
+def _diag_level(level) -> int:
+    if isinstance(level, str):
+        if level.upper() not in DIAG_LEVELS:
+            raise MessageError(f"diagnostics: unknown level {level!r} (OK, WARN, ERROR, STALE)")
+        return DIAG_LEVELS[level.upper()]
+    if isinstance(level, (bytes, bytearray)):
+        if len(level) != 1:
+            raise MessageError(f"diagnostics: level {level!r} is not one byte")
+        level = level[0]
+    lv = int(level)
+    if lv not in DIAG_LEVEL_NAMES:
+        raise MessageError(f"diagnostics: level {level!r} is not 0..3")
+    return lv
+
+
+def encode_diagnostics(B: MsgBackend, statuses: Iterable[Mapping[str, Any]], stamp_ns: int = 0):
+    """A diagnostic_msgs/DiagnosticArray of plain status dicts.
+
+    Each status: {"name": str, "level": 0..3 or "OK"/"WARN"/"ERROR"/"STALE",
+    "message": str, "hardware_id": str (optional, default ""), "values": {key: value}}
+    (values are turned into strings; their order is kept). `stamp_ns`: header stamp (the
+    node's clock), 0 if not given. The level is a `byte` field: bytes of one byte for rclpy,
+    an int for rosbags."""
+    out = []
+    for st in statuses:
+        lv = _diag_level(st.get("level", 0))
+        values = [B["diagnostic_msgs/msg/KeyValue"](key=str(k), value=str(v))
+                  for k, v in dict(st.get("values") or {}).items()]
+        out.append(B["diagnostic_msgs/msg/DiagnosticStatus"](
+            level=bytes([lv]) if B.name == "rclpy" else lv, name=str(st["name"]),
+            message=str(st.get("message", "")), hardware_id=str(st.get("hardware_id", "")),
+            values=values))
+    ns = int(stamp_ns)
+    header = B["std_msgs/msg/Header"](
+        stamp=B["builtin_interfaces/msg/Time"](sec=ns // 1_000_000_000,
+                                              nanosec=ns % 1_000_000_000), frame_id="")
+    return B[DIAGNOSTIC_ARRAY](header=header, status=out)
+
+
+def decode_diagnostics(msg) -> list[dict]:
+    """The statuses of a DiagnosticArray as the dicts `encode_diagnostics` takes (level an
+    int); MessageError on a level outside 0..3."""
+    out = []
+    for st in msg.status:
+        out.append({"name": str(st.name), "level": _diag_level(st.level),
+                    "message": str(st.message), "hardware_id": str(st.hardware_id),
+                    "values": {str(kv.key): str(kv.value) for kv in st.values}})
+    return out
+
+
+# --- sample times of raw (serialised) messages ----------------------------------------------
+
+# How the recorder finds the sample time of a message it writes without deserialising it:
+# "matrix": a Float64MultiArray whose first sample time is data[data_offset] and whose
+# dim[1].size is the number of samples (pressures, state); "head": a Float64MultiArray whose
+# data[0] is a sample time (sample_hold, commands); "stamp": a message starting with a
+# builtin_interfaces/Time (FluidPressure's header, Clock).
+SAMPLE_TIME_LAYOUT = {"pressures": "matrix", "state": "matrix", "sample_hold": "head",
+                      "commands": "head", "/clock": "stamp",
+                      **{f"{s}/pressure": "stamp" for s in PRESSURE_SENSORS}}
+
+
+def _cdr_reader(raw):
+    """(buffer, little-endian?) of a CDR-serialised message; MessageError if too short."""
+    mv = memoryview(raw).cast("B")
+    if len(mv) < 8:
+        raise MessageError(f"{len(mv)} bytes: too short for a CDR message")
+    if mv[1] not in (0, 1):
+        raise MessageError(f"unknown CDR encapsulation {bytes(mv[:2]).hex()}")
+    return mv, mv[1] == 1
+
+
+def peek_samples(layout: str, raw) -> tuple[int, int]:
+    """(first sample index k, number of samples n) of a raw CDR message of the given
+    SAMPLE_TIME_LAYOUT kind, read without deserialising it; MessageError if it is not one."""
+    import struct
+    mv, le = _cdr_reader(raw)
+    e = "<" if le else ">"
+    size = len(mv)
+    pos = 4
+
+    def take(fmt: str, align: int):
+        nonlocal pos
+        pos += (-(pos - 4)) % align
+        n = struct.calcsize(fmt)
+        if pos + n > size:
+            raise MessageError("message ends early")
+        v = struct.unpack_from(e + fmt, mv, pos)
+        pos += n
+        return v
+
+    if layout == "stamp":
+        sec, nsec = take("iI", 4)
+        if nsec >= 1_000_000_000 or sec < 0:
+            raise MessageError(f"stamp {sec}.{nsec:09d} is not a time")
+        return (sec * 1_000_000_000 + nsec) // SAMPLE_NS, 1
+    if layout not in ("matrix", "head"):
+        raise MessageError(f"unknown sample-time layout {layout!r}")
+    (ndim,) = take("I", 4)
+    if ndim > 16:
+        raise MessageError(f"{ndim} layout dimensions")
+    sizes = []
+    for _ in range(ndim):
+        (ln,) = take("I", 4)
+        if pos + ln > size:
+            raise MessageError("message ends early")
+        pos += ln
+        sizes.append(take("II", 4)[0])
+    (off,) = take("I", 4)
+    (ndata,) = take("I", 4)
+    first = off if layout == "matrix" else 0
+    if first >= ndata:
+        raise MessageError("no sample time in the data")
+    pos += (-(pos - 4)) % 8
+    if pos + 8 * ndata > size:
+        raise MessageError("message ends early")
+    (t,) = struct.unpack_from(e + "d", mv, pos + 8 * first)
+    k = t_to_k(t, "sample time")
+    n = sizes[1] if layout == "matrix" and len(sizes) == 2 else 1
+    return k, max(int(n), 1)

@@ -4,10 +4,14 @@ atomic write every output goes through.
 The CSV: one row per 10 kHz sample, columns channels.CSV_COLUMNS (time, the four sensors as
 measured, in Pa, and the four logged command levels), written with `CSV_FMT`. An output file
 appears at its path only once it is complete (written under a hidden temporary name in the same
-directory, then renamed), so a failed or interrupted run never leaves a half-written file.
+directory, then renamed), so a failed or interrupted run never leaves a half-written file;
+once in place it has the permissions a newly created file gets under the process's umask
+(0666 & ~umask, as `cp` or `tar` give), not tempfile's 0600. A write that fails (disk full,
+file size limit) is reported as an `OutputError` naming the path and the space needed.
 """
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 from pathlib import Path
@@ -19,6 +23,61 @@ from ..core.channels import C, CSV_COLUMNS, SENSOR_INDEX
 CSV_FMT = ["%.4f", "%.3f", "%.3f", "%.3f", "%.3f", "%d", "%d", "%d", "%d"]
 CSV_HEADER = ",".join(CSV_COLUMNS) + "\n"
 _CSV_SENSORS = ("combustion", "compression", "reservoir", "buffer")  # CSV_COLUMNS[1:5]
+
+
+class OutputError(Exception):
+    """An output cannot be written (disk full, file size limit, no such directory, ...);
+    the message names the path and, where it is known, the space needed."""
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def apply_umask(path: str | os.PathLike, directory: bool = False) -> None:
+    """Give a file (0666) or directory (0777) the mode the umask allows, as open() would."""
+    try:
+        os.chmod(path, (0o777 if directory else 0o666) & ~_umask())
+    except FileNotFoundError:
+        pass
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.1f} MB" if n >= 1e5 else f"{n} bytes"
+
+
+def describe_write_error(exc: OSError, path, needed: int | None = None,
+                         free: int | None = None) -> str:
+    """One line for a failed write: the path, the reason, the space needed and left."""
+    code = getattr(exc, "errno", None)
+    if code in (errno.ENOSPC, errno.EDQUOT):
+        what = "no space left on the device" if code == errno.ENOSPC else "disk quota exceeded"
+    elif code == errno.EFBIG:
+        what = "file size limit exceeded (ulimit -f / RLIMIT_FSIZE)"
+    else:
+        what = exc.strerror or str(exc)
+    text = f"{path}: cannot write: {what}"
+    if needed:
+        text += f"; it needs about {_mb(int(needed))}"
+    if free is not None:
+        text += f" ({_mb(int(free))} free on its file system)"
+    return text
+
+
+def check_output_path(path: str | os.PathLike, what: str = "output") -> None:
+    """Refuse (OutputError) an output whose directory does not exist or is not writable, or
+    that is a directory: checked before any output is written."""
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    if p.is_dir():
+        raise OutputError(f"{what} {p}: is a directory")
+    if not parent.is_dir():
+        raise OutputError(f"{what} {p}: no such directory {parent}"
+                          if not parent.exists() else f"{what} {p}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"{what} {p}: the directory {parent} is not writable")
 
 
 def csv_rows(block) -> np.ndarray:
@@ -40,12 +99,27 @@ class AtomicFile:
         fd, self.tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", dir=self.path.parent)
         self.fh = os.fdopen(fd, mode)
 
+    def bytes_hint(self) -> int:
+        """Bytes written so far (for the space a failed write needed)."""
+        try:
+            return os.path.getsize(self.tmp)
+        except OSError:
+            return 0
+
     def commit(self) -> None:
-        self.fh.close()
-        os.replace(self.tmp, self.path)
+        try:
+            self.fh.close()
+            os.chmod(self.tmp, 0o666 & ~_umask())
+            os.replace(self.tmp, self.path)
+        except BaseException:
+            self.abort()
+            raise
 
     def abort(self) -> None:
-        self.fh.close()
+        try:
+            self.fh.close()
+        except OSError:
+            pass   # the failed write's buffer cannot be flushed either: it goes with the file
         if os.path.exists(self.tmp):
             os.unlink(self.tmp)
 
