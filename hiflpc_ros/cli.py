@@ -1,4 +1,4 @@
-"""`hiflpc`: the command-line front end (simulate, demo, record, export, diagnose).
+"""`hiflpc`: the command-line front end (simulate, demo, record, export, bag, diagnose).
 
 Each subcommand lives in `hiflpc_ros.commands.<name>` with `add_arguments(parser)` and
 `run(args) -> int`; modules are imported only when their subcommand runs, so `hiflpc simulate`
@@ -15,6 +15,7 @@ SUBCOMMANDS = {
     "demo": "the quick-start demo: a 4 Hz run with its per-cycle report and a plot",
     "record": "record the ROS graph's topics to a rosbag2 bag",
     "export": "a recorded bag as the simulate CSV",
+    "bag": "bag maintenance: `hiflpc bag recover DIR` rebuilds a killed recorder's bag",
     "diagnose": "locate and explain the gap between recorded data and the model",
 }
 

@@ -1,7 +1,11 @@
 """`hiflpc simulate`: an open-loop run of plant + RTW controller without a ROS graph.
 
 Outputs are written only after the run succeeds (to a temporary name, then renamed), so a bad
-parameter or an interrupted run never leaves a half-written file behind.
+parameter or an interrupted run never leaves a half-written file behind. Every output's
+directory is checked before anything is written (exit 2); a write that fails during the run
+(disk full, file size limit) exits 1 naming the path and the space the output needs, with
+nothing left behind (no CSV, no bag, no hidden temporary directory). Outputs get the
+permissions the umask gives (0666 & ~umask).
 """
 from __future__ import annotations
 
@@ -13,7 +17,8 @@ from contextlib import ExitStack
 import numpy as np
 
 from ..core.config import ConfigError, load_config, parse_set_args
-from ..io.files import AtomicFile, csv_rows, write_csv_header, write_csv_rows
+from ..io.files import (AtomicFile, OutputError, check_output_path, csv_rows,
+                        describe_write_error, write_csv_header, write_csv_rows)
 
 
 def add_arguments(p) -> None:
@@ -58,12 +63,41 @@ def progress_printer(label: str, quiet: bool):
     return show
 
 
+def check_outputs(args) -> None:
+    """Every output can be written (its directory exists and is writable, a bag's directory
+    does not exist yet): OutputError before anything is written."""
+    for opt, path in (("--out", args.out), ("--summary", args.summary), ("--plot", args.plot),
+                      ("--bag", args.bag)):
+        if path:
+            check_output_path(path, opt)
+    if args.bag and os.path.exists(args.bag):
+        raise OutputError(f"--bag {args.bag}: exists already (a bag is never overwritten)")
+
+
+def _free(path) -> int | None:
+    try:
+        st = os.statvfs(os.path.dirname(os.path.abspath(path)))
+        return st.f_bavail * st.f_frsize
+    except OSError:
+        return None
+
+
 def run(args) -> int:
+    try:
+        return _run(args)
+    except OutputError as exc:
+        print(f"hiflpc simulate: {exc}", file=sys.stderr)
+        return 1
+
+
+def _run(args) -> int:
     from ..core.plots import trace_rows
     from ..core.runner import run_open_loop
     try:
         if args.cycles <= 0:
             raise ConfigError("--cycles must be a positive number")
+        if args.seed < 0 or args.seed >= 2 ** 63:
+            raise ConfigError(f"--seed {args.seed}: must be an integer in [0, 2**63)")
         cfg = config_from_args(args)
         effects = []
         if args.effect:  # diagnosis candidate effects: plant ones are config values
@@ -72,14 +106,13 @@ def run(args) -> int:
             for e in effects:
                 cfg = cfg.with_values(e.overrides(cfg))
         from ..core.controller import CycleTiming
-        CycleTiming.from_config(cfg)  # refuse an impossible timing before anything is written
-    except ConfigError as exc:
+        period = CycleTiming.from_config(cfg).period  # refuse an impossible timing first
+        check_outputs(args)
+    except (ConfigError, OutputError) as exc:
         print(f"hiflpc simulate: {exc}", file=sys.stderr)
         return 2
-    if args.bag and os.path.exists(args.bag):
-        print(f"hiflpc simulate: --bag {args.bag}: exists already (a bag is never overwritten)",
-              file=sys.stderr)
-        return 2
+    total = args.cycles * period            # samples the run will produce
+    done = {"k": 0}
     keep_plot = args.plot is not None
     trace: list[np.ndarray] = []
     with ExitStack() as stack:
@@ -88,17 +121,18 @@ def run(args) -> int:
             csv = AtomicFile(args.out)
             stack.callback(csv.abort)
             write_csv_header(csv.fh)
-        sim = bag_rec = None
+        sim = bag_rec = bag = None
         if args.bag:  # the graph's messages for every period (hiflpc_ros.bag)
-            from ..io.bag import AtomicBag
+            from ..io.bag import AtomicBag, BagError
             from ..lockstep.bagsink import RunBagRecorder
-            from ..core.controller import CycleTiming
             from ..core.model import Simulator
             sim = Simulator(cfg, seed=args.seed)
-            bag = AtomicBag(args.bag)
+            try:
+                bag = AtomicBag(args.bag)
+            except BagError as exc:
+                raise OutputError(str(exc)) from None
             stack.callback(bag.abort)
-            bag_rec = RunBagRecorder(bag, cfg, sim,
-                                     args.cycles * CycleTiming.from_config(cfg).period)
+            bag_rec = RunBagRecorder(bag, cfg, sim, total)
         if any(e.effect.kind == "sensor" for e in effects):  # SensorBank transforms
             if sim is None:
                 from ..core.model import Simulator
@@ -106,28 +140,71 @@ def run(args) -> int:
             for e in effects:
                 e.install(sim)
 
+        def need(written: int) -> int | None:
+            return int(written / done["k"] * total) if done["k"] and written else None
+
         def on_block(block, _events):
             if bag_rec is not None:
-                bag_rec(block, _events)
+                from ..io.bag import BagWriteError
+                try:
+                    bag_rec(block, _events)
+                except BagWriteError as exc:
+                    w = bag._store.good_end + bag._store.pending_bytes()
+                    raise OutputError(describe_write_error(
+                        exc.oserror or OSError(str(exc)), args.bag, need(w), _free(args.bag))
+                        + "; nothing written") from None
             if csv is not None:
-                write_csv_rows(csv.fh, csv_rows(block))
+                try:
+                    write_csv_rows(csv.fh, csv_rows(block))
+                except OSError as exc:
+                    raise OutputError(describe_write_error(
+                        exc, args.out, need(csv.bytes_hint()), _free(args.out))
+                        + "; nothing written") from None
             if keep_plot:
                 trace.append(trace_rows(block))
+            done["k"] = block.k0 + block.n
 
         result = run_open_loop(cfg, args.cycles, seed=args.seed, on_block=on_block, sim=sim,
                                progress=progress_printer("simulate", args.quiet))
+        outputs = []
         if csv is not None:
-            csv.commit()
-        if bag_rec is not None:
-            bag.close()
+            outputs.append((args.out, csv.commit))
+        if bag is not None:
+            outputs.append((args.bag, bag.close))
         if args.summary:
-            js = AtomicFile(args.summary)
-            stack.callback(js.abort)
-            json.dump(result.summary(), js.fh, indent=1)
-            js.commit()
+            def write_summary():
+                js = AtomicFile(args.summary)
+                stack.callback(js.abort)
+                json.dump(result.summary(), js.fh, indent=1)
+                js.commit()
+            outputs.append((args.summary, write_summary))
         if keep_plot:
-            from ..core.plots import plot_run
-            plot_run(np.concatenate(trace), result.cycles, args.plot)
+            def write_plot():
+                from ..core.plots import plot_run
+                plot_run(np.concatenate(trace), result.cycles, args.plot)
+            outputs.append((args.plot, write_plot))
+        written = []
+        try:
+            for path, commit in outputs:
+                try:
+                    commit()
+                except OSError as exc:
+                    raise OutputError(describe_write_error(exc, path, None, _free(path))) \
+                        from None
+                except Exception as exc:  # noqa: BLE001 - BagWriteError at the bag's close
+                    from ..io.bag import BagError
+                    if not isinstance(exc, BagError):
+                        raise
+                    raise OutputError(str(exc)) from None
+                written.append(path)
+        except OutputError:
+            for path in written:   # all outputs or none
+                if os.path.isdir(path):
+                    import shutil
+                    shutil.rmtree(path, ignore_errors=True)
+                elif os.path.exists(path):
+                    os.unlink(path)
+            raise
     m = result.mean
     print(f"{len(result.cycles)} cycles, {result.sim_s:.2f} s simulated in {result.wall_s:.2f} s "
           f"({result.sim_s / max(result.wall_s, 1e-9):.1f}x real time); reservoir "

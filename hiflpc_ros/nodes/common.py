@@ -264,6 +264,15 @@ def run_main(name: str, factory: Callable[[], Node], loop: Callable | None = Non
                 else:
                     executor.spin()
                     rc = 0
+            except (KeyboardInterrupt, ExternalShutdownException):
+                rc = 0
+            except Exception:
+                # Ctrl-C shuts the context down from rclpy's signal handler while the node
+                # may be publishing: "publisher's context is invalid" (an RCLError) is that
+                # shutdown, not a failure. Anything else while the context lives is.
+                if node.context.ok():
+                    raise
+                rc = 0
             finally:
                 close = getattr(node, "close", None)
                 if close is not None:
@@ -275,9 +284,10 @@ def run_main(name: str, factory: Callable[[], Node], loop: Callable | None = Non
         return 0
 
 
-def final_log(node: Node, text: str) -> None:
+def final_log(node: Node, text: str, error: bool = False) -> None:
     """Log at shutdown: through rclpy while the context lives, else straight to stderr."""
     if node.context.ok():
-        node.get_logger().info(text)
+        (node.get_logger().error if error else node.get_logger().info)(text)
     else:
-        print(f"[INFO] [{node.get_name()}]: {text}", file=sys.stderr, flush=True)
+        print(f"[{'ERROR' if error else 'INFO'}] [{node.get_name()}]: {text}", file=sys.stderr,
+              flush=True)

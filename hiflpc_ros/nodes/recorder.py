@@ -9,6 +9,19 @@ the receipt times on the node's clock (wall time, or /clock with use_sim_time), 
 
 Ctrl-C (SIGINT) or SIGTERM stops it cleanly: messages already received are taken and
 written, then the MCAP summary and metadata.yaml are written, so the bag is readable.
+Killed (SIGKILL, power kept): every chunk already written survives, and one is written at
+least every `flush_s` (wall time, or that much sample time), so at most that much is lost;
+`hiflpc bag recover DIR` rebuilds the bag's summary and metadata.yaml. When the plant's run
+restarts under it (sample times go back), the bag is closed and the new run goes to
+`<output>_run2` (then _run3, ...). A failed write (disk full) closes the bag on its complete
+chunks, is logged with the path and the space needed, reported as ERROR on /diagnostics for
+`error_linger_s`, and the recorder exits with status 1.
+
+/diagnostics (diagnostic_msgs/DiagnosticArray, 1 Hz): one status "<node>: bag", OK while
+recording, WARN when the disk has room for less than a minute at the current rate or the
+largest bunch of messages taken in the last second reached half the queue depth, ERROR once a
+write failed; values: bag, runs, samples written, messages written, unflushed messages,
+largest bunch in the last second (queue depth), disk space left.
 `duration_s` stops after that much wall time, `idle_timeout_s` once nothing has arrived for
 that long (after the first message). Topics of the list that are not hiflpc topics are
 subscribed once they appear on the graph (their type is looked up there).
@@ -26,7 +39,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from ..io import codec
-from ..io.bag import BagError, BagWriter
+from ..io.bag import BagError, BagWriteError, RunBags, _free_bytes
 from .common import (LeanSpinner, StartupError, check_overrides, declare, describe, final_log,
                      qos, run_main)
 
@@ -54,14 +67,29 @@ class RecorderNode(Node):
         declare(self, "queue_depth", 20000, describe(
             "messages each subscription may hold while the recorder lags (reliable, keep last)",
             read_only=True, lo=1, hi=1000000, integer=True))
+        declare(self, "flush_s", 0.5, describe(
+            "write the pending chunk once it is this old (wall) or spans this much sample "
+            "time: the most a killed recorder loses", read_only=True, lo=0.01, hi=60.0))
+        declare(self, "error_linger_s", 2.0, describe(
+            "after a failed write, keep reporting ERROR on /diagnostics this long, then exit 1",
+            read_only=True, lo=0.0, hi=3600.0))
         p = lambda n: self.get_parameter(n).value  # noqa: E731
         self.queue_depth = int(p("queue_depth"))
+        self.error_linger = float(p("error_linger_s"))
         check_overrides(self)
         out = p("output") or datetime.now().strftime("hiflpc_%Y%m%d-%H%M%S")
         try:
-            self.bag = BagWriter(out)
+            self.bags = RunBags(out, flush_s=float(p("flush_s")), on_new_run=self._new_run)
         except BagError as exc:
             raise StartupError(str(exc)) from None
+        self.error: str | None = None
+        self.t_error = None
+        self.bunches: list = []             # (monotonic time, messages taken at once)
+        self._rate = (time.monotonic(), 0)  # for the disk-space estimate
+        self.B = codec.rclpy_backend()
+        from diagnostic_msgs.msg import DiagnosticArray
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", qos("control"))
+        self.create_timer(1.0, self.publish_diagnostics)
         self.duration = float(p("duration_s"))
         self.idle_timeout = float(p("idle_timeout_s"))
         self.t_start = time.monotonic()
@@ -80,18 +108,32 @@ class RecorderNode(Node):
         if self.waiting:
             self.create_timer(0.5, self._discover)
             self._discover()
-        self.get_logger().info(f"recording {len(self.counts)} topics to {self.bag.path}"
+        self.get_logger().info(f"recording {len(self.counts)} topics to {self.bags.base}"
                                + (f" ({len(self.waiting)} more once they appear)"
                                   if self.waiting else ""))
 
+    @property
+    def bag(self):
+        return self.bags.current
+
+    def _new_run(self, old, new, why) -> None:
+        self.get_logger().warning(f"the plant's run restarted ({why}): {old} is complete, "
+                                  f"recording the new run to {new}")
+
     def _subscribe(self, full: str, msgtype: str, qos_kind: str) -> None:
-        conn = self.bag.add_topic(full, msgtype, qos_kind)
+        self.bags.add_topic(full, msgtype, qos_kind)
         clock = self.get_clock()
-        bag, counts = self.bag, self.counts
+        bags, counts = self.bags, self.counts
         counts[full] = 0
 
-        def cb(raw: bytes, conn=conn, full=full):
-            bag.write_raw(conn, clock.now().nanoseconds, raw)
+        def cb(raw: bytes, full=full):
+            if self.error is not None:
+                return
+            try:
+                bags.write(full, clock.now().nanoseconds, raw)
+            except BagError as exc:
+                self.fail(exc)
+                return
             counts[full] += 1
             self.last_msg = time.monotonic()
         q = qos(qos_kind)
@@ -111,22 +153,90 @@ class RecorderNode(Node):
                     self.get_logger().warning(f"cannot record {name}: {exc}")
                 del self.waiting[name]
 
+    def fail(self, exc: BagError) -> None:
+        """A write failed: the bag is closed on its complete chunks (BagWriteError says how);
+        close the others, report ERROR, stop recording."""
+        self.error = str(exc)
+        self.t_error = time.monotonic()
+        self.get_logger().error(f"recording stopped: {exc}")
+        try:
+            self.bags.close()
+        except BagError:
+            pass
+        self.publish_diagnostics()
+
+    def note_taken(self, n: int) -> None:
+        if n:
+            now = time.monotonic()
+            self.bunches.append((now, n))
+            while self.bunches and now - self.bunches[0][0] > 1.0:
+                self.bunches.pop(0)
+
+    def status(self) -> dict:
+        """The /diagnostics status of the recording (a plain dict, codec.encode_diagnostics)."""
+        bag = self.bags.current
+        free = _free_bytes(bag.path.parent)
+        now = time.monotonic()
+        t0, b0 = self._rate
+        written = sum(b.bytes_written for b in self.bags.bags)
+        rate = (written - b0) / max(now - t0, 1e-3)
+        if now - t0 >= 5.0:
+            self._rate = (now, written)
+        bunch = max((n for t, n in self.bunches if now - t <= 1.0), default=0)
+        level, msg = "OK", f"recording to {bag.path}"
+        if self.error is not None:
+            level, msg = "ERROR", self.error
+        elif free is not None and rate > 0 and free < 60 * rate:
+            level, msg = "WARN", (f"disk space for {free / rate:.0f} s of recording left "
+                                  f"({free / 1e6:.0f} MB)")
+        elif bunch >= self.queue_depth // 2:
+            level, msg = "WARN", (f"falling behind: {bunch} messages taken at once "
+                                  f"(queue depth {self.queue_depth})")
+        return {"name": f"{self.get_fully_qualified_name()}: bag", "level": level,
+                "message": msg, "hardware_id": "",
+                "values": {"bag": str(bag.path), "runs": len(self.bags.bags),
+                           "samples written": self.bags.samples,
+                           "messages written": self.bags.messages,
+                           "unflushed messages": self.bags.pending_messages,
+                           "queue depth": f"{bunch} of {self.queue_depth}",
+                           "disk space left (bytes)": "unknown" if free is None else free,
+                           "recording rate (bytes/s)": f"{rate:.0f}"}}
+
+    def publish_diagnostics(self) -> None:
+        try:
+            self.diag_pub.publish(codec.encode_diagnostics(
+                self.B, [self.status()], self.get_clock().now().nanoseconds))
+        except Exception as exc:  # noqa: BLE001 - a context shutting down: not worth a crash
+            if self.context.ok():
+                self.get_logger().warning(f"/diagnostics not published: {exc}")
+
     def should_stop(self) -> bool:
         now = time.monotonic()
+        if self.error is not None:
+            return now - self.t_error >= self.error_linger
         if self.duration > 0 and now - self.t_start >= self.duration:
             return True
         return (self.idle_timeout > 0 and self.last_msg is not None
                 and now - self.last_msg >= self.idle_timeout)
 
     def close(self) -> None:
-        if not self.bag.closed:
-            self.bag.close()
+        if self.error is not None:
+            return
+        if not all(b.closed for b in self.bags.bags):
+            try:
+                self.bags.close()
+            except BagError as exc:
+                self.error = str(exc)
+                _stop["error"] = True
+                final_log(self, f"recording stopped: {exc}", error=True)
+                return
             total = sum(self.counts.values())
-            final_log(self, f"bag {self.bag.path} closed: {total} messages "
+            paths = ", ".join(str(b.path) for b in self.bags.bags)
+            final_log(self, f"bag {paths} closed: {total} messages "
                             f"({', '.join(f'{t} {n}' for t, n in self.counts.items())})")
 
 
-_stop = {"signal": None}
+_stop = {"signal": None, "error": False}
 
 
 def _on_signal(signum, _frame):
@@ -142,7 +252,14 @@ def loop(node: RecorderNode, executor) -> int:
             # take messages in bunches: 5 ms after a wake-up (throughput, not latency)
             spinner = LeanSpinner(node, executor, node.subs, slow_period_s=0.1,
                                   coalesce_s=0.005)
-        spinner.spin_once(0.05)
+        node.note_taken(spinner.spin_once(0.05))
+        if node.error is None:
+            try:
+                node.bags.tick()
+            except BagError as exc:
+                node.fail(exc)
+    if node.error is not None:
+        return 1
     # drain what has arrived, then close (run_main calls node.close())
     t_end = time.monotonic() + 2.0
     last, quiet_since = -1, time.monotonic()
@@ -160,8 +277,10 @@ def main(args=None) -> int:
     # Our own SIGINT/SIGTERM handlers: stop spinning, take what has arrived, close the bag.
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
-    return run_main("recorder", RecorderNode, loop, args=args,
-                    signal_handler_options=SignalHandlerOptions.NO)
+    _stop.update(signal=None, error=False)
+    rc = run_main("recorder", RecorderNode, loop, args=args,
+                  signal_handler_options=SignalHandlerOptions.NO)
+    return 1 if rc == 0 and _stop["error"] else rc
 
 
 if __name__ == "__main__":
