@@ -3,11 +3,15 @@ explains it, and how far the gap shrinks once it is added (hiflpc_ros.diagnosis)
 
 DATA is a rosbag2 bag of the graph (a directory) or the rig DAQ's CSV in the `hiflpc simulate
 --out` format. Outputs are written only after the diagnosis succeeds; bad input (a missing or
-malformed file, an unknown parameter, effect or plugin) exits with status 2 and writes nothing.
+malformed file, an unknown parameter, effect or plugin, fewer than 4 cycles, a bag that was
+never closed or holds two runs, an output whose directory does not exist) exits with status 2
+and writes nothing; every output is checked before the diagnosis runs, and written only if all
+can be (a failed write exits 1 and leaves none of them).
 """
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 
@@ -33,8 +37,13 @@ def run(args) -> int:
     from ..diagnosis import effects as fx
     from ..diagnosis.data import DataError, load_run
     from ..diagnosis.engine import default_workers, diagnose
-    from ..io.files import AtomicFile
+    from ..io.files import AtomicFile, OutputError, check_output_path, describe_write_error
     try:
+        check_output_path(args.json, "--json")
+        if args.report:
+            check_output_path(args.report, "--report")
+            if args.report == args.json:
+                raise OutputError("--report and --json name the same file")
         for plug in args.plugin:
             fx.load_plugin(plug)
         cfg = load_config(args.config, parse_set_args(args.set))
@@ -46,7 +55,7 @@ def run(args) -> int:
         if args.workers is not None and args.workers < 1:
             raise ConfigError("--workers must be at least 1")
         run_data = load_run(args.data)
-    except (ConfigError, DataError) as exc:
+    except (ConfigError, DataError, OutputError) as exc:
         print(f"hiflpc diagnose: {exc}", file=sys.stderr)
         return 2
     workers = args.workers or default_workers()
@@ -63,11 +72,30 @@ def run(args) -> int:
         from ..diagnosis.report import render
         html = render(result)
         result.pop("_internal", None)
-    with AtomicFile(args.json) as out:
+    # both outputs complete under temporary names, then both renamed: all or none
+    files, committed = [], []
+    try:
+        out = AtomicFile(args.json)
+        files.append(out)
         json.dump(result, out.fh, indent=1)
-    if html is not None:
-        with AtomicFile(args.report) as rep:
+        out.fh.flush()
+        if html is not None:
+            rep = AtomicFile(args.report)
+            files.append(rep)
             rep.fh.write(html)
+            rep.fh.flush()
+        for f in files:
+            f.commit()
+            committed.append(f.path)
+    except OSError as exc:
+        for f in files:
+            f.abort()
+        for p in committed:
+            os.unlink(p)
+        where = files[-1].path if files else args.json
+        print(f"hiflpc diagnose: {describe_write_error(exc, where)}; nothing written",
+              file=sys.stderr)
+        return 1
     print(summary_text(result))
     return 0
 

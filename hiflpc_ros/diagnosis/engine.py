@@ -219,6 +219,11 @@ def decide(before: dict, ranked: list[dict]) -> dict:
     return out
 
 
+# Fewer cycles than this in a run: refused (DataError, exit 2), as the README says: the warm-up
+# cycle, then at least three, so that both folds fit on one cycle and score on another.
+MIN_CYCLES = 4
+
+
 def prepare(run: RunData, cfg: Config | None = None) -> Context:
     cfg = cfg if cfg is not None else load_config()
     replay = Replay(run, cfg)
@@ -226,10 +231,11 @@ def prepare(run: RunData, cfg: Config | None = None) -> Context:
     cycles = segment(run.commands, nominal.true[:, O["x_check_m"]])
     lab = phase_labels(cycles, run.n)
     usable = [c.index for c in cycles[1:] if c.complete]
-    if len(usable) < 2:
+    if len(usable) < MIN_CYCLES - 1:
         raise DataError(f"{run.source}: {len(cycles)} cycle(s) found, {len(usable)} complete after "
-                        f"the first (warm-up) cycle; the diagnosis needs at least 2 (a fit and "
-                        f"a held-out cycle; 16 cycles recommended)")
+                        f"the first (warm-up) cycle; the diagnosis needs at least {MIN_CYCLES} "
+                        f"cycles (the warm-up, then fit and held-out cycles in two folds; 16 "
+                        f"recommended)")
     odd, even = usable[0::2], usable[1::2]
     gm = GapModel(run.measured, cycles, lab, [(odd, even), (even, odd)])
     cols = np.ascontiguousarray(nominal.measured[:, _GAP_IDX])

@@ -11,7 +11,9 @@
   replay runs the controller's own on/off rule (`controller.buf_on_pa` / `buf_off_pa`, decided
   at each controller period from the last recorded buffer sample of the previous period),
   which is exactly what the RTW controller saw and did; recorded buffer rises that the rule does
-  not explain are listed in `warnings`.
+  not explain are listed in `warnings`. The valve is a second-order lag (`valves.bfv_wn_rad_s`,
+  `valves.zeta`): after the rule shuts it, propane still flows until it has closed (~16 ms on
+  the default config), so a rise during that time is explained.
 - Draw: recorded in a bag; zero otherwise.
 - Sensors: the model's sensor prediction is the noise-free SensorBank output (the configured
   bandwidth, no noise), so noise never enters the model side of a residual.
@@ -20,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core.channels import C, SENSOR_INDEX, SENSOR_NAMES, sample_index
+from ..core.channels import C, SAMPLE_DT_S, SENSOR_INDEX, SENSOR_NAMES, sample_index
 from ..core.config import Config
 from ..core.controller import BufferRegulator
 from ..core.model import SampleBlock, Simulator
@@ -56,12 +58,38 @@ def reconstruct_buffer_valve(p_buf: np.ndarray, cfg: Config) -> list[tuple[int, 
     return ev
 
 
+def valve_close_samples(wn_rad_s: float, zeta: float, below: float = 0.01) -> int:
+    """Samples a valve modelled as the kernel's second-order lag (x'' = wn^2 (u - x) -
+    2 zeta wn x') takes, once commanded shut from fully open, until its opening stays below
+    `below` of full."""
+    dt = 1e-5
+    t_end = min(2.0, 20.0 / (max(zeta, 0.05) * wn_rad_s))
+    n = int(t_end / dt) + 1
+    x, v = 1.0, 0.0
+    last = 0
+    for i in range(n):
+        a = -wn_rad_s * wn_rad_s * x - 2.0 * zeta * wn_rad_s * v
+        v += a * dt
+        x += v * dt
+        if abs(x) >= below:
+            last = i
+    return int(np.ceil((last + 1) * dt / SAMPLE_DT_S))
+
+
 def unexplained_buffer_rises(p_buf: np.ndarray, valve_open: np.ndarray, rise_pa: float = 3000.0,
-                             window: int = 200) -> list[int]:
+                             window: int = 200, closing: int = 0) -> list[int]:
     """Samples where the recorded buffer pressure rose by more than `rise_pa` within `window`
-    samples although the (reconstructed) valve was shut for the whole window before."""
+    samples although the (reconstructed) valve was shut for the whole window before.
+    `closing`: samples the valve takes to close once commanded shut (valve_close_samples);
+    it counts as open until then."""
     if p_buf.shape[0] <= window:
         return []
+    valve_open = np.asarray(valve_open, bool)
+    if closing > 0 and valve_open.any():
+        opening = valve_open.copy()
+        for k in np.flatnonzero(valve_open[:-1] & ~valve_open[1:]) + 1:  # commanded shut at k
+            opening[k:k + closing] = True
+        valve_open = opening
     rise = p_buf[window:] - p_buf[:-window]
     cand = np.flatnonzero(rise > rise_pa)
     out = []
@@ -118,7 +146,8 @@ class Replay:
                 level[last:k] = state > 0
                 state, last = v, k
             level[last:] = state > 0
-            odd = unexplained_buffer_rises(run.measured[:, _BUF], level)
+            closing = valve_close_samples(self.cfg["valves.bfv_wn_rad_s"], self.cfg["valves.zeta"])
+            odd = unexplained_buffer_rises(run.measured[:, _BUF], level, closing=closing)
             if odd:
                 self.warnings.append(
                     f"the recorded buffer pressure rises at t = "

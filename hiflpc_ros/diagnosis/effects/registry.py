@@ -77,12 +77,17 @@ def load_entry_points() -> list[str]:
 
 def load_plugin(spec: str) -> None:
     """Import a plugin (a dotted module name or a .py path) that registers effects."""
-    if spec.endswith(".py") or "/" in spec:
+    if spec.endswith(".py") or "/" in spec or Path(spec).is_file():
         path = Path(spec)
         if not path.exists():
             raise ConfigError(f"--plugin {spec}: no such file")
+        if path.suffix != ".py" or not path.is_file():
+            raise ConfigError(f"--plugin {spec}: not a Python module (a .py file or a dotted "
+                              "module name that registers effects)")
         name = f"hiflpc_plugin_{path.stem}"
         mod_spec = importlib.util.spec_from_file_location(name, path)
+        if mod_spec is None or mod_spec.loader is None:
+            raise ConfigError(f"--plugin {spec}: cannot be loaded as a Python module")
         mod = importlib.util.module_from_spec(mod_spec)
         sys.modules[name] = mod
         try:
