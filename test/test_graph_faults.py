@@ -1,0 +1,158 @@
+"""Faults of a recording on the real graph (the nodes as processes): the recorder killed
+(SIGKILL) and its bag recovered, the recorder's disk full (a file size limit) with
+/diagnostics ERROR, the plant restarted under a running recorder, and Ctrl-C while a node
+publishes."""
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from hiflpc_ros.io import codec
+from hiflpc_ros.io.bag import bag_samples, scan_mcap
+from hiflpc_ros.tools.launcher import Graph, Listener, NodeProcess, param_args
+
+
+def ns_for(request):
+    return "t_" + request.node.name.replace("[", "_").replace("]", "").replace("-", "_")[:40]
+
+
+def hiflpc(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "hiflpc_ros.cli", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def diag_listener(lis, seen):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from hiflpc_ros.nodes.common import qos
+    lis.node.create_subscription(DiagnosticArray, "/diagnostics",
+                                 lambda m: seen.extend(codec.decode_diagnostics(m)),
+                                 qos("control"))
+
+
+def test_recorder_killed_loses_at_most_its_flush_time(ros_env, tmp_path, request):
+    ns = ns_for(request)
+    bag = tmp_path / "bag"
+    lis = Listener("kill_listener", topics=("pressures",), namespace=ns)
+    seen = []
+    diag_listener(lis, seen)
+    with Graph(tmp_path / "logs", env=ros_env, namespace=ns) as g:
+        rec = g.start("recorder", {"output": str(bag)})
+        g.start("controller", {"wait_for_subscribers": 2})
+        plant = g.start("plant", {"mode": "realtime", "end_s": 60.0, "wait_for_subscribers": 2})
+        assert lis.spin_until(lambda: lis.n_samples >= 30000, 60), g.logs()
+        assert lis.spin_until(lambda: any(s["name"].endswith("recorder: bag") for s in seen),
+                              5), seen
+        k_heard = lis.k_next                      # the listener's last sample + 1
+        assert rec.stop(signal.SIGKILL, 10) == -signal.SIGKILL
+        plant.stop(signal.SIGINT, 20)
+    lis.close()
+    st = [s for s in seen if s["name"].endswith("recorder: bag")][-1]
+    assert st["level"] == 0 and int(st["values"]["samples written"]) > 0
+    assert st["values"]["bag"] == str(bag)
+    assert not (bag / "metadata.yaml").exists()
+    scan = scan_mcap(bag / "bag_0.mcap")
+    assert scan.chunks > 0 and not scan.damaged
+    res = hiflpc("bag", "recover", str(bag))
+    assert res.returncode == 0, res.stderr
+    cols = bag_samples(bag)                       # rosbags, contiguous from the first sample
+    k = np.rint(cols["t_s"] / 1e-4).astype(int)
+    assert k[0] == 0
+    lost_s = (k_heard - (k[-1] + 1)) * 1e-4
+    assert lost_s <= 1.0, f"{lost_s:.3f} s of samples lost by the killed recorder"
+    from mcap.reader import make_reader
+    with open(bag / "bag_0.mcap", "rb") as fh:
+        assert make_reader(fh, validate_crcs=True).get_summary().statistics.message_count > 0
+
+
+RLIMITED = textwrap.dedent("""
+    import resource, sys
+    limit = int(sys.argv.pop(1))
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    from hiflpc_ros.nodes.recorder import main
+    sys.exit(main())
+""")
+
+
+def test_recorder_disk_full_closes_the_bag_and_reports_error(ros_env, tmp_path, request):
+    ns = ns_for(request)
+    bag = tmp_path / "full"
+    lis = Listener("full_listener", topics=("pressures",), namespace=ns)
+    seen = []
+    diag_listener(lis, seen)
+    with Graph(tmp_path / "logs", env=ros_env, namespace=ns) as g:
+        argv = [sys.executable, "-c", RLIMITED, "3000000", "--ros-args",
+                *param_args({"output": str(bag), "error_linger_s": 3.0}),
+                "-r", f"__ns:=/{ns}"]
+        rec = NodeProcess("recorder", argv, ros_env, tmp_path / "logs" / "recorder.log")
+        g.nodes.append(rec)
+        g.start("controller", {"wait_for_subscribers": 2})
+        plant = g.start("plant", {"mode": "realtime", "end_s": 60.0, "wait_for_subscribers": 2})
+        assert lis.spin_until(lambda: any(s["level"] == 2 for s in seen), 60), \
+            (seen, g.logs())
+        assert rec.wait(30) == 1, rec.log()
+        plant.stop(signal.SIGINT, 20)
+        log = rec.log()
+    lis.close()
+    err = next(s for s in seen if s["level"] == 2)
+    assert err["name"].endswith("recorder: bag")
+    assert "file size limit" in err["message"] and str(bag) in err["message"]
+    assert "Traceback" not in log and "file size limit" in log and str(bag) in log
+    cols = bag_samples(bag)                       # closed and readable: metadata.yaml, summary
+    assert cols["t_s"][0] == 0.0 and cols["t_s"].size > 1000
+    assert (bag / "full_0.mcap").stat().st_size <= 3000000
+    assert sorted(p.name for p in bag.iterdir()) == ["full_0.mcap", "metadata.yaml"]
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_plant_restarted_under_a_recorder_gives_a_bag_per_run(ros_env, tmp_path, request):
+    ns = ns_for(request)
+    bag = tmp_path / "rec"
+    end_s = 1.0                                   # 4 cycles at 4 Hz
+    with Graph(tmp_path / "logs", env=ros_env, namespace=ns) as g:
+        rec = g.start("recorder", {"output": str(bag)})
+        for run in (1, 2):
+            ctl = g.start("controller", {"wait_for_subscribers": 2}, label=f"controller{run}")
+            plant = g.start("plant", {"mode": "fast", "end_s": end_s, "wait_for_subscribers": 1},
+                            label=f"plant{run}")
+            assert plant.wait(120) == 0, g.logs()
+            ctl.stop()
+        assert rec.stop(signal.SIGINT, 20) == 0, rec.log()
+        log = rec.log()
+    assert "run restarted" in log and str(tmp_path / "rec_run2") in log, log
+    res = hiflpc("simulate", "--cycles", "4", "--quiet", "--out", str(tmp_path / "sim.csv"))
+    assert res.returncode == 0, res.stderr
+    for b in ("rec", "rec_run2"):
+        res = hiflpc("export", str(tmp_path / b), "--out", str(tmp_path / f"{b}.csv"))
+        assert res.returncode == 0, res.stderr
+        assert (tmp_path / f"{b}.csv").read_bytes() == (tmp_path / "sim.csv").read_bytes()
+
+
+SHUTDOWN_WHILE_PUBLISHING = textwrap.dedent("""
+    import sys, rclpy
+    from rclpy.node import Node
+    from std_msgs.msg import String
+    from hiflpc_ros.nodes.common import run_main
+
+    class N(Node):
+        def __init__(self):
+            super().__init__("pub_at_shutdown")
+            self.pub = self.create_publisher(String, "x", 10)
+
+    def loop(node, executor):
+        rclpy.shutdown()          # what rclpy's SIGINT handler does, between two publishes
+        node.pub.publish(String(data="after"))   # "publisher's context is invalid"
+        return 0
+
+    sys.exit(run_main("pub_at_shutdown", N, loop, args=[]))
+""")
+
+
+def test_ctrl_c_while_publishing_is_a_clean_stop(ros_env):
+    res = subprocess.run([sys.executable, "-c", SHUTDOWN_WHILE_PUBLISHING], env=ros_env,
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "Traceback" not in res.stderr
