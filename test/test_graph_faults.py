@@ -132,7 +132,7 @@ def test_plant_restarted_under_a_recorder_gives_a_bag_per_run(ros_env, tmp_path,
 
 
 SHUTDOWN_WHILE_PUBLISHING = textwrap.dedent("""
-    import sys, rclpy
+    import os, signal, sys, rclpy
     from rclpy.node import Node
     from std_msgs.msg import String
     from hiflpc_ros.nodes.common import run_main
@@ -143,8 +143,13 @@ SHUTDOWN_WHILE_PUBLISHING = textwrap.dedent("""
             self.pub = self.create_publisher(String, "x", 10)
 
     def loop(node, executor):
-        rclpy.shutdown()          # what rclpy's SIGINT handler does, between two publishes
-        node.pub.publish(String(data="after"))   # "publisher's context is invalid"
+        try:
+            os.kill(os.getpid(), signal.SIGINT)   # rclpy's handler shuts the context down
+            for _ in range(1000):
+                pass
+        except KeyboardInterrupt:
+            pass
+        node.pub.publish(String(data="after"))    # RCLError: publisher's context is invalid
         return 0
 
     sys.exit(run_main("pub_at_shutdown", N, loop, args=[]))
