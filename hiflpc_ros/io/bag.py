@@ -223,7 +223,7 @@ class _Conn:
     msgtype: str
 
 
-def _free_bytes(path: Path) -> int | None:
+def free_bytes(path: Path) -> int | None:
     try:
         st = os.statvfs(path)
         return st.f_bavail * st.f_frsize
@@ -385,7 +385,7 @@ class BagWriter:
         self._written_at_close = st.good_end
         kept = sum(sum(i.counts.values()) for i in st.infos)
         what = describe_write_error(exc, self.mcap_path, failed_bytes,
-                                    _free_bytes(self.path.parent))
+                                    free_bytes(self.path.parent))
         msg = (f"{what}; the bag {self.path} is closed with the {kept} messages of its "
                f"complete chunks ({lost_pending} unwritten messages lost"
                + (f", {dropped} more dropped to make room for its index" if dropped else "")
@@ -472,7 +472,7 @@ class AtomicBag(BagWriter):
             pass
         shutil.rmtree(self._tmpdir, ignore_errors=True)
         self.failed = BagWriteError(
-            describe_write_error(exc, self.final, None, _free_bytes(self.final.parent))
+            describe_write_error(exc, self.final, None, free_bytes(self.final.parent))
             + f"; nothing written at {self.final}", exc)
         raise self.failed from None
 
@@ -782,7 +782,7 @@ def export_csv(bag: str | os.PathLike, out: str | os.PathLike,
         if n and done:
             need = int(done / n * max(n_msgs * per_msg, n))
         raise OutputError(describe_write_error(exc, Path(out), need,
-                                               _free_bytes(Path(out).parent))
+                                               free_bytes(Path(out).parent))
                           + "; nothing written") from None
     except BaseException:
         f.abort()

@@ -39,7 +39,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from ..io import codec
-from ..io.bag import BagError, BagWriteError, RunBags, _free_bytes
+from ..io.bag import BagError, BagWriteError, RunBags, free_bytes
 from .common import (LeanSpinner, StartupError, check_overrides, declare, describe, final_log,
                      qos, run_main)
 
@@ -175,7 +175,7 @@ class RecorderNode(Node):
     def status(self) -> dict:
         """The /diagnostics status of the recording (a plain dict, codec.encode_diagnostics)."""
         bag = self.bags.current
-        free = _free_bytes(bag.path.parent)
+        free = free_bytes(bag.path.parent)
         now = time.monotonic()
         t0, b0 = self._rate
         written = sum(b.bytes_written for b in self.bags.bags)
