@@ -3,8 +3,10 @@
 Core: `hiflpc simulate --cycles 400 --summary S.json` (100 s simulated, every 10 kHz sample
 produced) timed from process start to exit, after one warm-up run that fills numba's cache.
 The ROS graph's figures (fast mode with the recorder, realtime batch latency) come from
-`hiflpc_ros.tools.bench_graph` when the nodes are installed. Prints simulated seconds per wall
-second; asserts nothing (speed is measured, never a test).
+`hiflpc_ros.tools.bench_graph` when the nodes are installed; then the gap diagnosis, the
+fuzzing (`hiflpc_ros.tools.bench_fuzz`: 10,000 Hypothesis cases) and the one-hour soak
+(`hiflpc_ros.tools.bench_soak`). Prints simulated seconds per wall second; asserts nothing
+(speed is measured, never a test).
 """
 from __future__ import annotations
 
@@ -60,6 +62,13 @@ def main() -> int:
         print(f"diagnose: not measured ({exc})")
     else:
         results["diagnose"] = bench_diagnosis.run()
+    for name, label in (("bench_fuzz", "fuzz"), ("bench_soak", "soak")):
+        try:
+            mod = __import__(f"hiflpc_ros.tools.{name}", fromlist=["run"])
+        except ImportError as exc:
+            print(f"{label}: not measured ({exc})")
+        else:
+            results[label] = mod.run()
     out = Path("out")
     out.mkdir(exist_ok=True)
     (out / "bench.json").write_text(json.dumps(results, indent=1))

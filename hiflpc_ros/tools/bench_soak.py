@@ -1,0 +1,102 @@
+"""Soak (`make bench`): one hour of simulated time in fast mode, plant + controller + recorder
+(every hiflpc topic) as processes; 0 samples may be lost and memory must stay flat.
+
+Memory: VmRSS of the plant, the controller and the recorder read from /proc/PID/status every
+`sample_s` of wall time. The first fifth of the run is the warm-up (caches, DDS history
+fill; at least 30 s); "flat" means every later sample is within 5 % of the warm-up's last one. Lost samples:
+the bag is streamed back (io.bag.iter_sample_blocks refuses a gap or a repeat) and its samples
+counted against the hour's 36,000,000. The bag (~11 GB) is removed afterwards. Wall time is
+reported. Asserts nothing (a figure, not a test).
+
+`python -m hiflpc_ros.tools.bench_soak [SIM_S]`.
+"""
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from ..core.channels import SAMPLE_DT_S
+
+SOAK_SIM_S = 3600.0
+
+
+def rss_kb(pid: int) -> int | None:
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None = None) -> dict:
+    from ..io.bag import BagError, iter_sample_blocks
+    from .bench_graph import _env
+    from .launcher import Graph
+    env = _env()
+    t0 = time.monotonic()
+    with tempfile.TemporaryDirectory(dir=workdir, prefix="soak.") as d:
+        d = Path(d)
+        bag = d / "soak_bag"
+        series: dict[str, list[tuple[float, int]]] = {"plant": [], "controller": [],
+                                                      "recorder": []}
+        with Graph(d / "logs", env=env) as g:
+            rec = g.start("recorder", {"output": str(bag)})
+            ctl = g.start("controller", {"wait_for_subscribers": 2})
+            plant = g.start("plant", {"mode": "fast", "end_s": float(sim_s),
+                                      "wait_for_subscribers": 1})
+            procs = {"plant": plant, "controller": ctl, "recorder": rec}
+            while plant.poll() is None and time.monotonic() - t0 < 6 * sim_s:
+                now = time.monotonic() - t0
+                for name, p in procs.items():
+                    v = rss_kb(p.pid)
+                    if v is not None:
+                        series[name].append((now, v))
+                time.sleep(sample_s)
+            rc = plant.wait(60)
+            run_wall = time.monotonic() - t0
+            rec_rc = rec.stop(timeout=120)
+            ctl.stop()
+            logs = g.logs()
+        if rc != 0 or rec_rc != 0:
+            print(f"soak: the run failed (plant rc {rc}, recorder rc {rec_rc})")
+            return {"error": "the soak run failed", "log": logs[-3000:]}
+        n, err = 0, None
+        try:
+            for _k, p, _names, _s in iter_sample_blocks(bag):
+                n += p.shape[0]
+        except BagError as exc:
+            err = str(exc)
+    expected = int(round(sim_s / SAMPLE_DT_S))
+    mem = {}
+    t_warm = max(0.2 * run_wall, 30.0)
+    for name, s in series.items():
+        warm = [v for t, v in s if t <= t_warm]
+        later = [v for t, v in s if t > t_warm]
+        if not warm or len(later) < 3:
+            continue
+        ref = warm[-1]
+        mem[name] = {"warm_kb": ref, "min_kb": min(later), "max_kb": max(later),
+                     "last_kb": s[-1][1], "max_change_pct": round(
+                         100 * max(abs(v - ref) for v in later) / ref, 2),
+                     "samples": len(s)}
+    flat = all(m["max_change_pct"] <= 5.0 for m in mem.values()) and len(mem) == 3
+    out = {"sim_s": sim_s, "run_wall_s": round(run_wall, 1),
+           "total_wall_s": round(time.monotonic() - t0, 1), "x_real_time": sim_s / run_wall,
+           "bag_samples": n, "expected_samples": expected, "lost_samples": expected - n,
+           "bag_error": err, "rss": mem, "memory_flat_within_5pct": flat}
+    print(f"soak: {sim_s:g} s simulated in fast mode with the recorder: {run_wall:.0f} s wall "
+          f"({out['x_real_time']:.1f}x), {out['total_wall_s']:.0f} s with the read-back; bag "
+          f"{n} of {expected} samples ({expected - n} lost{'; ' + err if err else ''}); RSS "
+          + ", ".join(f"{k} {m['warm_kb'] / 1024:.0f} MB after warm-up, max change "
+                      f"{m['max_change_pct']:.1f} %" for k, m in mem.items())
+          + f": {'flat' if flat else 'NOT flat'} within 5 %", flush=True)
+    return out
+
+
+if __name__ == "__main__":
+    run(float(sys.argv[1]) if len(sys.argv) > 1 else SOAK_SIM_S)
