@@ -66,12 +66,12 @@ def progress_printer(label: str, quiet: bool):
 def check_outputs(args) -> None:
     """Every output can be written (its directory exists and is writable, a bag's directory
     does not exist yet): OutputError before anything is written."""
+    if args.bag and os.path.exists(args.bag):
+        raise OutputError(f"--bag {args.bag}: exists already (a bag is never overwritten)")
     for opt, path in (("--out", args.out), ("--summary", args.summary), ("--plot", args.plot),
                       ("--bag", args.bag)):
         if path:
             check_output_path(path, opt)
-    if args.bag and os.path.exists(args.bag):
-        raise OutputError(f"--bag {args.bag}: exists already (a bag is never overwritten)")
 
 
 def _free(path) -> int | None:

@@ -29,6 +29,7 @@ import struct
 import tempfile
 import time
 import zlib
+from array import array
 from collections import deque
 from dataclasses import dataclass, field
 from io import BytesIO
@@ -56,6 +57,7 @@ class BagWriteError(BagError):
         self.oserror = oserror
 
 
+KEEP_CHUNK_COUNTS = 32       # chunks a failed write may drop to make room for the summary
 CHUNK_BYTES = 2 ** 20          # a chunk is written once it holds this much (rosbags' size)
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
@@ -123,15 +125,6 @@ def _mcap_string(s: str) -> bytes:
     return struct.pack("<I", len(b)) + b
 
 
-@dataclass
-class _ChunkInfo:
-    start: int                  # file offset of the chunk record
-    end: int                    # file offset after its message index records
-    counts: dict                # channel id -> messages
-    t0: int
-    t1: int
-
-
 def _writer_class():
     """rosbags' Writer whose MCAP file is named `<dir>_0.mcap`, as rosbag2 names it, with
     chunk CRCs, unbuffered writes and a record of where each complete chunk ends."""
@@ -149,11 +142,35 @@ def _writer_class():
             self.bio.close()
             self.bio = _File(self.path)
             self.header_end = self.bio.tell()
-            self.infos: list[_ChunkInfo] = []
+            # per complete chunk: where it ends and its log-time span (24 bytes a chunk, for
+            # the summary after a failed write); messages per channel of the latest ones
+            self.ends, self.t0s, self.t1s = array("q"), array("q"), array("q")
+            self.recent: deque = deque(maxlen=KEEP_CHUNK_COUNTS)
+
+        @property
+        def n_chunks(self) -> int:
+            return len(self.ends)
 
         @property
         def good_end(self) -> int:
-            return self.infos[-1].end if self.infos else self.header_end
+            return self.ends[-1] if self.ends else self.header_end
+
+        def close(self, version, metadata):
+            # rosbags writes each chunk index with record.tell() / getbuffer(): BytesIO again
+            # (kept as bytes while writing: a long recording holds one per chunk)
+            if self.chunk.bio.tell():
+                self.close_chunk()
+            bios = []
+            for b in self.chunks:
+                bio = BytesIO()
+                bio.write(b)
+                bios.append(bio)
+            self.chunks = bios
+            try:
+                super().close(version, metadata)
+            except BaseException:
+                self.chunks = [bytes(b.getbuffer()) for b in bios]
+                raise
 
         def pending_bytes(self) -> int:
             return self.chunk.bio.tell()
@@ -192,23 +209,36 @@ def _writer_class():
             idx.write(struct.pack("<Q", index_len))
             idx.write(_mcap_string(self.compression))
             idx.write(struct.pack("<QQ", len(compressed), ch.bio.tell()))
-            self.chunks.append(idx)
-            self.infos.append(_ChunkInfo(start, start + out.tell(),
-                                         {c: len(m) for c, m in ch.msgs.items()},
-                                         ch.message_start_time, ch.message_end_time))
+            self.chunks.append(bytes(idx.getbuffer()))
+            self.ends.append(start + out.tell())
+            self.t0s.append(min(ch.message_start_time, 2**63 - 1))
+            self.t1s.append(ch.message_end_time)
+            self.recent.append({c: len(m) for c, m in ch.msgs.items()})
             self.chunk = PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
 
+        def can_keep(self, n: int) -> bool:
+            return self.n_chunks - len(self.recent) <= n <= self.n_chunks
+
+        def chunk_messages(self, i: int) -> int:
+            """Messages in complete chunk i (one of the latest KEEP_CHUNK_COUNTS)."""
+            return sum(self.recent[i - self.n_chunks].values())
+
         def keep_chunks(self, n: int) -> None:
-            """Forget the pending chunk and every complete chunk after the n-th; cut the file
-            after the n-th; statistics as of those chunks."""
-            self.infos = self.infos[:n]
-            self.chunks = self.chunks[:n]
+            """Forget the pending chunk and every complete chunk after the n-th (one of the
+            latest KEEP_CHUNK_COUNTS); cut the file after the n-th; statistics as of those."""
+            for cid, msgs in self.chunk.msgs.items():
+                self.channel_stats[cid] -= len(msgs)
             self.chunk = PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
+            while self.n_chunks > n:
+                for cid, k in self.recent.pop().items():
+                    self.channel_stats[cid] -= k
+                self.ends.pop()
+                self.t0s.pop()
+                self.t1s.pop()
+                self.chunks.pop()
             self.bio.truncate(self.good_end)
-            for cid in self.channel_stats:
-                self.channel_stats[cid] = sum(i.counts.get(cid, 0) for i in self.infos)
-            self.message_start_time = min((i.t0 for i in self.infos), default=2**63 - 1)
-            self.message_end_time = max((i.t1 for i in self.infos), default=0)
+            self.message_start_time = min(self.t0s, default=2**63 - 1)
+            self.message_end_time = max(self.t1s, default=0)
 
     class Rosbag2Writer(Writer):
         STORAGE_PLUGINS = {**Writer.STORAGE_PLUGINS, StoragePlugin.MCAP: Rosbag2McapWriter}
@@ -354,7 +384,7 @@ class BagWriter:
         st = self._store
         lost_pending = self.pending_messages
         failed_bytes = st.pending_bytes()
-        n = len(st.infos)
+        n = st.n_chunks
         dropped = 0
         note = ""
         if self._w.storage is None:     # the MCAP is complete; writing metadata.yaml failed
@@ -375,15 +405,15 @@ class BagWriter:
                     note = ("; its metadata.yaml could not be written: free some space and "
                             f"run `hiflpc bag recover {self.path}`")
                     break
-                if n == 0:
+                if n == 0 or not st.can_keep(n - 1):
                     note = (f"; not even its index fits: free some space and run "
                             f"`hiflpc bag recover {self.path}`")
                     break
-                dropped += sum(st.infos[n - 1].counts.values())
+                dropped += st.chunk_messages(n - 1)
                 n -= 1
         self.closed = True
         self._written_at_close = st.good_end
-        kept = sum(sum(i.counts.values()) for i in st.infos)
+        kept = sum(st.channel_stats.values())
         what = describe_write_error(exc, self.mcap_path, failed_bytes,
                                     free_bytes(self.path.parent))
         msg = (f"{what}; the bag {self.path} is closed with the {kept} messages of its "

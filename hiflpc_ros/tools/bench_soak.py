@@ -80,7 +80,9 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
         if not warm or len(later) < 3:
             continue
         ref = warm[-1]
-        mem[name] = {"warm_kb": ref, "min_kb": min(later), "max_kb": max(later),
+        step = max(1, len(s) // 12)
+        mem[name] = {"series_mb": [(round(t), round(v / 1024)) for t, v in s[::step]],
+                     "warm_kb": ref, "min_kb": min(later), "max_kb": max(later),
                      "last_kb": s[-1][1], "max_change_pct": round(
                          100 * max(abs(v - ref) for v in later) / ref, 2),
                      "samples": len(s)}
@@ -95,6 +97,8 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
           + ", ".join(f"{k} {m['warm_kb'] / 1024:.0f} MB after warm-up, max change "
                       f"{m['max_change_pct']:.1f} %" for k, m in mem.items())
           + f": {'flat' if flat else 'NOT flat'} within 5 %", flush=True)
+    for k, m in mem.items():
+        print(f"  {k} RSS (wall s, MB): " + " ".join(f"{t}:{v}" for t, v in m["series_mb"]))
     return out
 
 
