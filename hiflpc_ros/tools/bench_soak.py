@@ -6,7 +6,10 @@ Memory: VmRSS of the plant, the controller and the recorder read from /proc/PID/
 fill; at least 30 s); "flat" means every later sample is within 5 % of the warm-up's last one. Lost samples:
 the bag is streamed back (io.bag.iter_sample_blocks refuses a gap or a repeat) and its samples
 counted against the hour's 36,000,000. The bag (~11 GB) is removed afterwards. Wall time is
-reported. Asserts nothing (a figure, not a test).
+reported, and the largest bunch of messages the recorder took at once (from its /diagnostics,
+recorded in the bag): the recorder falling behind fills the DDS histories (bounded by the QoS
+depths), which shows as steps in the plant's and the recorder's RSS. Asserts nothing (a
+figure, not a test).
 
 `python -m hiflpc_ros.tools.bench_soak [SIM_S]`.
 """
@@ -71,6 +74,18 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
                 n += p.shape[0]
         except BagError as exc:
             err = str(exc)
+        # the recorder's own /diagnostics, recorded in the bag: how far it fell behind
+        from ..io import codec
+        from ..io.bag import read_messages
+        bunches = []
+        try:
+            for _t, t_ns, msg in read_messages(bag, ["/diagnostics"]):
+                for st in codec.decode_diagnostics(msg):
+                    q = st["values"].get("queue depth", "")
+                    if q.split(" ")[0].isdigit():
+                        bunches.append(int(q.split(" ")[0]))
+        except BagError:
+            pass
     expected = int(round(sim_s / SAMPLE_DT_S))
     mem = {}
     t_warm = max(0.2 * run_wall, 30.0)
@@ -90,13 +105,17 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
     out = {"sim_s": sim_s, "run_wall_s": round(run_wall, 1),
            "total_wall_s": round(time.monotonic() - t0, 1), "x_real_time": sim_s / run_wall,
            "bag_samples": n, "expected_samples": expected, "lost_samples": expected - n,
-           "bag_error": err, "rss": mem, "memory_flat_within_5pct": flat}
+           "bag_error": err, "rss": mem, "memory_flat_within_5pct": flat,
+           "recorder_largest_bunch": max(bunches, default=None),
+           "recorder_diagnostics": len(bunches)}
     print(f"soak: {sim_s:g} s simulated in fast mode with the recorder: {run_wall:.0f} s wall "
           f"({out['x_real_time']:.1f}x), {out['total_wall_s']:.0f} s with the read-back; bag "
           f"{n} of {expected} samples ({expected - n} lost{'; ' + err if err else ''}); RSS "
           + ", ".join(f"{k} {m['warm_kb'] / 1024:.0f} MB after warm-up, max change "
                       f"{m['max_change_pct']:.1f} %" for k, m in mem.items())
           + f": {'flat' if flat else 'NOT flat'} within 5 %", flush=True)
+    print(f"  the recorder's /diagnostics ({len(bunches)} in the bag): largest bunch of messages "
+          f"taken at once {out['recorder_largest_bunch']} (queue depth 20000)")
     for k, m in mem.items():
         print(f"  {k} RSS (wall s, MB): " + " ".join(f"{t}:{v}" for t, v in m["series_mb"]))
     return out
