@@ -83,13 +83,13 @@ def test_agreeing_data_says_none():
     (["RUN", "--set", "piston.nosuch=1"], "unknown parameter"),
     (["RUN", "--effects", "nosuch"], "unknown effect"),
     (["RUN", "--plugin", "no_such_module_xyz"], "cannot import"),
-    (["SHORT"], "needs at least 2"),
+    (["SHORT"], "needs at least 4 cycles"),
 ])
 def test_bad_input_exit_2_nothing_written(tmp_path, args, pattern):
     run = tmp_path / "run.csv"
     synth.make_run(run, cycles=4, cfg=CFG, seed=1)
     short = tmp_path / "short.csv"
-    synth.make_run(short, cycles=2, cfg=CFG, seed=1)
+    synth.make_run(short, cycles=3, cfg=CFG, seed=1)
     args = [str(run) if a == "RUN" else str(short) if a == "SHORT" else a for a in args]
     out, rep = tmp_path / "o.json", tmp_path / "o.html"
     r = hiflpc("diagnose", *args, "--json", str(out), "--report", str(rep), "--quiet")

@@ -99,7 +99,7 @@ def test_plant_effect_sets_only_its_config_keys(eid):
 
 
 def test_plant_effects_change_the_traces_they_should():
-    base = synth.simulate_run(3, cfg=CFG, noise={}, c2c=0.0)
+    base = synth.simulate_run(4, cfg=CFG, noise={}, c2c=0.0)   # diagnosis needs 4 cycles
     cases = {
         "residual_piston_motion": ({"flow_m3_s": 4e-4}, "p_comb_pa", "injection"),
         "ignition_delay": ({"delay_s": 2e-3}, "p_comb_pa", "combustion"),
@@ -110,7 +110,7 @@ def test_plant_effects_change_the_traces_they_should():
     lab = labels(ctx.gm.cycles, base.n)
     for eid, (vals, out, phase) in cases.items():
         e = fx.get_effect(eid)
-        run = synth.simulate_run(3, [fx.ActiveEffect(e, e.check(vals, CFG))], CFG, noise={}, c2c=0.0)
+        run = synth.simulate_run(4, [fx.ActiveEffect(e, e.check(vals, CFG))], CFG, noise={}, c2c=0.0)
         d = np.abs(run.true[:, O[out]] - base.true[:, O[out]])
         assert d[lab == PHASES.index(phase)].max() > 1e3, eid
 

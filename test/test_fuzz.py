@@ -14,3 +14,18 @@ def test_fuzz(name, tmp_path):
         bench_fuzz.TARGETS[name](N, derandomize=True, workdir=tmp_path)
     assert c.cases >= N
     assert 0 < c.refused          # the inputs do reach the refusals, not only valid data
+
+
+def test_found_by_fuzzing_a_huge_time_is_refused_not_a_crash():
+    """A finite time too large for a sample index (1.8e304 s) raised OverflowError from every
+    decoder (a `commands` message like it would have stopped the plant): now MessageError."""
+    import numpy as np
+    from hiflpc_ros.core.protocol import MessageError
+    from hiflpc_ros.io import codec
+    B = codec.rosbags_backend()
+    msg = codec._matrix_msg(B, "row", np.zeros((0, 4)), codec.COMMAND_FIELDS_LABEL,
+                            offset_data=(1.8e304, 1.8e304, 1.8e304))
+    with pytest.raises(MessageError, match="out of range"):
+        codec.decode_commands(msg)
+    with pytest.raises(MessageError):
+        codec.t_to_k(1.797e308)

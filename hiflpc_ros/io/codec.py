@@ -242,6 +242,8 @@ def t_to_k(t_s: float, what: str = "time") -> int:
     if not math.isfinite(t_s):
         raise MessageError(f"{what} {t_s} is not finite")
     x = t_s / SAMPLE_DT_S
+    if not abs(x) < 2.0 ** 62:     # also a huge finite time: it has no sample index
+        raise MessageError(f"{what} {t_s!r} s is out of range")
     k = int(round(x))
     if abs(x - k) > 1e-3 or k < 0:
         raise MessageError(f"{what} {t_s!r} s is not a sample time (a multiple of 1e-4 s >= 0)")
