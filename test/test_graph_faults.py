@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from hiflpc_ros.io import codec
-from hiflpc_ros.io.bag import bag_samples, scan_mcap
+from hiflpc_ros.io.bag import bag_samples, read_raw, scan_mcap
 from hiflpc_ros.tools.launcher import Graph, Listener, NodeProcess, param_args
 
 
@@ -34,14 +34,16 @@ def diag_listener(lis, seen):
 
 
 def test_recorder_killed_loses_at_most_its_flush_time(ros_env, tmp_path, request):
+    """Recording `pressures` alone (3.3 kB a batch: a 1 MiB chunk would hold 3.3 s), so only
+    the flush by time bounds the loss."""
     ns = ns_for(request)
     bag = tmp_path / "bag"
     lis = Listener("kill_listener", topics=("pressures",), namespace=ns)
     seen = []
     diag_listener(lis, seen)
     with Graph(tmp_path / "logs", env=ros_env, namespace=ns) as g:
-        rec = g.start("recorder", {"output": str(bag)})
-        g.start("controller", {"wait_for_subscribers": 2})
+        rec = g.start("recorder", {"output": str(bag), "topics": ["pressures", "/clock"]})
+        g.start("controller", {"wait_for_subscribers": 1})
         plant = g.start("plant", {"mode": "realtime", "end_s": 60.0, "wait_for_subscribers": 2})
         assert lis.spin_until(lambda: lis.n_samples >= 30000, 60), g.logs()
         assert lis.spin_until(lambda: any(s["name"].endswith("recorder: bag") for s in seen),
@@ -58,10 +60,12 @@ def test_recorder_killed_loses_at_most_its_flush_time(ros_env, tmp_path, request
     assert scan.chunks > 0 and not scan.damaged
     res = hiflpc("bag", "recover", str(bag))
     assert res.returncode == 0, res.stderr
-    cols = bag_samples(bag)                       # rosbags, contiguous from the first sample
-    k = np.rint(cols["t_s"] / 1e-4).astype(int)
-    assert k[0] == 0
-    lost_s = (k_heard - (k[-1] + 1)) * 1e-4
+    blocks = [codec.peek_samples("matrix", raw)          # rosbags, contiguous from t = 0
+              for _t, _m, _ns, raw in read_raw(bag, [f"/{ns}/pressures"])]
+    assert blocks[0][0] == 0
+    assert all(b[0] == a[0] + a[1] for a, b in zip(blocks, blocks[1:]))
+    lost_s = (k_heard - (blocks[-1][0] + blocks[-1][1])) * 1e-4
+    print(f"killed recorder: {lost_s:.3f} s of samples behind the listener")
     assert lost_s <= 1.0, f"{lost_s:.3f} s of samples lost by the killed recorder"
     from mcap.reader import make_reader
     with open(bag / "bag_0.mcap", "rb") as fh:
