@@ -10,15 +10,16 @@ import struct
 import subprocess
 import sys
 import textwrap
-import zlib
 
 import numpy as np
 import pytest
 
 from hiflpc_ros.io import bag as bagmod
 from hiflpc_ros.io import codec
-from hiflpc_ros.io.bag import (BagError, BagWriteError, BagWriter, RunBags, bag_samples,
-                               export_csv, read_raw, recover_bag, scan_mcap)
+from hiflpc_ros.io.bag import (BagError, BagWriteError, BagWriter, bag_samples, export_csv,
+                               read_raw)
+from hiflpc_ros.io.recover import recover_bag, scan_mcap
+from hiflpc_ros.io.runs import RunBags
 
 
 def hiflpc(*args, cwd=None, fsize=None, timeout=300):

@@ -2,17 +2,15 @@
 (SIGKILL) and its bag recovered, the recorder's disk full (a file size limit) with
 /diagnostics ERROR, the plant restarted under a running recorder, and Ctrl-C while a node
 publishes."""
-import os
 import signal
 import subprocess
 import sys
 import textwrap
 
-import numpy as np
-import pytest
 
 from hiflpc_ros.io import codec
-from hiflpc_ros.io.bag import bag_samples, read_raw, scan_mcap
+from hiflpc_ros.io.bag import bag_samples, read_raw
+from hiflpc_ros.io.recover import scan_mcap
 from hiflpc_ros.tools.launcher import Graph, Listener, NodeProcess, param_args
 
 

@@ -22,7 +22,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from ..io.bag import BagError, BagWriteError, recover_bag
+    from ..io.bag import BagError, BagWriteError
+    from ..io.recover import recover_bag
     if getattr(args, "bag_command", None) != "recover":
         print("hiflpc bag: say what to do: hiflpc bag recover DIR", file=sys.stderr)
         return 2

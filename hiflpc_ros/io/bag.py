@@ -4,7 +4,7 @@ Layout as `ros2 bag record -s mcap -o DIR` writes it: a directory DIR holding `m
 and `DIR_0.mcap` (MCAP with ros2msg schemas, CDR messages, the rosbag2 metadata record).
 Used by the recorder node (raw CDR bytes as received), by `hiflpc simulate --bag` (messages
 built by `codec` with the rosbags backend and serialised here, see lockstep.bagsink), by
-`hiflpc export` and `hiflpc bag recover`.
+and `hiflpc export`.
 
 What survives what (docs/faults.md):
 - every chunk carries the CRC-32 of its records, so a changed byte is refused by the
@@ -13,16 +13,15 @@ What survives what (docs/faults.md):
   and with `flush_s` also once its first message is `flush_s` old (wall time) or its
   messages span `flush_s` of sample time: a killed writer loses at most that;
 - a bag whose writer was killed (no summary, no metadata.yaml) is rebuilt from its complete
-  chunks by `recover_bag` (`hiflpc bag recover DIR`);
+  chunks by `io.recover.recover_bag` (`hiflpc bag recover DIR`);
 - a write that fails (disk full, file size limit, I/O error) raises `BagWriteError` after the
   bag has been closed (summary, metadata.yaml) up to the last complete chunk; the failed
   chunk is cut off, nothing half-written stays in the file;
 - the reader refuses a bag whose sample times go back (two runs of the plant in one bag) or
-  have a gap.
+  have a gap; the recorder writes a bag per run (`io.runs.RunBags`).
 """
 from __future__ import annotations
 
-import errno
 import os
 import shutil
 import struct
@@ -31,7 +30,7 @@ import time
 import zlib
 from array import array
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from io import BytesIO
 from pathlib import Path
 from typing import Iterator, Sequence
@@ -531,7 +530,7 @@ def _storage_files(path: Path) -> list[str]:
     return sorted(p.name for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
 
 
-def _open_reader(path: Path):
+def open_reader(path: Path):
     from rosbags.rosbag2 import Reader
     if not path.exists():
         raise BagError(f"{path}: no such bag")
@@ -567,7 +566,7 @@ def _damaged(path: Path, exc: Exception) -> BagError:
 
 def bag_topics(path: str | os.PathLike) -> dict[str, tuple[str, int]]:
     """{topic: (msgtype, message count)} of a bag."""
-    reader = _open_reader(Path(path))
+    reader = open_reader(Path(path))
     try:
         return {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
     finally:
@@ -579,7 +578,7 @@ def read_raw(path: str | os.PathLike, topics: Sequence[str] | None = None
     """(topic, msgtype, log time ns, CDR bytes) in log-time order; every chunk's CRC is
     checked (a damaged chunk is a BagError)."""
     path = Path(path)
-    reader = _open_reader(path)
+    reader = open_reader(path)
     try:
         conns = [c for c in reader.connections if topics is None or c.topic in topics]
         try:
@@ -818,370 +817,3 @@ def export_csv(bag: str | os.PathLike, out: str | os.PathLike,
         f.abort()
         raise
     return n
-
-
-# --- recovery -------------------------------------------------------------------------------
-
-@dataclass
-class ScanResult:
-    """What a stream read of an MCAP file found."""
-    schemas: dict = field(default_factory=dict)     # id -> (name, encoding, data)
-    channels: dict = field(default_factory=dict)    # id -> (topic, schema id, metadata dict)
-    chunks: int = 0                                  # complete chunks with a good CRC
-    damaged: list = field(default_factory=list)      # (offset, reason) of chunks skipped
-    messages: int = 0
-    end: int = 0                                     # offset after the last complete record
-    size: int = 0
-    closed: bool = False                             # DataEnd / Footer reached
-    reason: str = ""                                 # why the scan stopped early
-
-
-def _rd_string(buf, pos: int) -> tuple[str, int]:
-    (n,) = struct.unpack_from("<I", buf, pos)
-    pos += 4
-    if pos + n > len(buf):
-        raise ValueError("string runs past its record")
-    return bytes(buf[pos:pos + n]).decode(), pos + n
-
-
-def _rd_map(buf, pos: int) -> tuple[dict, int]:
-    (n,) = struct.unpack_from("<I", buf, pos)
-    pos += 4
-    end = pos + n
-    out = {}
-    while pos < end:
-        k, pos = _rd_string(buf, pos)
-        v, pos = _rd_string(buf, pos)
-        out[k] = v
-    return out, pos
-
-
-def _decompress(data, compression: str, size: int) -> bytes:
-    if compression == "":
-        return bytes(data)
-    try:
-        from rosbags.rosbag2.storage_mcap import DECOMPRESSORS
-    except ImportError:  # pragma: no cover
-        DECOMPRESSORS = {}
-    if compression not in DECOMPRESSORS:
-        raise ValueError(f"unsupported chunk compression {compression!r}")
-    return DECOMPRESSORS[compression](bytes(data), size)
-
-
-def _inner_records(res: ScanResult, buf, on_message) -> None:
-    pos, n = 0, len(buf)
-    while pos < n:
-        if pos + 9 > n:
-            raise ValueError("record header runs past the chunk")
-        op, ln = struct.unpack_from("<BQ", buf, pos)
-        body = buf[pos + 9:pos + 9 + ln]
-        if len(body) != ln:
-            raise ValueError("record runs past the chunk")
-        pos += 9 + ln
-        _handle(res, op, body, on_message)
-
-
-def _handle(res: ScanResult, op: int, body, on_message) -> None:
-    if op == OP_SCHEMA:
-        (sid,) = struct.unpack_from("<H", body, 0)
-        name, p = _rd_string(body, 2)
-        enc, p = _rd_string(body, p)
-        (ln,) = struct.unpack_from("<I", body, p)
-        res.schemas[sid] = (name, enc, bytes(body[p + 4:p + 4 + ln]).decode())
-    elif op == OP_CHANNEL:
-        cid, sid = struct.unpack_from("<HH", body, 0)
-        topic, p = _rd_string(body, 4)
-        enc, p = _rd_string(body, p)
-        meta, p = _rd_map(body, p)
-        res.channels[cid] = (topic, sid, enc, meta)
-    elif op == OP_MESSAGE:
-        cid, _seq, log_t, _pub_t = struct.unpack_from("<HIQQ", body, 0)
-        if cid not in res.channels:
-            raise ValueError(f"message on channel {cid} before its channel record")
-        on_message(cid, log_t, bytes(body[22:]))
-
-
-def scan_mcap(path: str | os.PathLike, on_message=lambda cid, t, data: None,
-              res: ScanResult | None = None) -> ScanResult:
-    """Stream-read an MCAP file record by record, as far as its records are complete:
-    schemas, channels and the messages of every complete chunk whose CRC (if not 0) holds,
-    passed to `on_message(channel id, log time, data)` in file order. A chunk whose CRC or
-    records are wrong is skipped and listed in `damaged`; the scan stops at the first record
-    that runs past the end of the file (the unwritten tail of a killed writer). `res`: the
-    ScanResult to fill (its schemas and channels are known when on_message runs)."""
-    res = ScanResult() if res is None else res
-    path = Path(path)
-    with open(path, "rb") as fh:
-        res.size = os.fstat(fh.fileno()).st_size
-        if fh.read(8) != MCAP_MAGIC:
-            raise BagError(f"{path}: not an MCAP file (no magic)")
-        pos = res.end = 8
-        while True:
-            head = fh.read(9)
-            if len(head) < 9:
-                res.reason = "" if not head else "a record header is cut off"
-                break
-            op, ln = struct.unpack("<BQ", head)
-            if op == 0 or pos + 9 + ln > res.size:
-                res.reason = (f"the record at offset {pos} runs past the end of the file"
-                              if op else f"zero bytes from offset {pos}")
-                break
-            if op in (OP_MESSAGE_INDEX, OP_CHUNK_INDEX) or op > OP_DATA_END:
-                fh.seek(ln, os.SEEK_CUR)
-            else:
-                body = fh.read(ln)
-                if op == OP_CHUNK:
-                    try:
-                        t0, t1, usize, crc = struct.unpack_from("<QQQI", body, 0)
-                        comp, p = _rd_string(body, 28)
-                        (csize,) = struct.unpack_from("<Q", body, p)
-                        data = _decompress(body[p + 8:p + 8 + csize], comp, usize)
-                        if len(data) != usize:
-                            raise ValueError("size differs from its header")
-                        if crc and zlib.crc32(data) != crc:
-                            raise ValueError("CRC-32 mismatch")
-                        got: list = []
-                        _inner_records(res, memoryview(data),
-                                       lambda c, t, d: got.append((c, t, d)))
-                    except (ValueError, struct.error, UnicodeDecodeError) as exc:
-                        res.damaged.append((pos, str(exc)))
-                    else:
-                        res.chunks += 1
-                        for m in got:
-                            on_message(*m)
-                        res.messages += len(got)
-                elif op in (OP_DATA_END, OP_FOOTER):
-                    res.closed = True
-                    res.end = pos + 9 + ln
-                    break
-                else:
-                    try:
-                        before = res.messages
-                        _handle(res, op, memoryview(body),
-                                lambda c, t, d: on_message(c, t, d))
-                        if op == OP_MESSAGE:
-                            res.messages = before + 1
-                    except (ValueError, struct.error, UnicodeDecodeError) as exc:
-                        res.damaged.append((pos, str(exc)))
-            pos += 9 + ln
-            res.end = pos
-    return res
-
-
-@dataclass
-class Recovery:
-    path: Path
-    messages: int
-    chunks: int
-    damaged: list
-    lost_bytes: int            # the incomplete tail left out
-    original: Path | None      # where the file as found was kept
-    topics: dict               # topic -> messages
-
-
-def recover_bag(path: str | os.PathLike, keep_original: bool = True) -> Recovery:
-    """Rebuild a bag whose writer was killed (no summary, no metadata.yaml) from every
-    complete chunk of its MCAP file(s): a new MCAP (summary, chunk CRCs) and metadata.yaml,
-    readable by rosbags and the mcap reader. The file as found is kept as
-    `<name>.mcap.orig` beside it (unless keep_original=False). BagError if there is no bag,
-    nothing to recover (a closed, readable bag) or no complete chunk."""
-    path = Path(path)
-    if not path.is_dir():
-        raise BagError(f"{path}: no such bag directory" if not path.exists() else
-                       f"{path}: a rosbag2 bag is a directory")
-    files = sorted(p for p in path.iterdir() if p.suffix == ".mcap")
-    if not files:
-        raise BagError(f"{path}: no .mcap file to recover")
-    if (path / "metadata.yaml").exists():
-        try:
-            reader = _open_reader(path)
-            reader.close()
-        except BagError:
-            pass
-        else:
-            raise BagError(f"{path}: a closed, readable bag: nothing to recover")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.recover.", dir=path.parent))
-    try:
-        w = BagWriter(tmp / path.name)
-        conns: dict = {}
-        counts: dict = {}
-        from rosbags.rosbag2.metadata import parse_qos
-
-        def on_message(fi, res, cid, t_ns, data):
-            key = (fi, cid)
-            if key not in conns:
-                topic, sid, _enc, meta = res.channels[cid]
-                name, enc, text = res.schemas.get(sid, ("", "", ""))
-                try:
-                    profiles = parse_qos(meta.get("offered_qos_profiles", "") or [])
-                except Exception:  # noqa: BLE001 - unparsable QoS: keep the topic anyway
-                    profiles = []
-                conns[key] = w.add_topic(topic, name, qos_profiles=profiles,
-                                         msgdef=(enc, text))
-                counts.setdefault(topic, 0)
-            w.write_raw(conns[key], t_ns, data)
-            counts[conns[key].topic] += 1
-
-        total = chunks = lost = 0
-        damaged = []
-        for fi, f in enumerate(files):
-            res = ScanResult()
-            scan_mcap(f, lambda c, t, d, _fi=fi, _r=res: on_message(_fi, _r, c, t, d), res)
-            total += res.messages
-            chunks += res.chunks
-            damaged += [(f.name, off, why) for off, why in res.damaged]
-            lost += res.size - res.end
-        if total == 0:
-            raise BagError(f"{path}: no complete chunk to recover ({', '.join(f.name for f in files)}"
-                           " holds no complete chunk with messages)")
-        w.close()
-        new_mcap = w.mcap_path
-        target = path / new_mcap.name
-        original = None
-        for f in files:
-            if keep_original:
-                original = f.with_name(f.name + ".orig")
-                os.replace(f, original)
-            else:
-                f.unlink()
-        os.replace(new_mcap, target)
-        os.replace(w.path / "metadata.yaml", path / "metadata.yaml")
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return Recovery(path, total, chunks, damaged, lost, original, counts)
-
-
-# --- the recorder's bags: one per run of the plant -------------------------------------------
-
-# Topics (leaf names) whose sample times going back mean the plant's run restarted; the
-# other topics with a sample time (codec.SAMPLE_TIME_LAYOUT: commands, sample_hold, /clock,
-# which any node or another plant may publish) follow into the new bag but never open one.
-RUN_TOPICS = ("pressures", "state") + tuple(f"{s}/pressure" for s in codec.PRESSURE_SENSORS)
-
-
-def _leaf_of(topic: str) -> str | None:
-    """The codec.TOPICS name a full topic name ends with (longest match), or None."""
-    if topic in codec.SAMPLE_TIME_LAYOUT:
-        return topic
-    best = None
-    for name in codec.SAMPLE_TIME_LAYOUT:
-        if not name.startswith("/") and topic.endswith("/" + name):
-            if best is None or len(name) > len(best):
-                best = name
-    return best
-
-
-def run_bag_path(base: Path, run: int) -> Path:
-    """Where the recorder writes run `run` (1-based): the bag itself, then <bag>_run2, ..."""
-    return base if run == 1 else base.with_name(f"{base.name}_run{run}")
-
-
-class RunBags:
-    """The bags of a recording: `base` for the plant's first run, `<base>_run2`, ... for each
-    restart (the sample times of a RUN_TOPICS topic go back). A message goes to the run its own
-    topic is in, so the last messages of a run still in flight when the next one starts land
-    in their own bag; a superseded bag is closed `grace_s` after the next one opened.
-    Messages without a sample time go to the newest bag. Errors: BagError / BagWriteError
-    from the writers."""
-
-    def __init__(self, base: str | os.PathLike, flush_s: float | None = 0.5,
-                 grace_s: float = 2.0, on_new_run=None):
-        self.base = Path(base)
-        self.flush_s, self.grace_s = flush_s, grace_s
-        self.on_new_run = on_new_run           # called (old path, new path, why)
-        self.bags: list[BagWriter] = [BagWriter(self.base, flush_s)]
-        self.opened = [time.monotonic()]
-        self.conns: list[dict] = [{}]
-        self.topics: dict[str, tuple] = {}     # topic -> (msgtype, qos kind)
-        self.layout: dict[str, str | None] = {}
-        self.run_of: dict[str, int] = {}
-        self.last_k: dict[str, int] = {}
-        self.samples = 0                       # `pressures` samples written, every run
-        self.messages = 0
-
-    @property
-    def current(self) -> BagWriter:
-        return self.bags[-1]
-
-    def add_topic(self, topic: str, msgtype: str, qos: str | None = None) -> None:
-        self.topics[topic] = (msgtype, qos)
-        leaf = _leaf_of(topic)
-        self.layout[topic] = codec.SAMPLE_TIME_LAYOUT.get(leaf) if leaf else None
-        for bag, conns in zip(self.bags, self.conns):
-            if not bag.closed:
-                conns[topic] = bag.add_topic(topic, msgtype, qos)
-
-    def _new_run(self, why: str) -> None:
-        run = len(self.bags) + 1
-        path = run_bag_path(self.base, run)
-        while path.exists():
-            run += 1
-            path = run_bag_path(self.base, run)
-        bag = BagWriter(path, self.flush_s)
-        conns = {t: bag.add_topic(t, mt, q) for t, (mt, q) in self.topics.items()}
-        old = self.current
-        self.bags.append(bag)
-        self.conns.append(conns)
-        self.opened.append(time.monotonic())
-        old.flush()
-        if self.on_new_run is not None:
-            self.on_new_run(old.path, path, why)
-
-    def write(self, topic: str, t_ns: int, raw) -> None:
-        lay = self.layout.get(topic)
-        k = None
-        if lay is not None:
-            try:
-                k = codec.peek_samples(lay, raw)
-            except codec.MessageError:
-                k = None
-        newest = len(self.bags) - 1
-        r = newest
-        if k is not None:
-            r = self.run_of.get(topic, newest)
-            last = self.last_k.get(topic)
-            if last is not None and k[0] < last:
-                if r < newest:
-                    r += 1
-                elif _leaf_of(topic) in RUN_TOPICS:
-                    self._new_run(f"{topic} went back from t = {last * SAMPLE_DT_S:.4f} s to "
-                                  f"t = {k[0] * SAMPLE_DT_S:.4f} s")
-                    r = newest = len(self.bags) - 1
-            if self.bags[r].closed:
-                r = newest
-            self.run_of[topic] = r
-            self.last_k[topic] = k[0]
-        self.bags[r].write_raw(self.conns[r][topic], t_ns, raw, k)
-        self.messages += 1
-        if k is not None and lay == "matrix" and _leaf_of(topic) == "pressures":
-            self.samples += k[1]
-
-    def tick(self) -> None:
-        """Flush by time; close superseded bags whose grace time is over."""
-        now = time.monotonic()
-        for i, bag in enumerate(self.bags):
-            if bag.closed:
-                continue
-            if i < len(self.bags) - 1 and now - self.opened[i + 1] >= self.grace_s:
-                bag.close()
-                for t, r in list(self.run_of.items()):
-                    if r == i:
-                        del self.run_of[t]
-                        self.last_k.pop(t, None)
-            else:
-                bag.tick()
-
-    @property
-    def pending_messages(self) -> int:
-        return sum(b.pending_messages for b in self.bags if not b.closed)
-
-    def close(self) -> None:
-        """Close every bag (the first error is raised after trying all)."""
-        err = None
-        for bag in self.bags:
-            try:
-                bag.close()
-            except BagError as exc:
-                err = err or exc
-        if err is not None:
-            raise err

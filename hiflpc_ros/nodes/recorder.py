@@ -39,7 +39,8 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from ..io import codec
-from ..io.bag import BagError, BagWriteError, RunBags, free_bytes
+from ..io.bag import BagError, free_bytes
+from ..io.runs import RunBags
 from .common import (LeanSpinner, StartupError, check_overrides, declare, describe, final_log,
                      qos, run_main)
 

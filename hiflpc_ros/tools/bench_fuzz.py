@@ -10,8 +10,6 @@ runs each target with a CI-sized budget (200 examples, derandomized); `make benc
 """
 from __future__ import annotations
 
-import math
-import os
 import shutil
 import sys
 import tempfile
@@ -25,7 +23,8 @@ from ..core.config import ConfigError, load_config, parse_set_args
 from ..core.protocol import MessageError
 from ..diagnosis.data import DataError, load_csv
 from ..io import codec
-from ..io.bag import BagError, BagWriter, bag_samples, read_raw, recover_bag, scan_mcap
+from ..io.bag import BagError, BagWriter, bag_samples, read_raw
+from ..io.recover import recover_bag, scan_mcap
 
 try:
     from hypothesis import HealthCheck, given, settings, strategies as st
