@@ -82,6 +82,30 @@ def _free(path) -> int | None:
         return None
 
 
+def _commit_all(outputs) -> None:
+    """Commit each (path, commit) in turn; if one fails (OutputError), remove those already
+    committed: all outputs or none."""
+    import shutil
+    from ..io.bag import BagError
+    written = []
+    try:
+        for path, commit in outputs:
+            try:
+                commit()
+            except OSError as exc:
+                raise OutputError(describe_write_error(exc, path, None, _free(path))) from None
+            except BagError as exc:              # BagWriteError at the bag's close
+                raise OutputError(str(exc)) from None
+            written.append(path)
+    except OutputError:
+        for path in written:
+            if os.path.isdir(path):
+                shutil.rmtree(path, ignore_errors=True)
+            elif os.path.exists(path):
+                os.unlink(path)
+        raise
+
+
 def run(args) -> int:
     try:
         return _run(args)
@@ -183,28 +207,7 @@ def _run(args) -> int:
                 from ..core.plots import plot_run
                 plot_run(np.concatenate(trace), result.cycles, args.plot)
             outputs.append((args.plot, write_plot))
-        written = []
-        try:
-            for path, commit in outputs:
-                try:
-                    commit()
-                except OSError as exc:
-                    raise OutputError(describe_write_error(exc, path, None, _free(path))) \
-                        from None
-                except Exception as exc:  # noqa: BLE001 - BagWriteError at the bag's close
-                    from ..io.bag import BagError
-                    if not isinstance(exc, BagError):
-                        raise
-                    raise OutputError(str(exc)) from None
-                written.append(path)
-        except OutputError:
-            for path in written:   # all outputs or none
-                if os.path.isdir(path):
-                    import shutil
-                    shutil.rmtree(path, ignore_errors=True)
-                elif os.path.exists(path):
-                    os.unlink(path)
-            raise
+        _commit_all(outputs)
     m = result.mean
     print(f"{len(result.cycles)} cycles, {result.sim_s:.2f} s simulated in {result.wall_s:.2f} s "
           f"({result.sim_s / max(result.wall_s, 1e-9):.1f}x real time); reservoir "
