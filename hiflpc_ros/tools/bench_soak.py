@@ -98,7 +98,10 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
         step = max(1, len(s) // 12)
         mem[name] = {"series_mb": [(round(t), round(v / 1024)) for t, v in s[::step]],
                      "warm_kb": ref, "min_kb": min(later), "max_kb": max(later),
-                     "last_kb": s[-1][1], "max_change_pct": round(
+                     "last_kb": s[-1][1],
+                     "second_half_change_pct": round(100 * (max(later[len(later) // 2:])
+                                                            / later[len(later) // 2] - 1), 2),
+                     "max_change_pct": round(
                          100 * max(abs(v - ref) for v in later) / ref, 2),
                      "samples": len(s)}
     flat = all(m["max_change_pct"] <= 5.0 for m in mem.values()) and len(mem) == 3
@@ -112,7 +115,8 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
           f"({out['x_real_time']:.1f}x), {out['total_wall_s']:.0f} s with the read-back; bag "
           f"{n} of {expected} samples ({expected - n} lost{'; ' + err if err else ''}); RSS "
           + ", ".join(f"{k} {m['warm_kb'] / 1024:.0f} MB after warm-up, max change "
-                      f"{m['max_change_pct']:.1f} %" for k, m in mem.items())
+                      f"{m['max_change_pct']:.1f} % (second half {m['second_half_change_pct']:+.1f} %)"
+                      for k, m in mem.items())
           + f": {'flat' if flat else 'NOT flat'} within 5 %", flush=True)
     print(f"  the recorder's /diagnostics ({len(bunches)} in the bag): largest bunch of messages "
           f"taken at once {out['recorder_largest_bunch']} (queue depth 20000)")
