@@ -21,7 +21,7 @@ EXECUTABLES = {
 
 # `hiflpc`'s subcommands (hiflpc_ros/cli.py SUBCOMMANDS), in the order `hiflpc --help` lists
 # them
-SUBCOMMANDS = ('simulate', 'demo', 'record', 'export', 'diagnose', 'study')
+SUBCOMMANDS = ('simulate', 'demo', 'record', 'export', 'bag', 'diagnose', 'study')
 
 
 # Same algorithm as ros2run.api.get_executable_path (via

@@ -4,6 +4,10 @@ from __future__ import annotations
 import numpy as np
 
 
+# the image formats a plot can be written in (matplotlib's Agg backend, by file suffix)
+PLOT_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg", "tif", "tiff", "webp", "eps", "ps")
+
+
 def _pyplot():
     import matplotlib
     matplotlib.use("Agg")
