@@ -90,7 +90,7 @@ def test_exhaust_equalises_charged_chamber_with_atmosphere(cfg):
     sim = Simulator(cfg)
     vc = sim.y[S["v_comb_m3"]]
     sim.y[S["p_comb_pa"]] = 4e5
-    sim.y[S["m_comb_kg"]] = 4e5 * vc / (sim.params[kernel.R_AIR] * 297.0)
+    sim.y[S["m_comb_kg"]] = 4e5 * vc / (sim.params[kernel.R_AIR_J_KG_K] * 297.0)
     sim.y[S["v_comb_m3"]] = vc
     sim.push(0, "exhaust", 1.0)
     b = sim.advance(3000)
@@ -145,7 +145,7 @@ def test_mass_is_conserved_in_closed_volumes(cfg):
     vc = y[S["v_comb_m3"]]
     y[S["m_fuel_comb_kg"]] = 1.5e-6
     y[S["m_comb_kg"]] += 1.5e-6 + 2.4e-5
-    y[S["p_comb_pa"]] = y[S["m_comb_kg"]] * sim.params[kernel.R_AIR] * 297.0 / vc
+    y[S["p_comb_pa"]] = y[S["m_comb_kg"]] * sim.params[kernel.R_AIR_J_KG_K] * 297.0 / vc
     sim.push(0, "spark", 1.0)
     sim.push(10, "spark", 0.0)
     m_comb, m_air = y[S["m_comb_kg"]], y[S["m_comp_kg"]] + y[S["m_res_kg"]]
@@ -247,11 +247,12 @@ def test_orifice_law_against_hand_computed_flows(cfg, gas, cda, pu, tu, pd, mdot
     """Eq 30-31 with the model's own constants (pack_params) against the textbook numbers."""
     p = pack_params(cfg)
     if gas == "air":
-        consts = (p[kernel.GAM], p[kernel.C1_AIR], p[kernel.C2_AIR], p[kernel.PCR_AIR],
-                  p[kernel.PSI_LAM_AIR], p[kernel.R_LAM])
+        consts = (p[kernel.GAMMA_AIR], p[kernel.C1_AIR_S_SQRTK_M], p[kernel.C2_AIR_S_SQRTK_M],
+                  p[kernel.PCR_AIR], p[kernel.PSI_LAM_AIR], p[kernel.LAMINAR_RATIO])
     else:
-        consts = (p[kernel.GAM_PROP], p[kernel.C1_PROP], p[kernel.C2_PROP], p[kernel.PCR_PROP],
-                  p[kernel.PSI_LAM_PROP], p[kernel.R_LAM])
+        consts = (p[kernel.GAMMA_PROPANE], p[kernel.C1_PROPANE_S_SQRTK_M],
+                  p[kernel.C2_PROPANE_S_SQRTK_M], p[kernel.PCR_PROPANE],
+                  p[kernel.PSI_LAM_PROPANE], p[kernel.LAMINAR_RATIO])
     assert kernel.orifice(cda, pu, tu, pd, 300.0, *consts)[0] == pytest.approx(mdot, rel=1e-5)
     # and backwards: the same flow, negative
     assert kernel.orifice(cda, pd, 300.0, pu, tu, *consts)[0] == pytest.approx(-mdot, rel=1e-5)
@@ -261,17 +262,18 @@ def _state(sim, **kw):
     """A copy of the state with pressures and temperatures set (masses from P V = m R T)."""
     y = sim.y.copy()
     p = sim.params
-    r_air = p[kernel.R_AIR]
+    r_air = p[kernel.R_AIR_J_KG_K]
     vc = kw.get("vc", y[S["v_comb_m3"]])
     y[S["v_comb_m3"]] = vc
-    vp = p[kernel.V_SUM] - vc
+    vp = p[kernel.V_SUM_M3] - vc
     for pk, mk, v, tk in (("p_comb_pa", "m_comb_kg", vc, "tc"), ("p_comp_pa", "m_comp_kg", vp, "tp"),
-                          ("p_res_pa", "m_res_kg", p[kernel.V_RES], "tr")):
+                          ("p_res_pa", "m_res_kg", p[kernel.V_RES_M3], "tr")):
         if pk in kw:
             y[S[pk]] = kw[pk]
         y[S[mk]] = y[S[pk]] * v / (r_air * kw.get(tk, 297.0))
     if "p_buf_pa" in kw:
-        y[S["m_buf_kg"]] = kw["p_buf_pa"] * p[kernel.BUF_V] / (p[kernel.R_PROP] * p[kernel.T_AMB])
+        y[S["m_buf_kg"]] = kw["p_buf_pa"] * p[kernel.BUF_V_M3] / (p[kernel.R_PROPANE_J_KG_K]
+                                                                  * p[kernel.T_AMB_K])
     for k in ("a_air", "a_fuel", "a_exh", "x_check_m", "v_check_m_s", "q_m3_s"):
         if k in kw:
             y[S[k]] = kw[k]
@@ -340,13 +342,14 @@ def test_reservoir_cools_along_its_analytic_curve(cfg):
     p = sim.params
     t0, p0 = 350.0, 600e3
     sim.y[S["p_res_pa"]] = p0
-    sim.y[S["m_res_kg"]] = m = p0 * p[kernel.V_RES] / (p[kernel.R_AIR] * t0)
+    sim.y[S["m_res_kg"]] = m = p0 * p[kernel.V_RES_M3] / (p[kernel.R_AIR_J_KG_K] * t0)
     b = sim.advance(500)  # 50 ms, about five time constants
     h, t_amb, cv = cfg["reservoir.heat_loss_w_per_k"], cfg["gas.t_amb_k"], cfg["gas.cv_air_j_kg_k"]
     tau = m * cv / h
     assert tau == pytest.approx(11.1e-3, rel=0.01)  # by hand: 3.0738 g x 723.7 / 200 W/K
     t = b.t_s
-    p_exact = m * p[kernel.R_AIR] * (t_amb + (t0 - t_amb) * np.exp(-t / tau)) / p[kernel.V_RES]
+    p_exact = (m * p[kernel.R_AIR_J_KG_K] * (t_amb + (t0 - t_amb) * np.exp(-t / tau))
+               / p[kernel.V_RES_M3])
     drop = p0 - p_exact[-1]
     assert np.abs(b.true[:, O["p_res_pa"]] - p_exact).max() < 1e-3 * drop
     # the heat it lost by the end (t = 50 ms): m cv (T0 - T(t))

@@ -22,6 +22,7 @@ applied there with the seed's restitution coefficients (`_impact_fraction`, `pro
 State, command and output indices come from `channels`; parameter indices are below.
 """
 import math
+from collections import namedtuple
 
 import numpy as np
 
@@ -33,6 +34,10 @@ from .channels import C, O, S, N_OUTPUTS, N_STATES, FIRST_ACCUMULATOR, SAMPLE_DT
 # kernel version and machine (numba.pycc, cached next to this file like numba's own cache), so
 # a process that only simulates never imports numba; without a C compiler it falls back to
 # numba's JIT (same machine code target, same bits). See `advance` at the end of this file.
+# The model and the integrator are small functions inlined (inline="always") into two that
+# numba compiles without reference counting (_nrt=False): `rhs` and `_integrate`. They allocate
+# nothing, and with reference counting every array handed to an inlined function would be
+# incref'd and decref'd (atomic operations, ~90 per `rhs` call) - most of the kernel's time.
 _COMPILED: list = []  # (function, numba options), in definition order
 
 
@@ -45,19 +50,42 @@ def compiled(**options):
 
 
 # --- kernel parameter vector (filled by model.pack_params) -----------------------------------
+# Each name is the config key it comes from (config/hiflpc.yaml), units in the name as there,
+# SI throughout; dimensionless ones keep plain names. A short section prefix where the bare key
+# would be ambiguous: ck_ pump check valve, comb_ combustion, res_ reservoir, buf_ buffer,
+# valve_ the valves' common damping. "derived": computed by pack_params, not a config key.
 KPARAMS = (
-    "p_atm", "t_amb", "cp", "gam", "r_air", "r_prop", "gam_prop", "lhv", "afr",
-    "c1_air", "c2_air", "pcr_air", "psi_lam_air", "c1_prop", "c2_prop", "pcr_prop",
-    "psi_lam_prop", "r_lam",
-    "inert", "fric", "dia_damp", "resti", "resid_q",
-    "kc3", "kc2", "kc1", "kc0",
-    "v_comb_min", "v_comp_min", "v_sum", "v_res",
-    "cd", "zeta_v", "a_air", "wn_air", "a_fuel", "wn_fuel", "a_exh", "wn_exh",
-    "a_int", "wn_int", "int_band", "a_bfv", "wn_bfv", "flap_crack", "flap_full",
-    "ck_m", "ck_k", "ck_b", "ck_r", "ck_a", "ck_av", "ck_x0", "ck_xmax", "ck_e", "ck_leak",
-    "ck_cd", "comb_k", "comb_a", "comb_zeta", "c_hr", "wall_h",
-    "res_h", "res_leak", "buf_v", "buf_supply",
-    "rtol", "h_max",
+    # gas (App. B; the combustion products carry air's properties, App. B)
+    "p_atm_pa", "t_amb_k", "cp_air_j_kg_k",
+    "gamma_air", "r_air_j_kg_k",                     # derived: cp / cv, cp - cv
+    "r_propane_j_kg_k", "gamma_propane", "lhv_propane_j_kg", "afr_stoich",
+    # orifice law (Eq 30-31), derived: C1, C2 [s sqrt(K) / m], the critical pressure ratio and
+    # psi at the laminar blend's start, per gas; the blend's pressure ratio
+    "c1_air_s_sqrtk_m", "c2_air_s_sqrtk_m", "pcr_air", "psi_lam_air",
+    "c1_propane_s_sqrtk_m", "c2_propane_s_sqrtk_m", "pcr_propane", "psi_lam_propane",
+    "laminar_ratio",
+    # liquid piston (Eq 17-18, App. B stops)
+    "inertance_kg_m4",
+    "friction_pa_s2_m6",                             # derived: Darcy-Weisbach, Eq 17
+    "diaphragm_damping_pa_s_m3", "restitution", "residual_flow_m3_s",
+    # diaphragms (Eq 33), derived: K_tot = 2 x stiffness_scale x the fit of K_tot / 2
+    "ktot_c3_kpa_mm12", "ktot_c2_kpa_mm9", "ktot_c1_kpa_mm6", "ktot_c0_kpa_mm3",
+    # chambers (v_sum_m3 derived: both chambers' initial volumes, the piston's travel bound)
+    "v_comb_min_m3", "v_comp_min_m3", "v_sum_m3", "v_res_m3",
+    # valves (Eq 32), injector check flaps (Eq 34-36)
+    "cd", "valve_zeta", "air_area_m2", "air_wn_rad_s", "fuel_area_m2", "fuel_wn_rad_s",
+    "exh_area_m2", "exh_wn_rad_s", "int_area_m2", "int_wn_rad_s", "int_open_band_pa",
+    "bfv_area_m2", "bfv_wn_rad_s", "flap_crack_pa", "flap_full_pa",
+    # pump check valve (Eq 37-38); ck_damping_n_s_m derived: 2 zeta sqrt(k m)
+    "ck_mass_kg", "ck_k_n_per_m", "ck_damping_n_s_m", "ck_face_radius_m", "ck_piston_area_m2",
+    "ck_flow_area_max_m2", "ck_preload_m", "ck_x_max_m", "ck_restitution", "ck_leak_area_m2",
+    "ck_cd",
+    # combustion (Eq 22-29) and the chamber wall's heat loss
+    "comb_k_1_s", "comb_a_k", "comb_zeta", "c_hr", "wall_h_w_per_k",
+    # reservoir (ch. 6 Eq 20), propane buffer (ch. 6 Eq 13)
+    "res_heat_loss_w_per_k", "res_leak_area_m2", "buf_v_m3", "buf_supply_p_pa",
+    # step control
+    "rtol", "h_max_s",
 )
 K = {n: i for i, n in enumerate(KPARAMS)}
 N_KPARAMS = len(KPARAMS)
@@ -70,31 +98,46 @@ U_ESCALE = len(C) + 1
 N_INPUTS = len(C) + 2
 INTERNAL_INPUTS = {"ignite": U_IGNITE, "energy_scale": U_ESCALE}
 
-# Named indices as module constants (numba freezes globals at compile time).
-P_ATM, T_AMB, CP, GAM, R_AIR, R_PROP, GAM_PROP, LHV, AFR = (K[n] for n in KPARAMS[:9])
-C1_AIR, C2_AIR, PCR_AIR, PSI_LAM_AIR = K["c1_air"], K["c2_air"], K["pcr_air"], K["psi_lam_air"]
-C1_PROP, C2_PROP, PCR_PROP, PSI_LAM_PROP = (K["c1_prop"], K["c2_prop"], K["pcr_prop"],
-                                            K["psi_lam_prop"])
-R_LAM, INERT, FRIC, DIA_DAMP, RESTI, RESID_Q = (K[n] for n in
-                                                ("r_lam", "inert", "fric", "dia_damp",
-                                                 "resti", "resid_q"))
-KC3, KC2, KC1, KC0 = K["kc3"], K["kc2"], K["kc1"], K["kc0"]
-V_COMB_MIN, V_COMP_MIN, V_SUM, V_RES = (K["v_comb_min"], K["v_comp_min"], K["v_sum"],
-                                        K["v_res"])
-CD, ZETA_V = K["cd"], K["zeta_v"]
-A_AIR, WN_AIR, A_FUEL, WN_FUEL, A_EXH, WN_EXH = (K[n] for n in
-                                                 ("a_air", "wn_air", "a_fuel", "wn_fuel",
-                                                  "a_exh", "wn_exh"))
-A_INT, WN_INT, INT_BAND, A_BFV, WN_BFV = (K[n] for n in
-                                          ("a_int", "wn_int", "int_band", "a_bfv", "wn_bfv"))
-FLAP_CRACK, FLAP_FULL = K["flap_crack"], K["flap_full"]
-CK_M, CK_K, CK_B, CK_R, CK_A, CK_AV, CK_X0, CK_XMAX, CK_E, CK_LEAK, CK_CD = (
-    K[n] for n in ("ck_m", "ck_k", "ck_b", "ck_r", "ck_a", "ck_av", "ck_x0", "ck_xmax",
-                   "ck_e", "ck_leak", "ck_cd"))
-COMB_K, COMB_A, COMB_ZETA, C_HR, WALL_H = (K[n] for n in
-                                           ("comb_k", "comb_a", "comb_zeta", "c_hr", "wall_h"))
-RES_H, RES_LEAK, BUF_V, BUF_SUPPLY = K["res_h"], K["res_leak"], K["buf_v"], K["buf_supply"]
-RTOL, H_MAX = K["rtol"], K["h_max"]
+
+def _index(names):
+    return (K[n] for n in names.split())
+
+
+# The parameters' indices as module constants, each the upper-case name (numba freezes globals
+# at compile time; checked against KPARAMS below).
+P_ATM_PA, T_AMB_K, CP_AIR_J_KG_K, GAMMA_AIR, R_AIR_J_KG_K = _index(
+    "p_atm_pa t_amb_k cp_air_j_kg_k gamma_air r_air_j_kg_k")
+R_PROPANE_J_KG_K, GAMMA_PROPANE, LHV_PROPANE_J_KG, AFR_STOICH = _index(
+    "r_propane_j_kg_k gamma_propane lhv_propane_j_kg afr_stoich")
+C1_AIR_S_SQRTK_M, C2_AIR_S_SQRTK_M, PCR_AIR, PSI_LAM_AIR = _index(
+    "c1_air_s_sqrtk_m c2_air_s_sqrtk_m pcr_air psi_lam_air")
+C1_PROPANE_S_SQRTK_M, C2_PROPANE_S_SQRTK_M, PCR_PROPANE, PSI_LAM_PROPANE = _index(
+    "c1_propane_s_sqrtk_m c2_propane_s_sqrtk_m pcr_propane psi_lam_propane")
+LAMINAR_RATIO, = _index("laminar_ratio")
+INERTANCE_KG_M4, FRICTION_PA_S2_M6, DIAPHRAGM_DAMPING_PA_S_M3 = _index(
+    "inertance_kg_m4 friction_pa_s2_m6 diaphragm_damping_pa_s_m3")
+RESTITUTION, RESIDUAL_FLOW_M3_S = _index("restitution residual_flow_m3_s")
+KTOT_C3_KPA_MM12, KTOT_C2_KPA_MM9, KTOT_C1_KPA_MM6, KTOT_C0_KPA_MM3 = _index(
+    "ktot_c3_kpa_mm12 ktot_c2_kpa_mm9 ktot_c1_kpa_mm6 ktot_c0_kpa_mm3")
+V_COMB_MIN_M3, V_COMP_MIN_M3, V_SUM_M3, V_RES_M3 = _index(
+    "v_comb_min_m3 v_comp_min_m3 v_sum_m3 v_res_m3")
+CD, VALVE_ZETA = _index("cd valve_zeta")
+AIR_AREA_M2, AIR_WN_RAD_S, FUEL_AREA_M2, FUEL_WN_RAD_S = _index(
+    "air_area_m2 air_wn_rad_s fuel_area_m2 fuel_wn_rad_s")
+EXH_AREA_M2, EXH_WN_RAD_S, INT_AREA_M2, INT_WN_RAD_S, INT_OPEN_BAND_PA = _index(
+    "exh_area_m2 exh_wn_rad_s int_area_m2 int_wn_rad_s int_open_band_pa")
+BFV_AREA_M2, BFV_WN_RAD_S, FLAP_CRACK_PA, FLAP_FULL_PA = _index(
+    "bfv_area_m2 bfv_wn_rad_s flap_crack_pa flap_full_pa")
+CK_MASS_KG, CK_K_N_PER_M, CK_DAMPING_N_S_M, CK_FACE_RADIUS_M, CK_PISTON_AREA_M2 = _index(
+    "ck_mass_kg ck_k_n_per_m ck_damping_n_s_m ck_face_radius_m ck_piston_area_m2")
+CK_FLOW_AREA_MAX_M2, CK_PRELOAD_M, CK_X_MAX_M, CK_RESTITUTION, CK_LEAK_AREA_M2, CK_CD = _index(
+    "ck_flow_area_max_m2 ck_preload_m ck_x_max_m ck_restitution ck_leak_area_m2 ck_cd")
+COMB_K_1_S, COMB_A_K, COMB_ZETA, C_HR, WALL_H_W_PER_K = _index(
+    "comb_k_1_s comb_a_k comb_zeta c_hr wall_h_w_per_k")
+RES_HEAT_LOSS_W_PER_K, RES_LEAK_AREA_M2, BUF_V_M3, BUF_SUPPLY_P_PA = _index(
+    "res_heat_loss_w_per_k res_leak_area_m2 buf_v_m3 buf_supply_p_pa")
+RTOL, H_MAX_S = _index("rtol h_max_s")
+assert all(globals().get(n.upper()) == i for n, i in K.items()), "a KPARAMS index is missing"
 
 # state indices
 PC, MC, MFC, MPC = S["p_comb_pa"], S["m_comb_kg"], S["m_fuel_comb_kg"], S["m_prod_comb_kg"]
@@ -215,7 +258,8 @@ def flap(dp, crack, full):
 def diaphragm_pressure(dv, p):
     """Pressure held by the two diaphragms at displacement dv [m^3] (Eq 33, P = K_tot dV)."""
     x = dv * 1e9  # mm^3, the units of the Eq 33 fit
-    k = ((p[KC3] * x + p[KC2]) * x + p[KC1]) * x + p[KC0]  # kPa/mm^3, already x2 and scaled
+    k = (((p[KTOT_C3_KPA_MM12] * x + p[KTOT_C2_KPA_MM9]) * x + p[KTOT_C1_KPA_MM6]) * x
+         + p[KTOT_C0_KPA_MM3])  # K_tot [kPa/mm^3]
     return 1e3 * k * x
 
 
@@ -223,7 +267,8 @@ def diaphragm_pressure(dv, p):
 def diaphragm_energy(dv, p):
     """Energy stored in the diaphragms at displacement dv [J]: integral of P dV."""
     x = dv * 1e9
-    e = p[KC3] * x ** 5 / 5.0 + p[KC2] * x ** 4 / 4.0 + p[KC1] * x ** 3 / 3.0 + p[KC0] * x ** 2 / 2.0
+    e = (p[KTOT_C3_KPA_MM12] * x ** 5 / 5.0 + p[KTOT_C2_KPA_MM9] * x ** 4 / 4.0
+         + p[KTOT_C1_KPA_MM6] * x ** 3 / 3.0 + p[KTOT_C0_KPA_MM3] * x ** 2 / 2.0)
     return e * 1e-6  # kPa mm^3 = 1e-6 J
 
 
@@ -231,194 +276,318 @@ def diaphragm_energy(dv, p):
 def temperatures(y, p):
     """Gas temperatures of the three control volumes (Eq 19-21: T = P V / (m R))."""
     vc = y[VC]
-    vp = p[V_SUM] - vc
-    tc = y[PC] * vc / (max(y[MC], 1e-15) * p[R_AIR])
-    tp = y[PP] * vp / (max(y[MP], 1e-15) * p[R_AIR])
-    tr = y[PR] * p[V_RES] / (max(y[MR], 1e-15) * p[R_AIR])
+    vp = p[V_SUM_M3] - vc
+    tc = y[PC] * vc / (max(y[MC], 1e-15) * p[R_AIR_J_KG_K])
+    tp = y[PP] * vp / (max(y[MP], 1e-15) * p[R_AIR_J_KG_K])
+    tr = y[PR] * p[V_RES_M3] / (max(y[MR], 1e-15) * p[R_AIR_J_KG_K])
     return tc, tp, tr
-
-
-@compiled(inline="always")
-def _valve(y, dy, ia, ida, u, wn, zeta):
-    """Second-order valve opening (Eq 32): a/u = wn^2 / (s^2 + 2 zeta wn s + wn^2)."""
-    dy[ia] = y[ida]
-    dy[ida] = wn * wn * (u - y[ia]) - 2.0 * zeta * wn * y[ida]
 
 
 @compiled()
 def combustion_poles(tc, p):
     """The two real poles of Eq 28 with the Arrhenius-like rate of Eq 29, wc = K exp(-A/T)."""
-    wc = p[COMB_K] * math.exp(-p[COMB_A] / max(tc, 1.0))
+    wc = p[COMB_K_1_S] * math.exp(-p[COMB_A_K] / max(tc, 1.0))
     z = p[COMB_ZETA]
     root = math.sqrt(max(z * z - 1.0, 0.0))
     return wc * (z - root), wc * (z + root)
 
 
-@compiled()
+# --- the right-hand side, one function per component -----------------------------------------
+# Each flow path returns its Flow; the control volumes balance the flows that cross their
+# boundaries. A component writes its own derivatives into dy and, when `jac`, its entries of
+# the W-matrix: dg the diagonal (the stiff terms of df/dy), wl[i, 0..2] the coupling of state i
+# to the three pressures (p_comb, p_comp, p_res) through the orifice flows (see `rhs`). Every
+# mass and enthalpy account is booked by the path whose flow it counts.
+
+Flow = namedtuple("Flow", ("m", "h", "t_up", "dm_dp1", "dm_dp2"))
+Flow.__doc__ = """A flow through one orifice from side 1 to side 2 (Eq 30-31): mass flow m [kg/s]
+(negative: from 2 to 1), the enthalpy it carries h = m cp t_up [W] at the upstream temperature
+t_up [K] (air's cp for every gas, App. B), and its slopes dm_dp1, dm_dp2 [kg/(s Pa)]."""
+
+
+@compiled(inline="always")
+def _couple(wl, i, d_comb, d_comp, d_res):
+    """Row i of the W-matrix's pressure couplings: d(dy_i)/d(p_comb, p_comp, p_res)."""
+    wl[i, 0], wl[i, 1], wl[i, 2] = d_comb, d_comp, d_res
+
+
+@compiled(inline="always")
+def air_flow(cda, p1, t1, p2, t2, p):
+    """Air (and the combustion gas, with air's properties) through an orifice, Cd x area `cda`."""
+    m, d1, d2 = orifice(cda, p1, t1, p2, t2, p[GAMMA_AIR], p[C1_AIR_S_SQRTK_M],
+                        p[C2_AIR_S_SQRTK_M], p[PCR_AIR], p[PSI_LAM_AIR], p[LAMINAR_RATIO])
+    t_up = t1 if m > 0.0 else t2
+    return Flow(m, m * p[CP_AIR_J_KG_K] * t_up, t_up, d1, d2)
+
+
+@compiled(inline="always")
+def propane_flow(cda, p1, t1, p2, t2, p):
+    """Propane through an orifice, Cd x area `cda` (its own gas constants, air's cp: App. B)."""
+    m, d1, d2 = orifice(cda, p1, t1, p2, t2, p[GAMMA_PROPANE], p[C1_PROPANE_S_SQRTK_M],
+                        p[C2_PROPANE_S_SQRTK_M], p[PCR_PROPANE], p[PSI_LAM_PROPANE],
+                        p[LAMINAR_RATIO])
+    t_up = t1 if m > 0.0 else t2
+    return Flow(m, m * p[CP_AIR_J_KG_K] * t_up, t_up, d1, d2)
+
+
+@compiled(inline="always")
+def injectors(y, p, pc, tc, pr, tr, pb, dy, wl, jac):
+    """The air injector (reservoir -> combustion chamber) and the propane injector (buffer ->
+    chamber): valve opening (Eq 32) x check flap (Eq 34-36) x orifice law (Eq 30-31)."""
+    crack, full = p[FLAP_CRACK_PA], p[FLAP_FULL_PA]
+    cda = p[CD] * p[AIR_AREA_M2] * _clip01(y[AA]) * flap(pr - pc, crack, full)
+    air = air_flow(cda, pr, tr, pc, tc, p)
+    cda = p[CD] * p[FUEL_AREA_M2] * _clip01(y[AF]) * flap(pb - pc, crack, full)
+    fuel = propane_flow(cda, pb, p[T_AMB_K], pc, tc, p)
+    dy[ACC_MA] = air.m    # air injected
+    dy[ACC_MF] = fuel.m   # propane injected
+    dy[ACC_HF] = fuel.h   # and its enthalpy
+    if jac:
+        _couple(wl, ACC_MA, air.dm_dp2, 0.0, air.dm_dp1)
+        _couple(wl, ACC_MF, fuel.dm_dp2, 0.0, 0.0)
+        _couple(wl, ACC_HF, p[CP_AIR_J_KG_K] * fuel.t_up * fuel.dm_dp2, 0.0, 0.0)
+    return air, fuel
+
+
+@compiled(inline="always")
+def ports(y, p, pc, tc, pp, tp, dy, wl, jac):
+    """The exhaust valve (combustion chamber -> atmosphere) and the intake check valve
+    (atmosphere -> compression chamber): valve opening (Eq 32) x orifice law (Eq 30-31)."""
+    p_atm, t_amb = p[P_ATM_PA], p[T_AMB_K]
+    exh = air_flow(p[CD] * p[EXH_AREA_M2] * _clip01(y[AX]), pc, tc, p_atm, t_amb, p)
+    intake = air_flow(p[CD] * p[INT_AREA_M2] * _clip01(y[AI]), p_atm, t_amb, pp, tp, p)
+    dy[ACC_MX] = exh.m       # exhausted
+    dy[ACC_HX] = exh.h
+    dy[ACC_MI] = intake.m    # drawn in
+    dy[ACC_HI] = intake.h
+    if jac:
+        _couple(wl, ACC_MX, exh.dm_dp1, 0.0, 0.0)
+        _couple(wl, ACC_HX, p[CP_AIR_J_KG_K] * exh.t_up * exh.dm_dp1, 0.0, 0.0)
+        _couple(wl, ACC_MI, 0.0, intake.dm_dp2, 0.0)
+        _couple(wl, ACC_HI, 0.0, p[CP_AIR_J_KG_K] * intake.t_up * intake.dm_dp2, 0.0)
+    return exh, intake
+
+
+@compiled(inline="always")
+def check_valve_force(y, p):
+    """The net force on the pump check valve's poppet [N] (Eq 37)."""
+    return ((y[PP] - y[PR]) * p[CK_PISTON_AREA_M2]           # the pressure difference on it
+            - p[CK_K_N_PER_M] * (y[XK] + p[CK_PRELOAD_M])    # preloaded spring
+            - p[CK_DAMPING_N_S_M] * y[VK])                   # damper
+
+
+@compiled(inline="always")
+def check_valve(y, p, pp, tp, pr, tr, dy, dg, wl, jac):
+    """The pump check valve (compression chamber -> reservoir, Eq 37-38): a preloaded
+    mass-spring-damper poppet lifted by the pressure difference, resting on its seat or its lift
+    stop while the net force holds it there; flow area min(2 pi r x, Av) plus a leak."""
+    x, v = y[XK], y[VK]
+    a_ck = min(2.0 * math.pi * p[CK_FACE_RADIUS_M] * max(x, 0.0), p[CK_FLOW_AREA_MAX_M2])
+    pump = air_flow(p[CK_CD] * a_ck + p[CD] * p[CK_LEAK_AREA_M2], pp, tp, pr, tr, p)
+    fk = check_valve_force(y, p)
+    if (x <= 0.0 and fk <= 0.0 and v >= 0.0) or (x >= p[CK_X_MAX_M] and fk >= 0.0
+                                                  and v <= 0.0):
+        dy[XK] = 0.0  # on its seat or its lift stop, held there
+        dy[VK] = 0.0
+    else:
+        dy[XK] = v
+        dy[VK] = fk / p[CK_MASS_KG]  # Eq 37: M x'' = sum of forces
+    dy[ACC_MP] = pump.m  # pumped into the reservoir
+    if jac:
+        dg[VK] = -p[CK_DAMPING_N_S_M] / p[CK_MASS_KG]
+        _couple(wl, ACC_MP, 0.0, pump.dm_dp1, pump.dm_dp2)
+    return pump
+
+
+@compiled(inline="always")
+def reservoir_outflows(u, p, pr, tr, dy, wl, jac):
+    """What leaves the reservoir besides the injected air: a leak to the atmosphere (Eq 30-31)
+    and the robot's draw, a mass-flow sink fading out as the reservoir nears atmospheric.
+    Returns (leak, draw [kg/s], the enthalpy both carry out [W])."""
+    leak = air_flow(p[CD] * p[RES_LEAK_AREA_M2], pr, tr, p[P_ATM_PA], p[T_AMB_K], p)
+    m_draw = max(u[U_DRAW], 0.0) * _clip01((pr - p[P_ATM_PA]) / 5e3)
+    h_out = (m_draw + leak.m) * p[CP_AIR_J_KG_K] * tr
+    dy[ACC_MR] = m_draw + leak.m
+    dy[ACC_HR] = h_out
+    if jac:
+        _couple(wl, ACC_MR, 0.0, 0.0, leak.dm_dp1)
+        _couple(wl, ACC_HR, 0.0, 0.0, p[CP_AIR_J_KG_K] * tr * leak.dm_dp1)
+    return leak, m_draw, h_out
+
+
+@compiled(inline="always")
+def buffer_fill(y, p, pb, dy):
+    """The buffer's fill valve from the propane bottle (Fig 6-8, Eq 30-32; isothermal)."""
+    t_amb = p[T_AMB_K]
+    fill = propane_flow(p[CD] * p[BFV_AREA_M2] * _clip01(y[AB]), p[BUF_SUPPLY_P_PA], t_amb,
+                        pb, t_amb, p)
+    dy[ACC_MB] = fill.m
+    return fill
+
+
+@compiled(inline="always")
+def combustion(y, p, tc, dy, dg, jac):
+    """Heat release (Eq 28-29): the charge's energy E_c (Eq 22, put into the first stage at
+    ignition by apply_event) passes two first-order stages at the poles of Eq 28, whose rate
+    follows the chamber's temperature (Eq 29). Returns the heat release rate [W]."""
+    p1, p2 = combustion_poles(tc, p)
+    dy[E1] = -p1 * y[E1]                 # unburnt
+    dy[E2] = p1 * y[E1] - p2 * y[E2]     # flame
+    q_comb = p2 * y[E2]
+    dy[ACC_QC] = q_comb
+    if jac:
+        dg[E1] = -p1
+        dg[E2] = -p2
+    return q_comb
+
+
+@compiled(inline="always")
+def combustion_chamber(y, p, tc, air, fuel, exh, q_comb, dy, dg, wl, jac):
+    """The combustion chamber's control volume (Eq 13-14, 19-21): pressure from the energy balance,
+    the mass, and the propane and products in it; outflows carry them by mass fraction. Its
+    wall loses heat to ambient (README decision: quench of the hot residual)."""
+    gm1, q, vc = p[GAMMA_AIR] - 1.0, y[Q], y[VC]
+    q_wall = p[WALL_H_W_PER_K] * (tc - p[T_AMB_K])
+    h_c = air.h + fuel.h - exh.h
+    dy[PC] = (gm1 * (h_c + q_comb - q_wall) - p[GAMMA_AIR] * y[PC] * q) / vc  # Eq 13-14
+    dy[MC] = air.m + fuel.m - exh.m                   # dm/dt = the flows, Eq 19-21
+    mc = max(y[MC], 1e-15)
+    out_c = max(exh.m, 0.0) + max(-fuel.m, 0.0) + max(-air.m, 0.0)
+    dy[MFC] = max(fuel.m, 0.0) - y[MFC] / mc * out_c  # unburnt propane
+    dy[MPC] = -y[MPC] / mc * out_c                    # products
+    dy[ACC_QW] = q_wall
+    if not jac:
+        return
+    cp = p[CP_AIR_J_KG_K]
+    dg[PC] = (gm1 * cp * (air.t_up * air.dm_dp2 + fuel.t_up * fuel.dm_dp2
+                          - exh.t_up * exh.dm_dp1) - p[GAMMA_AIR] * q) / vc
+    mc_i = 1.0 / mc
+    oc_c = ((exh.dm_dp1 if exh.m > 0.0 else 0.0) - (fuel.dm_dp2 if fuel.m < 0.0 else 0.0)
+            - (air.dm_dp2 if air.m < 0.0 else 0.0))  # d out_c / d p_comb
+    oc_r = -(air.dm_dp1 if air.m < 0.0 else 0.0)     # d out_c / d p_res
+    _couple(wl, MC, air.dm_dp2 + fuel.dm_dp2 - exh.dm_dp1, 0.0, air.dm_dp1)
+    _couple(wl, MFC, (fuel.dm_dp2 if fuel.m > 0.0 else 0.0) - y[MFC] * mc_i * oc_c, 0.0,
+            -y[MFC] * mc_i * oc_r)
+    _couple(wl, MPC, -y[MPC] * mc_i * oc_c, 0.0, -y[MPC] * mc_i * oc_r)
+
+
+@compiled(inline="always")
+def compression_chamber(y, p, intake, pump, dy, dg, wl, jac):
+    """The compression chamber's control volume (Eq 13, 15, 19-21): in through the intake
+    check valve, out through the pump check valve, compressed by the piston."""
+    gm1, q = p[GAMMA_AIR] - 1.0, y[Q]
+    vp = p[V_SUM_M3] - y[VC]
+    dy[PP] = (gm1 * (intake.h - pump.h) + p[GAMMA_AIR] * y[PP] * q) / vp  # Eq 13, 15
+    dy[MP] = intake.m - pump.m                        # dm/dt = the flows, Eq 19-21
+    if jac:
+        cp = p[CP_AIR_J_KG_K]
+        dg[PP] = (gm1 * cp * (intake.t_up * intake.dm_dp2 - pump.t_up * pump.dm_dp1)
+                  + p[GAMMA_AIR] * q) / vp
+        _couple(wl, MP, 0.0, intake.dm_dp2 - pump.dm_dp1, -pump.dm_dp2)
+
+
+@compiled(inline="always")
+def reservoir(y, p, tr, air, pump, leak, m_draw, h_out, dy, dg, wl, jac):
+    """The reservoir's control volume (Eq 13, 16, 19-21; a fixed volume): in from the pump,
+    out to the air injector, the leak and the draw; heat loss to ambient (ch. 6 Eq 20)."""
+    gm1 = p[GAMMA_AIR] - 1.0
+    q_res = p[RES_HEAT_LOSS_W_PER_K] * (tr - p[T_AMB_K])               # ch. 6 Eq 20
+    dy[PR] = gm1 * (pump.h - air.h - h_out - q_res) / p[V_RES_M3]       # Eq 13, 16
+    dy[MR] = pump.m - air.m - m_draw - leak.m         # dm/dt = the flows, Eq 19-21
+    dy[ACC_QR] = q_res
+    if jac:
+        dg[PR] = (gm1 * p[CP_AIR_J_KG_K] * (pump.t_up * pump.dm_dp2 - air.t_up * air.dm_dp1
+                                            - tr * leak.dm_dp1) / p[V_RES_M3])
+        _couple(wl, MR, -air.dm_dp2, pump.dm_dp1, pump.dm_dp2 - air.dm_dp1 - leak.dm_dp1)
+
+
+@compiled(inline="always")
+def propane_buffer(fuel, fill, dy, wl, jac):
+    """The propane buffer's mass (isothermal, so its pressure is m R T / V: ch. 6 Eq 13)."""
+    dy[MB] = fill.m - fuel.m
+    if jac:
+        _couple(wl, MB, -fuel.dm_dp2, 0.0, 0.0)
+
+
+@compiled(inline="always")
+def piston_net_pressure(y, p):
+    """The net pressure on the liquid piston [Pa] (Eq 17)."""
+    q = y[Q]
+    return (y[PC] - y[PP]                                         # the chambers' pressures
+            - diaphragm_pressure(y[VC] - p[V_COMB_MIN_M3], p)     # diaphragms, Eq 33
+            - p[FRICTION_PA_S2_M6] * abs(q) * q                   # tube friction, Eq 17
+            - p[DIAPHRAGM_DAMPING_PA_S_M3] * q)                   # damper (0 in the seed)
+
+
+@compiled(inline="always")
+def liquid_piston(y, p, dy, dg, jac):
+    """The liquid piston (Eq 17-18): the inertance tube's water, driven by the chambers'
+    pressure difference against the diaphragms (Eq 33), the tube's Darcy-Weisbach loss and a
+    damper. On an end stop (put there by project_stops, so not moving into it) and pressed onto
+    it, it is held; a trial stage past a stop while still moving into it flies on, so that the
+    impact is located on a smooth path."""
+    vc, q = y[VC], y[Q]
+    dv = vc - p[V_COMB_MIN_M3]
+    f = piston_net_pressure(y, p)
+    if (dv <= 0.0 and f <= 0.0 and q >= 0.0) or (p[V_SUM_M3] - vc <= p[V_COMP_MIN_M3]
+                                                 and f >= 0.0 and q <= 0.0):
+        dy[VC] = 0.0  # held there by the net force (the restitution
+        dy[Q] = 0.0   # rebound, 1e-4 of the impact speed, is not integrated)
+    else:
+        dy[VC] = q                      # Eq 18
+        dy[Q] = f / p[INERTANCE_KG_M4]  # Eq 17: I dQ/dt = the net pressure
+    dy[ACC_WD] = (p[FRICTION_PA_S2_M6] * abs(q) * q * q
+                  + p[DIAPHRAGM_DAMPING_PA_S_M3] * q * q)  # power dissipated
+    if jac:
+        dg[Q] = (-(2.0 * p[FRICTION_PA_S2_M6] * abs(q) + p[DIAPHRAGM_DAMPING_PA_S_M3])
+                 / p[INERTANCE_KG_M4])
+
+
+@compiled(inline="always")
+def _valve(y, dy, dg, ia, ida, u, wn, zeta, jac):
+    """Second-order valve opening (Eq 32): a/u = wn^2 / (s^2 + 2 zeta wn s + wn^2)."""
+    dy[ia] = y[ida]
+    dy[ida] = wn * wn * (u - y[ia]) - 2.0 * zeta * wn * y[ida]
+    if jac:
+        dg[ida] = -2.0 * zeta * wn
+
+
+@compiled(inline="always")
+def valves(y, u, p, dy, dg, jac):
+    """The five valves' openings (Eq 32, one damping ratio). The intake check valve is
+    commanded open by its own pressure difference across `int_open_band_pa` (README decision)."""
+    z = p[VALVE_ZETA]
+    _valve(y, dy, dg, AA, DAA, u[U_AIR], p[AIR_WN_RAD_S], z, jac)
+    _valve(y, dy, dg, AF, DAF, u[U_FUEL], p[FUEL_WN_RAD_S], z, jac)
+    _valve(y, dy, dg, AX, DAX, u[U_EXH], p[EXH_WN_RAD_S], z, jac)
+    _valve(y, dy, dg, AI, DAI, _clip01((p[P_ATM_PA] - y[PP]) / p[INT_OPEN_BAND_PA]),
+           p[INT_WN_RAD_S], z, jac)
+    _valve(y, dy, dg, AB, DAB, u[U_BFV], p[BFV_WN_RAD_S], z, jac)
+
+
+@compiled(_nrt=False)
 def rhs(y, u, p, dy, dg, wl, jac):
     """dy = f(y, u) and, if jac, the W-matrix of the Rosenbrock steps: dg its diagonal (the
     stiff terms of df/dy), wl[i, 0..2] the coupling of state i to the three pressures (p_comb,
     p_comp, p_res) through the orifice flows, for every mass (and mass or enthalpy account)
     those flows feed. A pressure relaxing stiffly through an open valve then carries the masses
-    along with it instead of leaving them to an explicit update (W is lower block-triangular)."""
-    gm1 = p[GAM] - 1.0
-    cp = p[CP]
-    p_atm = p[P_ATM]
-    t_amb = p[T_AMB]
-    vc = y[VC]
-    vp = p[V_SUM] - vc
+    along with it instead of leaving them to an explicit update (W is lower block-triangular).
+    Without jac, dg and wl are not touched."""
     tc, tp, tr = temperatures(y, p)
-    kb = p[R_PROP] * t_amb / p[BUF_V]  # isothermal buffer: P = m R T / V
-    pc, pp, pr, pb = y[PC], y[PP], y[PR], y[MB] * kb
-    q = y[Q]
-    ga, gp, gc, gl = p[GAM], p[C1_AIR], p[C2_AIR], p[PCR_AIR]
-    psa, rl = p[PSI_LAM_AIR], p[R_LAM]
-
-    # --- orifice flows (Eq 30-31), valve areas (Eq 32), injector flaps (Eq 34-36) ----------
-    cda = p[CD] * p[A_AIR] * _clip01(y[AA]) * flap(pr - pc, p[FLAP_CRACK], p[FLAP_FULL])
-    m_air, dair_r, dair_c = orifice(cda, pr, tr, pc, tc, ga, gp, gc, gl, psa, rl)
-    cda = p[CD] * p[A_FUEL] * _clip01(y[AF]) * flap(pb - pc, p[FLAP_CRACK], p[FLAP_FULL])
-    m_fuel, dfu_b, dfu_c = orifice(cda, pb, t_amb, pc, tc, p[GAM_PROP], p[C1_PROP], p[C2_PROP],
-                                   p[PCR_PROP], p[PSI_LAM_PROP], rl)
-    cda = p[CD] * p[A_EXH] * _clip01(y[AX])
-    m_exh, dexh_c, _ = orifice(cda, pc, tc, p_atm, t_amb, ga, gp, gc, gl, psa, rl)
-    cda = p[CD] * p[A_INT] * _clip01(y[AI])
-    m_int, _, dint_p = orifice(cda, p_atm, t_amb, pp, tp, ga, gp, gc, gl, psa, rl)
-    x = y[XK]
-    a_ck = min(2.0 * math.pi * p[CK_R] * max(x, 0.0), p[CK_AV])
-    cda = p[CK_CD] * a_ck + p[CD] * p[CK_LEAK]
-    m_pump, dpu_p, dpu_r = orifice(cda, pp, tp, pr, tr, ga, gp, gc, gl, psa, rl)
-    cda = p[CD] * p[RES_LEAK]
-    m_leak, dlk_r, _ = orifice(cda, pr, tr, p_atm, t_amb, ga, gp, gc, gl, psa, rl)
-    cda = p[CD] * p[A_BFV] * _clip01(y[AB])
-    m_fill, _, dfi_b = orifice(cda, p[BUF_SUPPLY], t_amb, pb, t_amb, p[GAM_PROP], p[C1_PROP],
-                               p[C2_PROP], p[PCR_PROP], p[PSI_LAM_PROP], rl)
-    # the robot's draw: a mass-flow sink, fading out as the reservoir nears atmospheric
-    m_draw = max(u[U_DRAW], 0.0) * _clip01((pr - p_atm) / 5e3)
-
-    # enthalpy flows, at the upstream temperature
-    h_air = m_air * cp * (tr if m_air > 0.0 else tc)
-    h_fuel = m_fuel * cp * t_amb if m_fuel > 0.0 else m_fuel * cp * tc
-    h_exh = m_exh * cp * (tc if m_exh > 0.0 else t_amb)
-    h_int = m_int * cp * (t_amb if m_int > 0.0 else tp)
-    h_pump = m_pump * cp * (tp if m_pump > 0.0 else tr)
-    h_out_res = (m_draw + m_leak) * cp * tr
-
-    # --- heat: combustion (Eq 28-29 as two first-order stages), wall, reservoir (ch. 6 Eq 20)
-    p1, p2 = combustion_poles(tc, p)
-    q_comb = p2 * y[E2]
-    q_wall = p[WALL_H] * (tc - t_amb)
-    q_res = p[RES_H] * (tr - t_amb)
-
-    # --- control volumes (Eq 13-16, 19-21) ---------------------------------------------------
-    h_c = h_air + h_fuel - h_exh
-    dy[PC] = (gm1 * (h_c + q_comb - q_wall) - p[GAM] * pc * q) / vc
-    dy[MC] = m_air + m_fuel - m_exh
-    mc = max(y[MC], 1e-15)
-    out_c = max(m_exh, 0.0) + max(-m_fuel, 0.0) + max(-m_air, 0.0)
-    dy[MFC] = max(m_fuel, 0.0) - y[MFC] / mc * out_c
-    dy[MPC] = -y[MPC] / mc * out_c
-    dy[PP] = (gm1 * (h_int - h_pump) + p[GAM] * pp * q) / vp
-    dy[MP] = m_int - m_pump
-    dy[PR] = gm1 * (h_pump - h_air - h_out_res - q_res) / p[V_RES]
-    dy[MR] = m_pump - m_air - m_draw - m_leak
-    dy[MB] = m_fill - m_fuel
-
-    # --- liquid piston (Eq 17-18, 33) with its end stops ------------------------------------
-    dv = vc - p[V_COMB_MIN]
-    f = (pc - pp - diaphragm_pressure(dv, p) - p[FRIC] * abs(q) * q - p[DIA_DAMP] * q)
-    # resting on a stop (put there by project_stops, so not moving into it) and pressed onto
-    # it: held. A trial stage past a stop while still moving into it flies on, so that the
-    # impact is located on a smooth path.
-    if (dv <= 0.0 and f <= 0.0 and q >= 0.0) or (vp <= p[V_COMP_MIN] and f >= 0.0 and q <= 0.0):
-        dy[VC] = 0.0  # held there by the net force (the restitution
-        dy[Q] = 0.0   # rebound, 1e-4 of the impact speed, is not integrated)
-    else:
-        dy[VC] = q
-        dy[Q] = f / p[INERT]
-
-    # --- pump check valve (Eq 37-38) ----------------------------------------------------------
-    fk = (pp - pr) * p[CK_A] - p[CK_K] * (x + p[CK_X0]) - p[CK_B] * y[VK]
-    if (x <= 0.0 and fk <= 0.0 and y[VK] >= 0.0) or (x >= p[CK_XMAX] and fk >= 0.0
-                                                      and y[VK] <= 0.0):
-        dy[XK] = 0.0  # on its seat or its lift stop, held there
-        dy[VK] = 0.0
-    else:
-        dy[XK] = y[VK]
-        dy[VK] = fk / p[CK_M]
-
-    # --- valves (Eq 32); the intake check valve is commanded by its own pressure difference ---
-    z = p[ZETA_V]
-    _valve(y, dy, AA, DAA, u[U_AIR], p[WN_AIR], z)
-    _valve(y, dy, AF, DAF, u[U_FUEL], p[WN_FUEL], z)
-    _valve(y, dy, AX, DAX, u[U_EXH], p[WN_EXH], z)
-    _valve(y, dy, AI, DAI, _clip01((p_atm - pp) / p[INT_BAND]), p[WN_INT], z)
-    _valve(y, dy, AB, DAB, u[U_BFV], p[WN_BFV], z)
-
-    # --- combustion stages -------------------------------------------------------------------
-    dy[E1] = -p1 * y[E1]
-    dy[E2] = p1 * y[E1] - p2 * y[E2]
-
-    # --- accumulators ------------------------------------------------------------------------
-    dy[ACC_QC] = q_comb
-    dy[ACC_QR] = q_res
-    dy[ACC_QW] = q_wall
-    dy[ACC_WD] = p[FRIC] * abs(q) * q * q + p[DIA_DAMP] * q * q
-    dy[ACC_HX] = h_exh
-    dy[ACC_HI] = h_int
-    dy[ACC_HR] = h_out_res
-    dy[ACC_HF] = h_fuel
-    dy[ACC_MF] = m_fuel
-    dy[ACC_MA] = m_air
-    dy[ACC_MP] = m_pump
-    dy[ACC_MX] = m_exh
-    dy[ACC_MI] = m_int
-    dy[ACC_MR] = m_draw + m_leak
-    dy[ACC_MB] = m_fill
-
-    if not jac:
-        return
-    # --- W-matrix diagonal: d(dP/dt)/dP through the orifices, combustion poles, dampers -------
-    tu_air = tr if m_air > 0.0 else tc
-    tu_fuel = t_amb if m_fuel > 0.0 else tc
-    tu_exh = tc if m_exh > 0.0 else t_amb
-    tu_int = t_amb if m_int > 0.0 else tp
-    tu_pump = tp if m_pump > 0.0 else tr
-    dg[PC] = (gm1 * cp * (tu_air * dair_c + tu_fuel * dfu_c - tu_exh * dexh_c)
-              - p[GAM] * q) / vc
-    dg[PP] = (gm1 * cp * (tu_int * dint_p - tu_pump * dpu_p) + p[GAM] * q) / vp
-    dg[PR] = gm1 * cp * (tu_pump * dpu_r - tu_air * dair_r - tr * dlk_r) / p[V_RES]
-    dg[Q] = -(2.0 * p[FRIC] * abs(q) + p[DIA_DAMP]) / p[INERT]
-    dg[VK] = -p[CK_B] / p[CK_M]
-    dg[DAA] = -2.0 * z * p[WN_AIR]
-    dg[DAF] = -2.0 * z * p[WN_FUEL]
-    dg[DAX] = -2.0 * z * p[WN_EXH]
-    dg[DAI] = -2.0 * z * p[WN_INT]
-    dg[DAB] = -2.0 * z * p[WN_BFV]
-    dg[E1] = -p1
-    dg[E2] = -p2
-    # couplings to the pressures: d(dy_i)/dP of the flows (temperatures held)
-    mc_i = 1.0 / mc
-    oc_c = ((dexh_c if m_exh > 0.0 else 0.0) - (dfu_c if m_fuel < 0.0 else 0.0)
-            - (dair_c if m_air < 0.0 else 0.0))
-    oc_r = -(dair_r if m_air < 0.0 else 0.0)
-    wl[MC, 0], wl[MC, 1], wl[MC, 2] = dair_c + dfu_c - dexh_c, 0.0, dair_r
-    wl[MFC, 0] = (dfu_c if m_fuel > 0.0 else 0.0) - y[MFC] * mc_i * oc_c
-    wl[MFC, 1], wl[MFC, 2] = 0.0, -y[MFC] * mc_i * oc_r
-    wl[MPC, 0], wl[MPC, 1], wl[MPC, 2] = -y[MPC] * mc_i * oc_c, 0.0, -y[MPC] * mc_i * oc_r
-    wl[MP, 0], wl[MP, 1], wl[MP, 2] = 0.0, dint_p - dpu_p, -dpu_r
-    wl[MR, 0], wl[MR, 1], wl[MR, 2] = -dair_c, dpu_p, dpu_r - dair_r - dlk_r
-    wl[MB, 0], wl[MB, 1], wl[MB, 2] = -dfu_c, 0.0, 0.0
-    wl[ACC_MF, 0], wl[ACC_MF, 1], wl[ACC_MF, 2] = dfu_c, 0.0, 0.0
-    wl[ACC_MA, 0], wl[ACC_MA, 1], wl[ACC_MA, 2] = dair_c, 0.0, dair_r
-    wl[ACC_MP, 0], wl[ACC_MP, 1], wl[ACC_MP, 2] = 0.0, dpu_p, dpu_r
-    wl[ACC_MX, 0], wl[ACC_MX, 1], wl[ACC_MX, 2] = dexh_c, 0.0, 0.0
-    wl[ACC_MI, 0], wl[ACC_MI, 1], wl[ACC_MI, 2] = 0.0, dint_p, 0.0
-    wl[ACC_MR, 0], wl[ACC_MR, 1], wl[ACC_MR, 2] = 0.0, 0.0, dlk_r
-    wl[ACC_HX, 0], wl[ACC_HX, 1], wl[ACC_HX, 2] = cp * tu_exh * dexh_c, 0.0, 0.0
-    wl[ACC_HI, 0], wl[ACC_HI, 1], wl[ACC_HI, 2] = 0.0, cp * tu_int * dint_p, 0.0
-    wl[ACC_HR, 0], wl[ACC_HR, 1], wl[ACC_HR, 2] = 0.0, 0.0, cp * tr * dlk_r
-    wl[ACC_HF, 0], wl[ACC_HF, 1], wl[ACC_HF, 2] = cp * tu_fuel * dfu_c, 0.0, 0.0
+    pc, pp, pr = y[PC], y[PP], y[PR]
+    pb = y[MB] * (p[R_PROPANE_J_KG_K] * p[T_AMB_K] / p[BUF_V_M3])  # isothermal buffer
+    air, fuel = injectors(y, p, pc, tc, pr, tr, pb, dy, wl, jac)
+    exh, intake = ports(y, p, pc, tc, pp, tp, dy, wl, jac)
+    pump = check_valve(y, p, pp, tp, pr, tr, dy, dg, wl, jac)
+    leak, m_draw, h_res_out = reservoir_outflows(u, p, pr, tr, dy, wl, jac)
+    fill = buffer_fill(y, p, pb, dy)
+    q_comb = combustion(y, p, tc, dy, dg, jac)
+    combustion_chamber(y, p, tc, air, fuel, exh, q_comb, dy, dg, wl, jac)
+    compression_chamber(y, p, intake, pump, dy, dg, wl, jac)
+    reservoir(y, p, tr, air, pump, leak, m_draw, h_res_out, dy, dg, wl, jac)
+    propane_buffer(fuel, fill, dy, wl, jac)
+    liquid_piston(y, p, dy, dg, jac)
+    valves(y, u, p, dy, dg, jac)
 
 
 @compiled()
@@ -428,9 +597,9 @@ def outputs(y, p, out):
     out[O_P_COMB_PA] = y[PC]
     out[O_P_COMP_PA] = y[PP]
     out[O_P_RES_PA] = y[PR]
-    out[O_P_BUF_PA] = y[MB] * p[R_PROP] * p[T_AMB] / p[BUF_V]
+    out[O_P_BUF_PA] = y[MB] * p[R_PROPANE_J_KG_K] * p[T_AMB_K] / p[BUF_V_M3]
     out[O_V_COMB_M3] = y[VC]
-    out[O_V_COMP_M3] = p[V_SUM] - y[VC]
+    out[O_V_COMP_M3] = p[V_SUM_M3] - y[VC]
     out[O_Q_M3_S] = y[Q]
     out[O_X_CHECK_M] = y[XK]
     out[O_T_COMB_K] = tc
@@ -451,7 +620,7 @@ def _stop_tols(p):
     """Contact tolerances: how close to a stop a body counts as on it. Piston: a millionth of
     the end volume of the chamber that stop closes (so the isentropic snap onto it moves no gas
     measurably); check valve: a millionth of its lift."""
-    return 1e-6 * p[V_COMB_MIN], 1e-6 * p[V_COMP_MIN], 1e-6 * p[CK_XMAX]
+    return 1e-6 * p[V_COMB_MIN_M3], 1e-6 * p[V_COMP_MIN_M3], 1e-6 * p[CK_X_MAX_M]
 
 
 @compiled()
@@ -461,9 +630,9 @@ def _snap_volume(y, v_new, p):
     vc = y[VC]
     if v_new == vc:
         return
-    g = p[GAM]
+    g = p[GAMMA_AIR]
     y[PC] *= (vc / v_new) ** g
-    y[PP] *= ((p[V_SUM] - vc) / (p[V_SUM] - v_new)) ** g
+    y[PP] *= ((p[V_SUM_M3] - vc) / (p[V_SUM_M3] - v_new)) ** g
     y[VC] = v_new
 
 
@@ -476,7 +645,7 @@ def project_stops(y, p):
     booked. Returns 1 if it changed a position or a velocity.
     """
     tol_lo, tol_hi, tol_x = _stop_tols(p)
-    vmin, vmax = p[V_COMB_MIN], p[V_SUM] - p[V_COMP_MIN]
+    vmin, vmax = p[V_COMB_MIN_M3], p[V_SUM_M3] - p[V_COMP_MIN_M3]
     hit = 0
     vc, q0 = y[VC], y[Q]
     at_lo = vc < vmin + tol_lo and (q0 < 0.0 or vc < vmin)
@@ -484,16 +653,16 @@ def project_stops(y, p):
     if at_lo or at_hi:
         _snap_volume(y, vmin if at_lo else vmax, p)
         if (at_lo and q0 < 0.0) or (at_hi and q0 > 0.0):
-            y[Q] = -p[RESTI] * q0
-            y[ACC_WD] += 0.5 * p[INERT] * (q0 * q0 - y[Q] * y[Q])
+            y[Q] = -p[RESTITUTION] * q0
+            y[ACC_WD] += 0.5 * p[INERTANCE_KG_M4] * (q0 * q0 - y[Q] * y[Q])
         hit = 1
     x, v0 = y[XK], y[VK]
     at_lo = x < tol_x and (v0 < 0.0 or x < 0.0)
-    at_hi = x > p[CK_XMAX] - tol_x and (v0 > 0.0 or x > p[CK_XMAX])
+    at_hi = x > p[CK_X_MAX_M] - tol_x and (v0 > 0.0 or x > p[CK_X_MAX_M])
     if at_lo or at_hi:
-        y[XK] = 0.0 if at_lo else p[CK_XMAX]
+        y[XK] = 0.0 if at_lo else p[CK_X_MAX_M]
         if (at_lo and v0 < 0.0) or (at_hi and v0 > 0.0):
-            y[VK] = -p[CK_E] * v0
+            y[VK] = -p[CK_RESTITUTION] * v0
         hit = 1
     for i in (AA, AF, AX, AI, AB, E1, E2, MFC, MPC):
         if y[i] < 0.0:
@@ -532,7 +701,7 @@ def _impact_fraction(y0, y1, h, p):
     Positions move on a cubic through both ends' positions and velocities."""
     tol_lo, tol_hi, tol_x = _stop_tols(p)
     th = 1.0
-    vmin, vmax = p[V_COMB_MIN], p[V_SUM] - p[V_COMP_MIN]
+    vmin, vmax = p[V_COMB_MIN_M3], p[V_SUM_M3] - p[V_COMP_MIN_M3]
     a, b, va, vb = y0[VC], y1[VC], y0[Q], y1[Q]
     if a >= vmin and b < vmin - tol_lo:
         th = min(th, _crossing(a, b, va, vb, h, vmin))
@@ -541,7 +710,7 @@ def _impact_fraction(y0, y1, h, p):
     a, b, va, vb = y0[XK], y1[XK], y0[VK], y1[VK]
     if a >= 0.0 and b < -tol_x:
         th = min(th, _crossing(a, b, va, vb, h, 0.0))
-    xm = p[CK_XMAX]
+    xm = p[CK_X_MAX_M]
     if a <= xm and b > xm + tol_x:
         th = min(th, _crossing(a, b, va, vb, h, xm))
     return th
@@ -554,19 +723,20 @@ def apply_event(y, u, ch, val, p):
         # Eq 22: E_c = C_Hr H_r m_c; with separate injectors, the burnable mixture is the
         # propane (or the air, if lean of it) in stoichiometric proportion (README decision).
         m_air_free = y[MC] - y[MFC] - y[MPC]
-        m_b = min(y[MFC], max(m_air_free, 0.0) / p[AFR])
+        m_b = min(y[MFC], max(m_air_free, 0.0) / p[AFR_STOICH])
         if m_b > 0.0:
-            y[E1] += p[C_HR] * p[LHV] * m_b * u[U_ESCALE]
+            y[E1] += p[C_HR] * p[LHV_PROPANE_J_KG] * m_b * u[U_ESCALE]
             y[MFC] -= m_b
-            y[MPC] += m_b * (1.0 + p[AFR])
+            y[MPC] += m_b * (1.0 + p[AFR_STOICH])
         return 1
     prev = u[ch]
     u[ch] = val
     # residual piston motion: the piston still moves when a cycle's injection starts
-    if (ch == U_AIR or ch == U_FUEL) and prev == 0.0 and val != 0.0 and p[RESID_Q] > 0.0:
+    if ((ch == U_AIR or ch == U_FUEL) and prev == 0.0 and val != 0.0
+            and p[RESIDUAL_FLOW_M3_S] > 0.0):
         other = u[U_FUEL] if ch == U_AIR else u[U_AIR]
         if other == 0.0:
-            y[Q] += p[RESID_Q]
+            y[Q] += p[RESIDUAL_FLOW_M3_S]
     return 0
 
 
@@ -575,7 +745,7 @@ def _err_norm(y0, y1, e, rtol, p):
     """The step's error in the max norm over the controlled states, each relative to
     rtol x (typical magnitude + size); 1 is the tolerance."""
     s = 0.0
-    vmax = p[V_SUM]
+    vmax = p[V_SUM_M3]
     for i in range(N_CTRL):
         if i == VC:
             mag = min(min(y0[i], vmax - y0[i]), min(y1[i], vmax - y1[i]))
@@ -637,6 +807,135 @@ OUT_STATES = np.array(sorted({PC, PP, PR, MB, VC, Q, XK, MC, MP, MR, AA, AF, AX,
                               ACC_MF, ACC_QC}), dtype=np.int64)
 
 
+Work = namedtuple("Work", ("f0", "dg", "wl", "f1", "dg1", "wl1", "k0", "k1", "k2", "k3", "inv",
+                           "wv", "ytmp", "y1", "err", "yi", "row"))
+Work.__doc__ = """The integrator's arrays: f and W (dg, wl) at the step's start; f1, dg1, wl1 at
+its end (f1 also the stages' f); the stages k0..k3, inv = 1 / (1 - g h dg), wv the stages' sum
+of c_ij k_j, ytmp the stages' state; the step's solution y1 and error err; the interpolated
+state yi and the output row."""
+
+
+@compiled(inline="always")
+def _work(y, n_out):
+    """A Work for one `_advance` call (dg, wl zero: rhs writes only their stiff entries)."""
+    nst = N_STATES
+    return Work(np.empty(nst), np.zeros(nst), np.zeros((nst, 3)), np.empty(nst), np.zeros(nst),
+                np.zeros((nst, 3)), np.empty(nst), np.empty(nst), np.empty(nst), np.empty(nst),
+                np.empty(nst), np.empty(nst), np.empty(nst), np.empty(nst), np.empty(nst),
+                y.copy(), np.empty(n_out))
+
+
+@compiled(inline="always")
+def _store_sample(out, cmd_out, j, row, u):
+    """Sample j's output row and the command levels applied at it."""
+    for c in range(row.shape[0]):
+        out[j, c] = row[c]
+    for c in range(cmd_out.shape[1]):
+        cmd_out[j, c] = u[c]
+
+
+@compiled(inline="always")
+def _command_instant(y, u, p, j, e_ptr, ev_k, ev_ch, ev_val, w, out, cmd_out, stats):
+    """Sample j at a command instant, where a step always ends: its output row (the state
+    before the events), then its events, the commands in force, and f and W at the new state.
+    Returns the index of the first event after sample j."""
+    outputs(y, p, w.row)
+    while e_ptr < ev_k.shape[0] and ev_k[e_ptr] == j:
+        stats[2] += apply_event(y, u, ev_ch[e_ptr], ev_val[e_ptr], p)
+        e_ptr += 1
+    _store_sample(out, cmd_out, j, w.row, u)
+    rhs(y, u, p, w.f0, w.dg, w.wl, True)
+    stats[3] += 1
+    return e_ptr
+
+
+@compiled(inline="always")
+def _ros34pw2_step(y, u, p, hh, w):
+    """One ROS34PW2 step of size hh from y (f and W there in w.f0, w.dg, w.wl): the
+    third-order solution in w.y1, its difference to the embedded second-order one in w.err.
+    Three right-hand-side evaluations (the first stage's f is w.f0)."""
+    nst = N_STATES
+    k0, k1, k2, k3, inv, wv, ytmp = w.k0, w.k1, w.k2, w.k3, w.inv, w.wv, w.ytmp
+    f0, f1, dg, wl, dtmp, wtmp = w.f0, w.f1, w.dg, w.wl, w.dg1, w.wl1
+    gh = RW_G * hh
+    for i in range(nst):
+        inv[i] = 1.0 / (1.0 - gh * dg[i])
+        wv[i] = 0.0
+    _stage(k0, f0, wv, dg, wl, inv, hh, gh)
+    for i in range(nst):
+        ytmp[i] = y[i] + RW_A21 * k0[i]
+        wv[i] = RW_C21 * k0[i]
+    rhs(ytmp, u, p, f1, dtmp, wtmp, False)
+    _stage(k1, f1, wv, dg, wl, inv, hh, gh)
+    for i in range(nst):
+        ytmp[i] = y[i] + RW_A31 * k0[i] + RW_A32 * k1[i]
+        wv[i] = RW_C31 * k0[i] + RW_C32 * k1[i]
+    rhs(ytmp, u, p, f1, dtmp, wtmp, False)
+    _stage(k2, f1, wv, dg, wl, inv, hh, gh)
+    for i in range(nst):
+        ytmp[i] = y[i] + k2[i]
+        wv[i] = RW_C41 * k0[i] + RW_C42 * k1[i] + RW_C43 * k2[i]
+    rhs(ytmp, u, p, f1, dtmp, wtmp, False)
+    _stage(k3, f1, wv, dg, wl, inv, hh, gh)
+    y1, err = w.y1, w.err
+    for i in range(nst):
+        y1[i] = y[i] + (RW_B[0] * k0[i] + RW_B[1] * k1[i] + RW_B[2] * k2[i]
+                        + RW_B[3] * k3[i])
+        err[i] = RW_E[0] * k0[i] + RW_E[1] * k1[i] + RW_E[2] * k2[i] + RW_E[3] * k3[i]
+
+
+@compiled(inline="always")
+def _h_rejected(hh, en):
+    """The step size to retry with after a step of hh failed with error norm en (> 1)."""
+    return hh * max(0.2, 0.9 * en ** (-1.0 / 3.0)) if math.isfinite(en) else hh * 0.2
+
+
+@compiled(inline="always")
+def _h_accepted(hh, en):
+    """The step size proposed after a step of hh passed with error norm en (<= 1)."""
+    return hh * min(5.0, max(0.2, 0.9 * max(en, 1e-10) ** (-1.0 / 3.0)))
+
+
+@compiled(inline="always")
+def _dense_output(y, w, t, t_new, hh, j, n, stop_k, u, p, out, cmd_out):
+    """Emit the samples inside (t, t_new] of an accepted step from y to w.y1 by cubic Hermite
+    interpolation (third order, as the method); the one at the leg's end (stop_k) waits for
+    its events. Returns the next sample to emit."""
+    dt = SAMPLE_DT_S
+    f0, f1, y1, yi = w.f0, w.f1, w.y1, w.yi
+    n_out = OUT_STATES.shape[0]
+    while j < n and (j * dt < t_new - 1e-12 or (j * dt <= t_new + 1e-12 and j != stop_k)):
+        th = (j * dt - t) / hh
+        if th > 1.0:
+            th = 1.0
+        h00 = (1.0 + 2.0 * th) * (1.0 - th) ** 2
+        h10 = th * (1.0 - th) ** 2
+        h01 = th * th * (3.0 - 2.0 * th)
+        h11 = th * th * (th - 1.0)
+        for m in range(n_out):
+            i = OUT_STATES[m]
+            yi[i] = h00 * y[i] + hh * h10 * f0[i] + h01 * y1[i] + hh * h11 * f1[i]
+        yi[VC] = min(max(yi[VC], p[V_COMB_MIN_M3]), p[V_SUM_M3] - p[V_COMP_MIN_M3])
+        yi[XK] = min(max(yi[XK], 0.0), p[CK_X_MAX_M])
+        outputs(yi, p, w.row)
+        _store_sample(out, cmd_out, j, w.row, u)
+        j += 1
+    return j
+
+
+@compiled(inline="always")
+def _accept(y, w):
+    """Take the step: the state, f and W at its end become the next step's start."""
+    for i in range(N_STATES):
+        y[i] = w.y1[i]
+        w.f0[i] = w.f1[i]
+        w.dg[i] = w.dg1[i]
+    wl, wl1 = w.wl, w.wl1
+    for m in range(COUPLED.shape[0]):
+        i = COUPLED[m]
+        wl[i, 0], wl[i, 1], wl[i, 2] = wl1[i, 0], wl1[i, 1], wl1[i, 2]
+
+
 @compiled()
 def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
     """Integrate n samples from the current state.
@@ -653,28 +952,16 @@ def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
     stop it reaches (within the contact tolerance); samples in between come from the cubic
     Hermite interpolant of the step's ends (third order, as the method).
     """
+    _integrate(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats,
+               _work(y, out.shape[1]))
+
+
+@compiled(_nrt=False)
+def _integrate(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats, w):
+    """`_advance` with its arrays allocated (w, a Work)."""
     dt = SAMPLE_DT_S
     rtol = p[RTOL]
-    hmax = p[H_MAX]
-    nst = N_STATES
-    f0 = np.empty(nst)
-    dg = np.zeros(nst)
-    wl = np.zeros((nst, 3))
-    dtmp = np.zeros(nst)
-    wtmp = np.zeros((nst, 3))
-    k0 = np.empty(nst)
-    k1 = np.empty(nst)
-    k2 = np.empty(nst)
-    k3 = np.empty(nst)
-    inv = np.empty(nst)
-    y1 = np.empty(nst)
-    ytmp = np.empty(nst)
-    f1 = np.empty(nst)
-    err = np.empty(nst)
-    wv = np.empty(nst)
-    yi = y.copy()
-    row = np.empty(out.shape[1])
-    n_out = OUT_STATES.shape[0]
+    hmax = p[H_MAX_S]
     h = hstate[0]
     e_ptr = 0
     n_ev = ev_k.shape[0]
@@ -686,16 +973,10 @@ def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
         if at_stop:
             if stop_k >= n:
                 break
-            outputs(y, p, row)  # the state at this instant, before its events
-            while e_ptr < n_ev and ev_k[e_ptr] == j:
-                stats[2] += apply_event(y, u, ev_ch[e_ptr], ev_val[e_ptr], p)
-                e_ptr += 1
-            out[j, :] = row
-            cmd_out[j, :] = u[:cmd_out.shape[1]]
+            e_ptr = _command_instant(y, u, p, j, e_ptr, ev_k, ev_ch, ev_val, w, out, cmd_out,
+                                     stats)
             j += 1
             stop_k = ev_k[e_ptr] if e_ptr < n_ev else n
-            rhs(y, u, p, f0, dg, wl, True)
-            stats[3] += 1
             at_stop = False
         t_stop = stop_k * dt
         # --- one adaptive ROS34PW2 step toward t_stop -----------------------------------------
@@ -704,41 +985,18 @@ def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
         if t + hh >= t_stop - 1e-12:
             hh = t_stop - t
             last = True
-        gh = RW_G * hh
-        for i in range(nst):
-            inv[i] = 1.0 / (1.0 - gh * dg[i])
-            wv[i] = 0.0
-        _stage(k0, f0, wv, dg, wl, inv, hh, gh)
-        for i in range(nst):
-            ytmp[i] = y[i] + RW_A21 * k0[i]
-            wv[i] = RW_C21 * k0[i]
-        rhs(ytmp, u, p, f1, dtmp, wtmp, False)
-        _stage(k1, f1, wv, dg, wl, inv, hh, gh)
-        for i in range(nst):
-            ytmp[i] = y[i] + RW_A31 * k0[i] + RW_A32 * k1[i]
-            wv[i] = RW_C31 * k0[i] + RW_C32 * k1[i]
-        rhs(ytmp, u, p, f1, dtmp, wtmp, False)
-        _stage(k2, f1, wv, dg, wl, inv, hh, gh)
-        for i in range(nst):
-            ytmp[i] = y[i] + k2[i]
-            wv[i] = RW_C41 * k0[i] + RW_C42 * k1[i] + RW_C43 * k2[i]
-        rhs(ytmp, u, p, f1, dtmp, wtmp, False)
-        _stage(k3, f1, wv, dg, wl, inv, hh, gh)
-        for i in range(nst):
-            y1[i] = y[i] + (RW_B[0] * k0[i] + RW_B[1] * k1[i] + RW_B[2] * k2[i]
-                            + RW_B[3] * k3[i])
-            err[i] = RW_E[0] * k0[i] + RW_E[1] * k1[i] + RW_E[2] * k2[i] + RW_E[3] * k3[i]
+        _ros34pw2_step(y, u, p, hh, w)
         stats[3] += 3
-        en = _err_norm(y, y1, err, rtol, p)
+        en = _err_norm(y, w.y1, w.err, rtol, p)
         if not (en <= 1.0):
             stats[1] += 1
-            h = hh * max(0.2, 0.9 * en ** (-1.0 / 3.0)) if math.isfinite(en) else hh * 0.2
+            h = _h_rejected(hh, en)
             if h < 1e-13:
                 raise FloatingPointError("step size underflow")
             continue
         # an end stop passed inside the step: shorten the step to land on it (within the
         # contact tolerance), where the impact is applied
-        th_hit = _impact_fraction(y, y1, hh, p)
+        th_hit = _impact_fraction(y, w.y1, hh, p)
         if th_hit < 1.0 and hh * th_hit > 1e-13:
             stats[1] += 1
             stats[4] += 1
@@ -746,40 +1004,17 @@ def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             continue
         stats[0] += 1
         t_new = t_stop if last else t + hh
-        rhs(y1, u, p, f1, dtmp, wtmp, True)  # the end before any impact: samples use it
+        rhs(w.y1, u, p, w.f1, w.dg1, w.wl1, True)  # the end before any impact: samples use it
         stats[3] += 1
-        # emit the samples inside (t, t_new]; the one at t_stop waits for its events
-        while j < n and (j * dt < t_new - 1e-12 or (j * dt <= t_new + 1e-12 and j != stop_k)):
-            th = (j * dt - t) / hh
-            if th > 1.0:
-                th = 1.0
-            h00 = (1.0 + 2.0 * th) * (1.0 - th) ** 2
-            h10 = th * (1.0 - th) ** 2
-            h01 = th * th * (3.0 - 2.0 * th)
-            h11 = th * th * (th - 1.0)
-            for m in range(n_out):
-                i = OUT_STATES[m]
-                yi[i] = h00 * y[i] + hh * h10 * f0[i] + h01 * y1[i] + hh * h11 * f1[i]
-            yi[VC] = min(max(yi[VC], p[V_COMB_MIN]), p[V_SUM] - p[V_COMP_MIN])
-            yi[XK] = min(max(yi[XK], 0.0), p[CK_XMAX])
-            outputs(yi, p, row)
-            out[j, :] = row
-            cmd_out[j, :] = u[:cmd_out.shape[1]]
-            j += 1
-        for i in range(nst):  # accept
-            y[i] = y1[i]
-            f0[i] = f1[i]
-            dg[i] = dtmp[i]
-        for m in range(COUPLED.shape[0]):
-            i = COUPLED[m]
-            wl[i, 0], wl[i, 1], wl[i, 2] = wtmp[i, 0], wtmp[i, 1], wtmp[i, 2]
+        j = _dense_output(y, w, t, t_new, hh, j, n, stop_k, u, p, out, cmd_out)
+        _accept(y, w)
         hit = project_stops(y, p)
         if hit:  # an impact at the step's end: the next step starts after it
-            rhs(y, u, p, f0, dg, wl, True)
+            rhs(y, u, p, w.f0, w.dg, w.wl, True)
             stats[3] += 1
         t = t_new
         if not last or hh >= h:  # a step cut short by t_stop leaves the proposal as it was
-            h = hh * min(5.0, max(0.2, 0.9 * max(en, 1e-10) ** (-1.0 / 3.0)))
+            h = _h_accepted(hh, en)
         if hit:
             # restart small: the jump in velocity starts stiff transients (a chamber venting
             # through an open valve) that an L-stable step would damp over unseen

@@ -54,33 +54,43 @@ def pack_params(cfg: Config) -> np.ndarray:
     if v_sum - ch["v_comp_min_m3"] <= ch["v_comb_min_m3"]:
         raise ConfigError("chamber volumes leave the piston no stroke", "chambers.v_comp_init_m3")
     vals = dict(
-        p_atm=gas["p_atm_pa"], t_amb=gas["t_amb_k"], cp=gas["cp_air_j_kg_k"], gam=gam,
-        r_air=r_air, r_prop=gas["r_propane_j_kg_k"], gam_prop=gas["gamma_propane"],
-        lhv=gas["lhv_propane_j_kg"], afr=gas["afr_stoich"],
-        c1_air=c1a, c2_air=c2a, pcr_air=pcra, psi_lam_air=psia,
-        c1_prop=c1p, c2_prop=c2p, pcr_prop=pcrp, psi_lam_prop=psip, r_lam=r_lam,
-        inert=pis["inertance_kg_m4"], fric=fric, dia_damp=pis["diaphragm_damping_pa_s_m3"],
-        resti=pis["restitution"], resid_q=pis["residual_flow_m3_s"],
-        kc3=ks * dia["c3_kpa_mm12"], kc2=ks * dia["c2_kpa_mm9"], kc1=ks * dia["c1_kpa_mm6"],
-        kc0=ks * dia["c0_kpa_mm3"],
-        v_comb_min=ch["v_comb_min_m3"], v_comp_min=ch["v_comp_min_m3"], v_sum=v_sum,
-        v_res=ch["v_res_m3"],
-        cd=va["cd"], zeta_v=va["zeta"], a_air=va["air_area_m2"], wn_air=va["air_wn_rad_s"],
-        a_fuel=va["fuel_area_m2"], wn_fuel=va["fuel_wn_rad_s"], a_exh=va["exh_area_m2"],
-        wn_exh=va["exh_wn_rad_s"], a_int=va["int_area_m2"], wn_int=va["int_wn_rad_s"],
-        int_band=va["int_open_band_pa"], a_bfv=va["bfv_area_m2"], wn_bfv=va["bfv_wn_rad_s"],
-        flap_crack=va["flap_crack_pa"], flap_full=max(va["flap_full_pa"], va["flap_crack_pa"] + 1.0),
-        ck_m=ck["mass_kg"], ck_k=ck["k_n_per_m"],
-        ck_b=2.0 * ck["zeta"] * math.sqrt(ck["k_n_per_m"] * ck["mass_kg"]),
-        ck_r=ck["face_radius_m"], ck_a=ck["piston_area_m2"], ck_av=ck["flow_area_max_m2"],
-        ck_x0=ck["preload_m"], ck_xmax=ck["x_max_m"], ck_e=ck["restitution"],
-        ck_leak=ck["leak_area_m2"], ck_cd=ck["cd"],
-        comb_k=co["k_1_s"], comb_a=co["a_k"], comb_zeta=co["zeta"], c_hr=co["c_hr"],
-        wall_h=co["wall_h_w_per_k"],
-        res_h=res["heat_loss_w_per_k"], res_leak=res["leak_area_m2"],
-        buf_v=buf["v_m3"], buf_supply=buf["supply_p_pa"],
-        rtol=num["rtol"], h_max=num["h_max_s"],
+        p_atm_pa=gas["p_atm_pa"], t_amb_k=gas["t_amb_k"], cp_air_j_kg_k=gas["cp_air_j_kg_k"],
+        gamma_air=gam, r_air_j_kg_k=r_air, r_propane_j_kg_k=gas["r_propane_j_kg_k"],
+        gamma_propane=gas["gamma_propane"], lhv_propane_j_kg=gas["lhv_propane_j_kg"],
+        afr_stoich=gas["afr_stoich"],
+        c1_air_s_sqrtk_m=c1a, c2_air_s_sqrtk_m=c2a, pcr_air=pcra, psi_lam_air=psia,
+        c1_propane_s_sqrtk_m=c1p, c2_propane_s_sqrtk_m=c2p, pcr_propane=pcrp,
+        psi_lam_propane=psip, laminar_ratio=r_lam,
+        inertance_kg_m4=pis["inertance_kg_m4"], friction_pa_s2_m6=fric,
+        diaphragm_damping_pa_s_m3=pis["diaphragm_damping_pa_s_m3"],
+        restitution=pis["restitution"], residual_flow_m3_s=pis["residual_flow_m3_s"],
+        ktot_c3_kpa_mm12=ks * dia["c3_kpa_mm12"], ktot_c2_kpa_mm9=ks * dia["c2_kpa_mm9"],
+        ktot_c1_kpa_mm6=ks * dia["c1_kpa_mm6"], ktot_c0_kpa_mm3=ks * dia["c0_kpa_mm3"],
+        v_comb_min_m3=ch["v_comb_min_m3"], v_comp_min_m3=ch["v_comp_min_m3"], v_sum_m3=v_sum,
+        v_res_m3=ch["v_res_m3"],
+        cd=va["cd"], valve_zeta=va["zeta"],
+        air_area_m2=va["air_area_m2"], air_wn_rad_s=va["air_wn_rad_s"],
+        fuel_area_m2=va["fuel_area_m2"], fuel_wn_rad_s=va["fuel_wn_rad_s"],
+        exh_area_m2=va["exh_area_m2"], exh_wn_rad_s=va["exh_wn_rad_s"],
+        int_area_m2=va["int_area_m2"], int_wn_rad_s=va["int_wn_rad_s"],
+        int_open_band_pa=va["int_open_band_pa"],
+        bfv_area_m2=va["bfv_area_m2"], bfv_wn_rad_s=va["bfv_wn_rad_s"],
+        flap_crack_pa=va["flap_crack_pa"],
+        flap_full_pa=max(va["flap_full_pa"], va["flap_crack_pa"] + 1.0),  # a non-empty ramp
+        ck_mass_kg=ck["mass_kg"], ck_k_n_per_m=ck["k_n_per_m"],
+        ck_damping_n_s_m=2.0 * ck["zeta"] * math.sqrt(ck["k_n_per_m"] * ck["mass_kg"]),
+        ck_face_radius_m=ck["face_radius_m"], ck_piston_area_m2=ck["piston_area_m2"],
+        ck_flow_area_max_m2=ck["flow_area_max_m2"], ck_preload_m=ck["preload_m"],
+        ck_x_max_m=ck["x_max_m"], ck_restitution=ck["restitution"],
+        ck_leak_area_m2=ck["leak_area_m2"], ck_cd=ck["cd"],
+        comb_k_1_s=co["k_1_s"], comb_a_k=co["a_k"], comb_zeta=co["zeta"], c_hr=co["c_hr"],
+        wall_h_w_per_k=co["wall_h_w_per_k"],
+        res_heat_loss_w_per_k=res["heat_loss_w_per_k"], res_leak_area_m2=res["leak_area_m2"],
+        buf_v_m3=buf["v_m3"], buf_supply_p_pa=buf["supply_p_pa"],
+        rtol=num["rtol"], h_max_s=num["h_max_s"],
     )
+    if vals.keys() != kernel.K.keys():
+        raise AssertionError(f"pack_params and kernel.KPARAMS differ: {set(vals) ^ set(kernel.K)}")
     p = np.empty(kernel.N_KPARAMS)
     for name, i in kernel.K.items():
         p[i] = vals[name]
@@ -92,9 +102,9 @@ def initial_state(cfg: Config, p: np.ndarray, p_res0: float | None = None) -> np
     y = np.zeros(N_STATES)
     t = cfg["gas.t_amb_k"]
     p_atm = cfg["gas.p_atm_pa"]
-    r_air = p[kernel.R_AIR]
+    r_air = p[kernel.R_AIR_J_KG_K]
     vc = cfg["chambers.v_comb_init_m3"]
-    vp = p[kernel.V_SUM] - vc
+    vp = p[kernel.V_SUM_M3] - vc
     pres = cfg["initial.p_res_pa"] if p_res0 is None else float(p_res0)
     y[S["p_comb_pa"]] = p_atm
     y[S["m_comb_kg"]] = p_atm * vc / (r_air * t)
@@ -294,12 +304,12 @@ class Simulator:
         the seed's model), so its own energy is not part of this balance.
         """
         p, y = self.params, self.y
-        gm1 = p[kernel.GAM] - 1.0
+        gm1 = p[kernel.GAMMA_AIR] - 1.0
         vc = y[S["v_comb_m3"]]
-        u_gas = (y[S["p_comb_pa"]] * vc + y[S["p_comp_pa"]] * (p[kernel.V_SUM] - vc)
-                 + y[S["p_res_pa"]] * p[kernel.V_RES]) / gm1
-        ke = 0.5 * p[kernel.INERT] * y[S["q_m3_s"]] ** 2
-        pe = kernel.diaphragm_energy(vc - p[kernel.V_COMB_MIN], p)
+        u_gas = (y[S["p_comb_pa"]] * vc + y[S["p_comp_pa"]] * (p[kernel.V_SUM_M3] - vc)
+                 + y[S["p_res_pa"]] * p[kernel.V_RES_M3]) / gm1
+        ke = 0.5 * p[kernel.INERTANCE_KG_M4] * y[S["q_m3_s"]] ** 2
+        pe = kernel.diaphragm_energy(vc - p[kernel.V_COMB_MIN_M3], p)
         return u_gas + ke + pe
 
 

@@ -16,10 +16,8 @@ import math
 
 import numpy as np
 
-from .channels import C, CYCLE_FIELDS, O, SAMPLE_DT_S, SENSOR_NAMES
+from .channels import C, CYCLE_FIELDS, O, SAMPLE_DT_S, SENSOR_INDEX
 from .model import SampleBlock
-
-_SI = {name: i for i, name in enumerate(SENSOR_NAMES)}
 
 
 class CycleTracker:
@@ -79,7 +77,7 @@ class CycleTracker:
         self._inj_prev = bool(inj[-1])
         self._spark_prev = bool(spark[-1])
         m = block.measured[-1]
-        self._last = (block.t_s[-1], m[_SI["reservoir"]], m[_SI["buffer"]],
+        self._last = (block.t_s[-1], m[SENSOR_INDEX["reservoir"]], m[SENSOR_INDEX["buffer"]],
                       block.true[-1, O["m_fuel_in_kg"]])
         return done
 
@@ -96,22 +94,24 @@ class CycleTracker:
     def _open(self, block, i):
         m = block.measured[i]
         self._cur = dict(index=len(self.cycles), t_start_s=float(block.t_s[i]),
-                         p_res_start_pa=float(m[_SI["reservoir"]]),
-                         p_buf_start_pa=float(m[_SI["buffer"]]),
+                         p_res_start_pa=float(m[SENSOR_INDEX["reservoir"]]),
+                         p_buf_start_pa=float(m[SENSOR_INDEX["buffer"]]),
                          m_fuel_start=float(block.true[i, O["m_fuel_in_kg"]]),
                          peak_comb_pa=-math.inf, peak_comp_pa=-math.inf, refilled=False)
 
     def _extend(self, block, a, b):
         c = self._cur
         m = block.measured[a:b]
-        c["peak_comb_pa"] = max(c["peak_comb_pa"], float(m[:, _SI["combustion"]].max()))
-        c["peak_comp_pa"] = max(c["peak_comp_pa"], float(m[:, _SI["compression"]].max()))
+        c["peak_comb_pa"] = max(c["peak_comb_pa"],
+                                float(m[:, SENSOR_INDEX["combustion"]].max()))
+        c["peak_comp_pa"] = max(c["peak_comp_pa"],
+                                float(m[:, SENSOR_INDEX["compression"]].max()))
         if (block.commands[a:b, C["buf_valve"]] > 0).any():
             c["refilled"] = True
 
     def _close(self, block, i):
         m = block.measured[i]
-        c = self._finalise(float(m[_SI["reservoir"]]), float(m[_SI["buffer"]]),
+        c = self._finalise(float(m[SENSOR_INDEX["reservoir"]]), float(m[SENSOR_INDEX["buffer"]]),
                            float(block.true[i, O["m_fuel_in_kg"]]))
         return c
 

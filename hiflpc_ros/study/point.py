@@ -186,7 +186,7 @@ def _fric(cfg: Config) -> float:
     """The kernel's friction coefficient of the point [Pa s^2 / m^6] (model.pack_params)."""
     from ..core import kernel
     from ..core.model import pack_params
-    return float(pack_params(cfg)[kernel.FRIC])
+    return float(pack_params(cfg)[kernel.FRICTION_PA_S2_M6])
 
 
 def _crossing(v: np.ndarray, k: int, level: float) -> float:

@@ -3,8 +3,8 @@ library reference the hand-written integrator (core/kernel.advance) is held agai
 
 Same right-hand side (kernel.rhs), same commands at the same sample instants
 (kernel.apply_event), same end stops with the same restitution (located as CVODE roots instead
-of secant-shortened steps), same absolute tolerances per state (kernel.ATOL). CVODE's BDF with
-its dense difference-quotient Jacobian; the samples at 10 kHz come from its dense output, as
+of secant-shortened steps), the kernel's error scale per state (kernel.ERR_SCALE). CVODE's BDF
+with its dense difference-quotient Jacobian; the samples at 10 kHz come from its dense output, as
 the kernel's come from its Hermite interpolation. Used by the bench only.
 """
 from __future__ import annotations
@@ -47,112 +47,136 @@ def run_kernel(cfg: Config, cycles: int) -> tuple[np.ndarray, float, dict]:
             sim.push(k, names[ch], v)
     out = sim.advance(n).true
     wall = time.perf_counter() - t0
-    acc, rej, _ = (int(x) for x in sim.stats)
-    return out, wall, {"steps": acc, "rejected": rej}
+    return out, wall, {"steps": int(sim.stats[0]), "rejected": int(sim.stats[1])}
 
 
 def run_cvode(cfg: Config, cycles: int, rtol: float) -> tuple[np.ndarray, float, dict]:
     """CVODE on the same problem: (outputs per sample, wall s, stats).
 
-    End stops: a root where the piston or the check valve reaches a stop lands it there
-    (kernel.project_stops' restitution); while the net force holds it on the stop (the same
-    condition as kernel.rhs) that root is switched off and another one watches the force, which
-    releases it. CVODE restarts after every command and every stop event.
+    Each state's absolute tolerance is rtol x its error scale in the kernel (kernel.ERR_SCALE:
+    the kernel holds each state's error below rtol x (scale + magnitude)); the accumulators are
+    not error-controlled, as in the kernel. The outputs of a sample are taken before its
+    commands apply (as the kernel's); CVODE restarts after every command (`_integrate_leg`).
     """
     from sksundae.cvode import CVODE
-    p = pack_params(cfg)
-    y = initial_state(cfg, p)
-    u = np.zeros(K.N_INPUTS)
-    u[K.U_ESCALE] = 1.0
+    K.jit_compile()  # the compiled right-hand side, as the kernel's
+    model = _StopModel(cfg)
     n = cycles * CycleTiming.from_config(cfg).period
-    dg = np.zeros(K.N_STATES)
-    ybuf = np.empty(K.N_STATES)
-    vmin, vmax = p[K.V_COMB_MIN], p[K.V_SUM] - p[K.V_COMP_MIN]
-    xmax = p[K.CK_XMAX]
-    resting = np.zeros(4, dtype=bool)  # on: piston min, piston max, valve seat, valve lift stop
-
-    def rhs(t, yy, yp):
-        ybuf[:] = yy
-        K.rhs(ybuf, u, p, yp, dg)
-
-    def events(t, yy, g):
-        f, fk = _forces(yy, p)
-        g[0] = 1.0 if resting[0] else yy[K.VC] - vmin
-        g[1] = 1.0 if resting[1] else vmax - yy[K.VC]
-        g[2] = 1.0 if resting[2] else yy[K.XK]
-        g[3] = 1.0 if resting[3] else xmax - yy[K.XK]
-        g[4] = -f if resting[0] else 1.0   # released when the net force turns
-        g[5] = f if resting[1] else 1.0
-        g[6] = -fk if resting[2] else 1.0
-        g[7] = fk if resting[3] else 1.0
-    events.terminal = [True] * 8
-    events.direction = [-1] * 8
-
-    def settle_flags():
-        f, fk = _forces(y, p)
-        resting[0] = y[K.VC] <= vmin and f <= 0.0
-        resting[1] = y[K.VC] >= vmax and f >= 0.0
-        resting[2] = y[K.XK] <= 0.0 and fk <= 0.0
-        resting[3] = y[K.XK] >= xmax and fk >= 0.0
-
-    atol = np.where(K.ATOL > 0, K.ATOL, 1.0)  # accumulators: not error-controlled, as in the kernel
-    solver = CVODE(rhs, rtol=rtol, atol=atol, eventsfn=events, num_events=8,
-                   max_step=p[K.H_MAX], max_num_steps=500000)
+    atol = np.where(K.ERR_SCALE > 0, rtol * K.ERR_SCALE, 1.0)
+    solver = CVODE(model.rhs, rtol=rtol, atol=atol, eventsfn=model.events, num_events=8,
+                   max_step=model.p[K.H_MAX_S], max_num_steps=500000)
     ev = schedule(cfg, cycles)
     out = np.empty((n, N_OUTPUTS))
-    row = np.empty(N_OUTPUTS)
     stats = {"nfev": 0, "restarts": 0, "stop_events": 0}
     t0 = time.perf_counter()
     e = 0
     j = 0
     with _quiet_stderr():
         while j < n:
-            K.outputs(y, p, row)  # the state at this instant, before its commands (as the kernel)
-            out[j] = row
+            model.output(out[j])  # the state at this instant, before its commands
             while e < len(ev) and ev[e][0] == j:
-                K.apply_event(y, u, ev[e][1], ev[e][2], p)
+                K.apply_event(model.y, model.u, ev[e][1], ev[e][2], model.p)
                 e += 1
             k_next = ev[e][0] if e < len(ev) else n
-            t_stop = k_next * SAMPLE_DT_S
-            settle_flags()
-            solver.init_step(j * SAMPLE_DT_S, y)
-            stats["restarts"] += 1
-            jj = j + 1
-            nfev_seg = 0
-            while jj <= k_next:
-                r = solver.step(jj * SAMPLE_DT_S, tstop=t_stop)
-                nfev_seg = int(r.nfev or 0)
-                if r.status < 0:
-                    raise RuntimeError(f"CVODE failed at t = {r.t:.6f} s: {r.message}")
-                y[:] = r.y
-                if r.status == 2:
-                    hit = np.asarray(r.i_events).reshape(-1, 8)[-1] != 0  # the latest event
-                    _land(y, hit[:4], p)
-                    settle_flags()
-                    stats["nfev"] += nfev_seg
-                    nfev_seg = 0
-                    stats["stop_events"] += 1
-                    solver.init_step(r.t, y)
-                    stats["restarts"] += 1
-                    continue
-                if jj < k_next:
-                    K.outputs(y, p, row)
-                    out[jj] = row
-                jj += 1
-            stats["nfev"] += nfev_seg
+            _integrate_leg(solver, model, j, k_next, out, stats)
             j = k_next
     wall = time.perf_counter() - t0
     return out, wall, stats
 
 
+def _integrate_leg(solver, model: "_StopModel", j: int, k_next: int, out: np.ndarray,
+                   stats: dict) -> None:
+    """Samples j + 1 .. k_next - 1 into `out` and the state at sample k_next into model.y,
+    restarting CVODE at sample j and at every stop it reaches on the way."""
+    t_stop = k_next * SAMPLE_DT_S
+    model.settle()
+    solver.init_step(j * SAMPLE_DT_S, model.y)
+    stats["restarts"] += 1
+    jj = j + 1
+    nfev_seg = 0
+    while jj <= k_next:
+        r = solver.step(jj * SAMPLE_DT_S, tstop=t_stop)
+        nfev_seg = int(r.nfev or 0)
+        if r.status < 0:
+            raise RuntimeError(f"CVODE failed at t = {r.t:.6f} s: {r.message}")
+        model.y[:] = r.y
+        if r.status == 2:  # a stop event: land there, restart
+            hit = np.asarray(r.i_events).reshape(-1, 8)[-1] != 0  # the latest event
+            _land(model.y, hit[:4], model.p)
+            model.settle()
+            stats["nfev"] += nfev_seg
+            nfev_seg = 0
+            stats["stop_events"] += 1
+            solver.init_step(r.t, model.y)
+            stats["restarts"] += 1
+            continue
+        if jj < k_next:
+            model.output(out[jj])
+        jj += 1
+    stats["nfev"] += nfev_seg
+
+
+class _StopModel:
+    """The kernel's model for CVODE: its right-hand side, and the end stops as roots.
+
+    A root where the piston or the check valve reaches a stop lands it there
+    (kernel.project_stops' restitution, `_land`); while the net force holds it on the stop
+    (the same condition as kernel.rhs) that root is switched off and another one watches the
+    force, which releases it."""
+
+    def __init__(self, cfg: Config):
+        self.p = p = pack_params(cfg)
+        self.y = initial_state(cfg, p)
+        self.u = np.zeros(K.N_INPUTS)
+        self.u[K.U_ESCALE] = 1.0
+        self.vmin, self.vmax = p[K.V_COMB_MIN_M3], p[K.V_SUM_M3] - p[K.V_COMP_MIN_M3]
+        self.xmax = p[K.CK_X_MAX_M]
+        self.resting = np.zeros(4, dtype=bool)  # piston min, piston max, valve seat, lift stop
+        self._ybuf = np.empty(K.N_STATES)
+        self._dg = np.zeros(K.N_STATES)
+        self._wl = np.zeros((K.N_STATES, 3))
+        self._row = np.empty(N_OUTPUTS)
+        self.events = self._roots()
+
+    def rhs(self, t, yy, yp):
+        self._ybuf[:] = yy
+        K.rhs(self._ybuf, self.u, self.p, yp, self._dg, self._wl, False)
+
+    def _roots(self):
+        """The root function: a stop reached (position), or a resting body released (force)."""
+        p, rest, vmin, vmax, xmax = self.p, self.resting, self.vmin, self.vmax, self.xmax
+
+        def events(t, yy, g):
+            f, fk = _forces(yy, p)
+            g[0] = 1.0 if rest[0] else yy[K.VC] - vmin
+            g[1] = 1.0 if rest[1] else vmax - yy[K.VC]
+            g[2] = 1.0 if rest[2] else yy[K.XK]
+            g[3] = 1.0 if rest[3] else xmax - yy[K.XK]
+            g[4] = -f if rest[0] else 1.0   # released when the net force turns
+            g[5] = f if rest[1] else 1.0
+            g[6] = -fk if rest[2] else 1.0
+            g[7] = fk if rest[3] else 1.0
+        events.terminal = [True] * 8   # CVODE stops at every root,
+        events.direction = [-1] * 8    # each crossed downwards
+        return events
+
+    def settle(self) -> None:
+        """Which stops the state rests on (at a stop, pressed onto it)."""
+        y = self.y
+        f, fk = _forces(y, self.p)
+        self.resting[0] = y[K.VC] <= self.vmin and f <= 0.0
+        self.resting[1] = y[K.VC] >= self.vmax and f >= 0.0
+        self.resting[2] = y[K.XK] <= 0.0 and fk <= 0.0
+        self.resting[3] = y[K.XK] >= self.xmax and fk >= 0.0
+
+    def output(self, dest: np.ndarray) -> None:
+        K.outputs(self.y, self.p, self._row)
+        dest[:] = self._row
+
+
 def _forces(y, p):
     """The net forces of kernel.rhs on the piston [Pa] and on the check valve [N]."""
-    q = y[K.Q]
-    f = (y[K.PC] - y[K.PP] - K.diaphragm_pressure(y[K.VC] - p[K.V_COMB_MIN], p)
-         - p[K.FRIC] * abs(q) * q - p[K.DIA_DAMP] * q)
-    fk = ((y[K.PP] - y[K.PR]) * p[K.CK_A] - p[K.CK_K] * (y[K.XK] + p[K.CK_X0])
-          - p[K.CK_B] * y[K.VK])
-    return f, fk
+    return K.piston_net_pressure(y, p), K.check_valve_force(y, p)
 
 
 class _quiet_stderr:
@@ -180,12 +204,12 @@ class _quiet_stderr:
 def _land(y: np.ndarray, which: np.ndarray, p: np.ndarray) -> None:
     """kernel.project_stops for a stop reached exactly (a CVODE root)."""
     if which[0] or which[1]:
-        y[K.VC] = p[K.V_COMB_MIN] if which[0] else p[K.V_SUM] - p[K.V_COMP_MIN]
+        y[K.VC] = p[K.V_COMB_MIN_M3] if which[0] else p[K.V_SUM_M3] - p[K.V_COMP_MIN_M3]
         q0 = y[K.Q]
         if (which[0] and q0 < 0.0) or (which[1] and q0 > 0.0):
-            y[K.Q] = -p[K.RESTI] * q0
+            y[K.Q] = -p[K.RESTITUTION] * q0
     if which[2] or which[3]:
-        y[K.XK] = 0.0 if which[2] else p[K.CK_XMAX]
+        y[K.XK] = 0.0 if which[2] else p[K.CK_X_MAX_M]
         v0 = y[K.VK]
         if (which[2] and v0 < 0.0) or (which[3] and v0 > 0.0):
-            y[K.VK] = -p[K.CK_E] * v0
+            y[K.VK] = -p[K.CK_RESTITUTION] * v0
