@@ -42,8 +42,10 @@ def test_topics_defined_once_with_types_from_the_allowed_packages():
     names = [t.name for t in codec.TOPICS]
     assert len(names) == len(set(names))
     for t in codec.TOPICS:
-        assert t.msgtype.split("/")[0] in ("std_msgs", "sensor_msgs", "rosgraph_msgs")
-        assert t.name == "/clock" or not t.name.startswith("/"), "relative names (namespaces)"
+        assert t.msgtype.split("/")[0] in ("std_msgs", "sensor_msgs", "rosgraph_msgs",
+                                            "diagnostic_msgs")
+        assert t.name in ("/clock", "/diagnostics") or not t.name.startswith("/"), \
+            "relative names (namespaces); /clock and /diagnostics are absolute, as in ROS"
     required = {"pressures": codec.FLOAT64_MULTI_ARRAY, "combustion/pressure": codec.FLUID_PRESSURE,
                 "compression/pressure": codec.FLUID_PRESSURE,
                 "reservoir/pressure": codec.FLUID_PRESSURE, "/clock": codec.CLOCK,
@@ -102,19 +104,23 @@ def test_commands_round_trip_with_lookahead(B):
     ev = [(105, "fuel_inj", 1.0), (120, "air_inj", 1.0), (150, "spark", 1.0)]
     spec = [(230, "spark", 0.0), (250, "exhaust", 1.0)]
     guards = [(200, "buffer", 2e5, math.inf), (300, "reservoir", 4.5e5, math.inf)]
-    msg = codec.encode_commands(B, 100, 200, ev, 400, spec, guards)
-    assert msg.layout.data_offset == 3
+    msg = codec.encode_commands(B, 100, 200, ev, 400, spec, guards, token=2**48 - 1,
+                                controller=12345)
+    assert msg.layout.data_offset == 5
     assert [d.label for d in msg.layout.dim] == ["row", codec.COMMAND_FIELDS_LABEL]
     b = codec.decode_commands(msg)
     assert (b.k_from, b.k_until, b.k_spec) == (100, 200, 400)
+    assert (b.token, b.controller) == (2**48 - 1, 12345)
     assert list(b.events) == ev and list(b.spec_events) == spec and list(b.guards) == guards
-    plain = codec.decode_commands(codec.encode_commands(B, 0, 100, []))
+    plain = codec.decode_commands(codec.encode_commands(B, 0, 100, [], token=1, controller=2))
     assert plain.events == () and plain.k_spec is None
 
 
 def _commands(rc, head, rows):
-    """A commands message with arbitrary content (as a faulty publisher could send)."""
+    """A commands message with arbitrary content (as a faulty publisher could send); a
+    3-value head gets a valid token and controller id."""
     rows = np.asarray(rows, dtype=float).reshape(-1, 4)
+    head = tuple(head) + ((7.0, 9.0) if len(head) == 3 else ())
     return codec._matrix_msg(rc, "row", rows, codec.COMMAND_FIELDS_LABEL, offset_data=head)
 
 
@@ -130,6 +136,12 @@ def _commands(rc, head, rows):
     ((0.01, 0.0, 0.0), [], "not after"),
     ((0.0, 0.01, 0.02), [(0.005, -4, 1.0, 2.0)], "guard"),
     ((0.0, 0.01, 0.02), [(0.01, -4, 3.0, 2.0)], "empty"),
+    ((0.0, 0.01, 0.01, 0.0, 9.0), [], "token"),           # no token
+    ((0.0, 0.01, 0.01, 7.5, 9.0), [], "token"),
+    ((0.0, 0.01, 0.01, 2.0**48, 9.0), [], "token"),
+    ((0.0, 0.01, 0.01, 7.0, 0.0), [], "controller"),      # no controller id
+    ((0.0, 0.01, 0.01, 7.0, math.nan), [], "controller"),
+    ((0.0, 0.01, 0.01, 7.0, 9.0, 1.0), [], "data_offset"),
 ])
 def test_malformed_commands_refused(rc, head, rows, words):
     with pytest.raises(MessageError) as e:
@@ -152,13 +164,60 @@ def test_commands_layout_errors(rc):
 
 
 def test_sample_hold_round_trip(B):
-    msg = codec.encode_sample_hold(B, 300, 400, (1.0, 2.0, 3.0, 4.0))
+    levels = (0.0, 0.0, 0.0, 1.0, 1.0, 2e-5)
+    msg = codec.encode_sample_hold(B, 300, 400, (1.0, 2.0, 3.0, 4.0), 2**47 + 3, 99, levels)
     r = codec.decode_sample_hold(msg)
     assert (r.k_from, r.k_until) == (300, 400)
     assert r.sensor("reservoir") == 3.0 and r.sensor("buffer") == 4.0
+    assert (r.token, r.controller, r.levels) == (2**47 + 3, 99, levels)
+    assert r.level("exhaust") == 1.0 and r.level("spark") == 0.0
     first = codec.decode_sample_hold(codec.encode_sample_hold(B, 0, 100, None))
     assert first.measured is None and first.sensor("buffer") is None
+    assert first.controller == 0 and first.levels == (0.0,) * len(COMMAND_NAMES)
     assert msg.layout.dim[0].label == codec.SAMPLE_HOLD_LABEL
+    assert codec.SAMPLE_HOLD_FIELDS[7:9] == ("token", "controller")
+
+
+def test_sample_hold_strict(rc):
+    good = codec.encode_sample_hold(rc, 300, 400, (1.0, 2.0, 3.0, 4.0), 5, 6)
+    short = rc[codec.FLOAT64_MULTI_ARRAY](layout=good.layout, data=good.data[:7])
+    with pytest.raises(MessageError, match="values"):
+        codec.decode_sample_hold(short)             # the layout before the token
+    bad = codec.encode_sample_hold(rc, 300, 400, (1.0, 2.0, 3.0, 4.0), 5, 6,
+                                   (0.5, 0, 0, 0, 0, 0))
+    with pytest.raises(MessageError, match="0 or 1"):
+        codec.decode_sample_hold(bad)
+    bad = codec.encode_sample_hold(rc, 300, 400, (1.0, 2.0, 3.0, 4.0), -1, 6)
+    with pytest.raises(MessageError, match="token"):
+        codec.decode_sample_hold(bad)
+    good.layout.dim[0].label = "field:t_from_s"
+    with pytest.raises(MessageError, match="layout"):
+        codec.decode_sample_hold(good)
+
+
+def test_size_check_before_decoding():
+    codec.check_size("commands", codec.MAX_BYTES["commands"])
+    with pytest.raises(MessageError) as e:
+        codec.check_size("commands", 10 * 2**20)
+    assert e.value.kind == "too_large" and "10485760 bytes" in str(e.value)
+    with pytest.raises(MessageError):
+        codec.check_size("sample_hold", 5000, limit=4096)
+
+
+def test_diagnostics_round_trip(B):
+    name, hw = codec.status_name("plant", "/rig1")
+    assert (name, hw) == ("hiflpc_ros: rig1/plant", "hiflpc_ros/rig1")
+    assert codec.status_name("plant") == ("hiflpc_ros: plant", "hiflpc_ros")
+    st = codec.diagnostic_status(name, codec.WARN, "a second controller is refused",
+                                 {"lag_ms": 0.25, "in_charge": "00000000abcd", "paired": True,
+                                  "refused.stale": 3, "none": None}, hw)
+    msg = codec.encode_diagnostics(B, 12 * 10**9 + 5, [st])
+    stamp, out = codec.decode_diagnostics(msg)
+    assert stamp == 12 * 10**9 + 5 and out == [st]
+    assert st.value("lag_ms") == "0.25" and st.value("paired") == "true"
+    assert st.value("refused.stale") == "3" and st.value("none") == ""
+    with pytest.raises(ValueError):
+        codec.diagnostic_status(name, 7, "no such level")
 
 
 @pytest.mark.parametrize("value,ok", [(0.0, True), (3e-5, True), (1.0, True), (math.nan, False),
@@ -214,8 +273,13 @@ def test_rclpy_and_rosbags_serialise_alike(rb, rc):
         (codec.FLOAT64_MULTI_ARRAY, lambda B: codec.encode_state(B, rows)),
         (codec.FLOAT64_MULTI_ARRAY, lambda B: codec.encode_commands(
             B, 0, 100, [(5, "spark", 1.0)], 200, [(150, "exhaust", 1.0)],
-            [(100, "buffer", 2e5, math.inf)])),
-        (codec.FLOAT64_MULTI_ARRAY, lambda B: codec.encode_sample_hold(B, 100, 200, (1., 2., 3., 4.))),
+            [(100, "buffer", 2e5, math.inf)], token=3, controller=4)),
+        (codec.FLOAT64_MULTI_ARRAY, lambda B: codec.encode_sample_hold(
+            B, 100, 200, (1., 2., 3., 4.), 5, 6, (0, 0, 0, 1, 0, 1e-5))),
+        (codec.DIAGNOSTIC_ARRAY, lambda B: codec.encode_diagnostics(B, 10**9 + 7, [
+            codec.diagnostic_status("hiflpc_ros: plant", codec.ERROR, "stalled",
+                                    {"lag_ms": 12.5}),
+            codec.diagnostic_status("hiflpc_ros: controller", codec.OK, "in charge")])),
         (codec.FLUID_PRESSURE, lambda B: codec.encode_fluid_pressure(B, "combustion", 77, 2e6, 0)),
         (codec.CLOCK, lambda B: codec.encode_clock(B, 35000)),
         (codec.STRING, lambda B: codec.encode_cycle(B, {k: 1.0 for k in CYCLE_FIELDS})),
@@ -227,3 +291,21 @@ def test_rclpy_and_rosbags_serialise_alike(rb, rc):
         assert _plain(ts.deserialize_cdr(a, msgtype)) == _plain(ts.deserialize_cdr(b, msgtype))
         cls = rc[msgtype]
         assert deserialize_message(b, cls) == deserialize_message(a, cls)
+
+
+def test_jazzy_and_kilted_types_are_the_same():
+    """Every type on the topics has one definition and type hash in both distributions, so a
+    bag (or a graph) of either is read by the other."""
+    j, k = codec.typestore("jazzy"), codec.typestore("kilted")
+    for t in codec.MSGTYPES:
+        assert j.generate_msgdef(t, ros_version=2) == k.generate_msgdef(t, ros_version=2), t
+        assert j.hash_rihs01(t) == k.hash_rihs01(t), t
+    with pytest.raises(ValueError, match="humble"):
+        codec.typestore("humble")
+
+
+def test_distro_from_the_installed_wheels():
+    from importlib import metadata
+    from hiflpc_ros.io.distro import RCLPY_MAJOR, ros_distro
+    major = int(metadata.version("ros-rclpy").split(".")[0])
+    assert ros_distro() == RCLPY_MAJOR[major]

@@ -23,9 +23,25 @@ class CommandError(ValueError):
     """A command is malformed, names an unknown channel, or lies in the simulated past."""
 
 
+# Why a message was refused (`MessageError.kind`), as counted in the plant's and the
+# controller's diagnostics.
+REFUSAL_KINDS = (
+    "malformed",          # wrong layout, sizes, non-finite or out-of-range values
+    "too_large",          # over the size limit: refused before it is decoded
+    "stale",              # answers no outstanding request (wrong token or span)
+    "second_controller",  # from a controller other than the one in charge
+    "out_of_step",        # does not continue the commands held (skips or overlaps them)
+)
+
+
 class MessageError(ValueError):
     """A message is malformed (wrong layout, sizes, non-finite or out-of-range values) or does
-    not continue the lockstep (commands that skip or overlap those held)."""
+    not continue the lockstep (commands that skip or overlap those held); `kind` says which
+    (REFUSAL_KINDS)."""
+
+    def __init__(self, text: str, kind: str = "malformed"):
+        super().__init__(text)
+        self.kind = kind if kind in REFUSAL_KINDS else "malformed"
 
 
 def check_command(channel: str, value) -> float:
@@ -68,6 +84,8 @@ class CommandBatch:
     k_spec: int | None = None
     spec_events: tuple[Event, ...] = ()
     guards: tuple[Guard, ...] = ()
+    token: int = 0        # the token of the request it answers (0: none)
+    controller: int = 0   # the id of the controller that sent it (0: none)
 
     @property
     def k_end(self) -> int:
@@ -76,10 +94,24 @@ class CommandBatch:
 
 @dataclass(frozen=True)
 class Request:
-    """The plant needs commands for [k_from, k_until)."""
+    """The plant needs commands for [k_from, k_until).
+
+    `token`: a number the plant draws for this request; the answer must carry it.
+    `controller`: the id of the controller the plant takes commands from (0: none yet, or the
+    last one went silent). `levels`: the command levels (COMMAND_NAMES) the plant holds at
+    k_from - 1, i.e. the actuators' state a new controller starts from."""
     k_from: int
     k_until: int
     measured: tuple[float, ...] | None   # the 4 sensors (SENSOR_NAMES) at k_from - 1
+    token: int = 0
+    controller: int = 0
+    levels: tuple[float, ...] | None = None
 
     def sensor(self, name: str) -> float | None:
         return None if self.measured is None else self.measured[SENSOR_INDEX[name]]
+
+    def level(self, channel: str) -> float | None:
+        return None if self.levels is None else self.levels[C[channel]]
+
+
+ID_LIMIT = 2 ** 48   # tokens and controller ids: integers in [1, ID_LIMIT), exact in float64

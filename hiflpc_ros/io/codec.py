@@ -40,9 +40,16 @@ cycle_report (std_msgs/String): JSON object per completed cycle, keys channels.C
     plus t_start_s and fuel_method (see core/performance.py), SI units.
 
 commands (std_msgs/Float64MultiArray), controller -> plant, the answer to each sample_hold:
-    layout.data_offset = 3; data[0..3) = t_from_s, t_until_s, t_spec_s; then n rows of four
-    (t_s, kind, a, b) in time order; layout.dim[0] = ("row", n, 4 n),
+    layout.data_offset = 5; data[0..5) = t_from_s, t_until_s, t_spec_s, token, controller;
+    then n rows of four (t_s, kind, a, b) in time order; layout.dim[0] = ("row", n, 4 n),
     dim[1] = ("t_s,kind,a,b", 4, 4).
+    token: the token of the sample_hold it answers; controller: the sending controller's id
+      (both integers in [1, 2^48), exact in a float64). The plant takes an answer only if it
+      carries the token of its outstanding request, spans exactly that request's
+      [t_from_s, t_until_s), and comes from the controller it is paired with (the first to
+      answer; another once that one has been silent for the plant's controller_timeout_s);
+      it caps the look-ahead at its max_lookahead_s and refuses a message over
+      max_commands_bytes before decoding it.
     kind >= 0: a command: channels.COMMAND_NAMES[kind] (0 spark, 1 air_inj, 2 fuel_inj,
       3 exhaust, 4 buf_valve, 5 draw_kg_s) takes value a from sample round(t_s / 1e-4)
       (b unused, 0).
@@ -58,16 +65,30 @@ commands (std_msgs/Float64MultiArray), controller -> plant, the answer to each s
     with no rows is valid (nothing changes).
 
 sample_hold (std_msgs/Float64MultiArray), plant -> controller, one per controller period:
-    data = [t_from_s, t_until_s, t_last_s, p_comb_pa, p_comp_pa, p_res_pa, p_buf_pa]:
+    data = [t_from_s, t_until_s, t_last_s, p_comb_pa, p_comp_pa, p_res_pa, p_buf_pa, token,
+    controller, spark, air_inj, fuel_inj, exhaust, buf_valve, draw_kg_s]:
     the plant holds commands through t_from_s and asks for those in [t_from_s, t_until_s);
-    the rest is what the four sensors read at the last sample before t_from_s (t_last_s and
-    the pressures are NaN before the first sample). layout.dim[0] = ("field:" + names, 7, 1).
+    then what the four sensors read at the last sample before t_from_s (t_last_s and the
+    pressures are NaN before the first sample); the request's token (a fresh random integer
+    in [1, 2^48) per span asked for; a repeated request keeps it); the id of the controller
+    the plant takes commands from (0: none: the next to answer is taken); the command levels
+    the plant holds at that last sample (its actuators' state, what a controller starting on
+    a running plant starts from). layout.dim[0] = ("field:" + names, 15, 1).
 
 reservoir/draw (std_msgs/Float64): the robot's air consumption, kg/s, in [0, 1].
 fire (std_msgs/Int32) -> controller: n > 0 fire n cycles, 0 stop (the cycle under way
     completes), n < 0 fire until stopped.
 plant_status (std_msgs/String): JSON, about once a second: mode, simulated time, realtime
     anchor and lag, refused-message counts.
+/diagnostics (diagnostic_msgs/DiagnosticArray): once a second from the plant and from the
+    controller (and the recorder), one DiagnosticStatus each, as diagnostic_updater lays it
+    out: name "hiflpc_ros: <node>" (the namespace before the node: "hiflpc_ros: rig1/plant"),
+    hardware_id "hiflpc_ros" (+ "/<namespace>"), level OK / WARN / ERROR, a one-line message
+    and key-values (values as text; see `diagnostic_status`). Absolute: every node of every
+    namespace publishes on the one /diagnostics, as rqt_robot_monitor and Foxglove expect.
+
+Size limits (`MAX_BYTES`): the plant and the controller take their variable-size inputs
+(commands, sample_hold) as serialized bytes and refuse one over its limit before decoding it.
 """
 from __future__ import annotations
 
@@ -81,8 +102,9 @@ import numpy as np
 from ..core.channels import (COMMAND_NAMES, COMMANDS, CYCLE_FIELDS, N_COMMANDS, OUTPUT_NAMES,
                              FLOW_CHANNELS, FLOW_SOURCES, OUTPUTS, PRESSURE_SENSORS, SAMPLE_DT_S,
                              SAMPLE_NS, SENSOR_FRAME, SENSOR_INDEX, SENSOR_NAMES, SENSOR_OUTPUT)
-from ..core.protocol import (CommandBatch, Event, Guard, MessageError, Request,  # noqa: F401
-                             check_event)
+from ..core.protocol import (ID_LIMIT, REFUSAL_KINDS, CommandBatch, Event, Guard,  # noqa: F401
+                             MessageError, Request, check_event)
+from .distro import ros_distro
 
 # --- topics -------------------------------------------------------------------------------
 
@@ -92,6 +114,7 @@ CLOCK = "rosgraph_msgs/msg/Clock"
 STRING = "std_msgs/msg/String"
 FLOAT64 = "std_msgs/msg/Float64"
 INT32 = "std_msgs/msg/Int32"
+DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 
 
 @dataclass(frozen=True)
@@ -122,6 +145,8 @@ TOPICS: tuple[Topic, ...] = (
           "actuation events stamped in simulated time, complete through t_until_s"),
     Topic("reservoir/draw", FLOAT64, "robot", "control", "air drawn from the reservoir, kg/s"),
     Topic("fire", INT32, "robot", "control", "fire n cycles (n>0), stop (0), run (n<0)"),
+    Topic("/diagnostics", DIAGNOSTIC_ARRAY, "every node", "control",
+          "health of plant, controller and recorder, 1 Hz, for rqt_robot_monitor / Foxglove"),
 )
 TOPIC = {t.name: t for t in TOPICS}
 MSGTYPES = sorted({t.msgtype for t in TOPICS})
@@ -151,7 +176,20 @@ STATE_DOC = (
       for c, (n, d) in zip(FLOW_CHANNELS, FLOW_SOURCES)),
 )
 SAMPLE_HOLD_FIELDS = ("t_from_s", "t_until_s", "t_last_s", "p_comb_pa", "p_comp_pa",
-                      "p_res_pa", "p_buf_pa")
+                      "p_res_pa", "p_buf_pa", "token", "controller") + COMMAND_NAMES
+
+# Serialized size limits of the variable-size inputs, bytes. A commands message of a 1 s
+# look-ahead (the plant's default cap) holds a few hundred rows of 32 bytes; sample_hold is
+# 15 float64s. Anything far larger is not one of ours: refused before it is decoded.
+MAX_BYTES = {"commands": 256 * 1024, "sample_hold": 4096}
+
+
+def check_size(topic: str, nbytes: int, limit: int | None = None) -> None:
+    """MessageError (kind 'too_large') if a serialized message is over its topic's limit."""
+    limit = MAX_BYTES[topic] if limit is None else int(limit)
+    if nbytes > limit:
+        raise MessageError(f"{topic}: {nbytes} bytes, over the limit of {limit} bytes "
+                           "(refused before decoding)", "too_large")
 
 
 # --- backends -----------------------------------------------------------------------------
@@ -170,13 +208,15 @@ class MsgBackend:
 
 
 _HELPER_TYPES = ("std_msgs/msg/MultiArrayDimension", "std_msgs/msg/MultiArrayLayout",
-                 "std_msgs/msg/Header", "builtin_interfaces/msg/Time")
+                 "std_msgs/msg/Header", "builtin_interfaces/msg/Time",
+                 "diagnostic_msgs/msg/DiagnosticStatus", "diagnostic_msgs/msg/KeyValue")
 
 
 def rclpy_backend() -> MsgBackend:
     """The rclpy (rosidl-generated) message classes."""
     import array
     from builtin_interfaces.msg import Time
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import FluidPressure
     from std_msgs.msg import (Float64, Float64MultiArray, Header, Int32, MultiArrayDimension,
@@ -185,7 +225,10 @@ def rclpy_backend() -> MsgBackend:
                CLOCK: Clock, STRING: String, FLOAT64: Float64, INT32: Int32,
                "std_msgs/msg/MultiArrayDimension": MultiArrayDimension,
                "std_msgs/msg/MultiArrayLayout": MultiArrayLayout,
-               "std_msgs/msg/Header": Header, "builtin_interfaces/msg/Time": Time}
+               "std_msgs/msg/Header": Header, "builtin_interfaces/msg/Time": Time,
+               DIAGNOSTIC_ARRAY: DiagnosticArray,
+               "diagnostic_msgs/msg/DiagnosticStatus": DiagnosticStatus,
+               "diagnostic_msgs/msg/KeyValue": KeyValue}
 
     def farray(x: np.ndarray):
         a = array.array("d")
@@ -194,21 +237,27 @@ def rclpy_backend() -> MsgBackend:
     return MsgBackend(classes, farray, "rclpy")
 
 
-_TYPESTORE = None
+_TYPESTORES: dict[str, Any] = {}
 
 
-def typestore():
-    """The rosbags typestore for ROS 2 kilted (cached)."""
-    global _TYPESTORE
-    if _TYPESTORE is None:
+def typestore(distro: str | None = None):
+    """The rosbags typestore of a ROS 2 distribution (default: this environment's,
+    `distro.ros_distro()`), cached. Every type hiflpc_ros uses has the same definition (and
+    type hash) in Jazzy and Kilted, so a bag written with either is read with either."""
+    distro = distro or ros_distro()
+    if distro not in _TYPESTORES:
         from rosbags.typesys import Stores, get_typestore
-        _TYPESTORE = get_typestore(Stores.ROS2_KILTED)
-    return _TYPESTORE
+        stores = {"jazzy": Stores.ROS2_JAZZY, "kilted": Stores.ROS2_KILTED}
+        if distro not in stores:
+            raise ValueError(f"no rosbags typestore for ROS 2 {distro!r} (known: "
+                             f"{', '.join(stores)})")
+        _TYPESTORES[distro] = get_typestore(stores[distro])
+    return _TYPESTORES[distro]
 
 
-def rosbags_backend() -> MsgBackend:
+def rosbags_backend(distro: str | None = None) -> MsgBackend:
     """The rosbags typestore dataclasses (no ROS installation needed)."""
-    ts = typestore()
+    ts = typestore(distro)
     classes = {t: ts.types[t] for t in list(MSGTYPES) + list(_HELPER_TYPES)}
     return MsgBackend(classes, lambda x: np.ascontiguousarray(x, dtype=np.float64), "rosbags")
 
@@ -368,11 +417,19 @@ def decode_cycle(msg) -> dict:
 # --- commands -----------------------------------------------------------------------------
 
 COMMAND_FIELDS_LABEL = "t_s,kind,a,b"
+COMMANDS_HEADER = ("t_from_s", "t_until_s", "t_spec_s", "token", "controller")
+
+
+def _id(x: float, what: str, zero_ok: bool) -> int:
+    """A token or controller id from a float64 field: an integer in [1, 2^48) (0 if allowed)."""
+    if not (math.isfinite(x) and x == int(x) and (0 if zero_ok else 1) <= x < ID_LIMIT):
+        raise MessageError(f"{what} {x!r} is not an integer in [{0 if zero_ok else 1}, 2^48)")
+    return int(x)
 
 
 def encode_commands(B: MsgBackend, k_from: int, k_until: int, events: Iterable[Event],
                     k_spec: int | None = None, spec_events: Iterable[Event] = (),
-                    guards: Iterable[Guard] = ()):
+                    guards: Iterable[Guard] = (), token: int = 0, controller: int = 0):
     rows = [(k * SAMPLE_DT_S, float(COMMAND_NAMES.index(ch)), float(v), 0.0)
             for k, ch, v in list(events) + list(spec_events)]
     rows += [(k * SAMPLE_DT_S, float(-1 - SENSOR_INDEX[s]), float(lo), float(hi))
@@ -382,25 +439,29 @@ def encode_commands(B: MsgBackend, k_from: int, k_until: int, events: Iterable[E
     k_spec = k_until if k_spec is None else k_spec
     return _matrix_msg(B, "row", arr, COMMAND_FIELDS_LABEL,
                        offset_data=(k_from * SAMPLE_DT_S, k_until * SAMPLE_DT_S,
-                                    k_spec * SAMPLE_DT_S))
+                                    k_spec * SAMPLE_DT_S, float(token), float(controller)))
 
 
 def encode_command_batch(B: MsgBackend, batch: CommandBatch):
     return encode_commands(B, batch.k_from, batch.k_until, batch.events, batch.k_spec,
-                           batch.spec_events, batch.guards)
+                           batch.spec_events, batch.guards, batch.token, batch.controller)
 
 
 def decode_commands(msg) -> CommandBatch:
     """Validated commands; raises MessageError naming the first problem."""
     _, head, rows = _matrix_from(msg, "row", COMMAND_FIELDS_LABEL)
-    if head.size != 3:
-        raise MessageError("commands: data_offset must be 3 (t_from_s, t_until_s, t_spec_s), "
-                           f"got {head.size}")
+    if head.size != len(COMMANDS_HEADER):
+        raise MessageError(f"commands: data_offset must be {len(COMMANDS_HEADER)} "
+                           f"({', '.join(COMMANDS_HEADER)}), got {head.size}"
+                           + (" (a controller from before the token: update it)"
+                              if head.size == 3 else ""))
     if rows.shape[1] != 4:
         raise MessageError(f"commands: rows must have 4 fields, got {rows.shape[1]}")
     k_from = t_to_k(float(head[0]), "t_from_s")
     k_until = t_to_k(float(head[1]), "t_until_s")
     k_spec = t_to_k(float(head[2]), "t_spec_s")
+    token = _id(float(head[3]), "commands: token", zero_ok=False)
+    controller = _id(float(head[4]), "commands: controller id", zero_ok=False)
     if k_until <= k_from:
         raise MessageError(f"commands: t_until_s {head[1]} is not after t_from_s {head[0]}")
     if k_spec < k_until:
@@ -429,38 +490,127 @@ def decode_commands(msg) -> CommandBatch:
         check_event(name, float(a))
         (events if k < k_until else spec).append((k, name, float(a)))
     return CommandBatch(k_from, k_until, tuple(events),
-                        k_spec if k_spec > k_until else None, tuple(spec), tuple(guards))
+                        k_spec if k_spec > k_until else None, tuple(spec), tuple(guards),
+                        token, controller)
 
 
 # --- sample hold --------------------------------------------------------------------------
 
 SAMPLE_HOLD_LABEL = "field:" + ",".join(SAMPLE_HOLD_FIELDS)
+_N_HOLD_HEAD = 3 + len(SENSOR_NAMES)           # t_from, t_until, t_last, the 4 sensors
 
 
-def encode_sample_hold(B: MsgBackend, k_from: int, k_until: int, measured) -> Any:
+def encode_sample_hold(B: MsgBackend, k_from: int, k_until: int, measured, token: int = 0,
+                       controller: int = 0, levels=None) -> Any:
+    """`levels`: the command levels held (COMMAND_NAMES order; None: the start-up levels,
+    all 0)."""
     if measured is None:
         last = [math.nan] * (1 + len(SENSOR_NAMES))
     else:
         last = [(k_from - 1) * SAMPLE_DT_S] + [float(x) for x in measured]
-    data = np.array([k_from * SAMPLE_DT_S, k_until * SAMPLE_DT_S] + last, dtype=np.float64)
+    lv = [0.0] * N_COMMANDS if levels is None else [float(x) for x in levels]
+    data = np.array([k_from * SAMPLE_DT_S, k_until * SAMPLE_DT_S] + last
+                    + [float(token), float(controller)] + lv, dtype=np.float64)
     layout = B["std_msgs/msg/MultiArrayLayout"](
         dim=[_dim(B, SAMPLE_HOLD_LABEL, data.size, 1)], data_offset=0)
     return B[FLOAT64_MULTI_ARRAY](layout=layout, data=B.farray(data))
 
 
 def decode_sample_hold(msg) -> Request:
+    dims = list(msg.layout.dim)
+    if len(dims) != 1 or str(dims[0].label) != SAMPLE_HOLD_LABEL:
+        raise MessageError("sample_hold: layout is not (" + SAMPLE_HOLD_LABEL[:40] + "...)")
     data = _as_array(msg.data)
-    if data.size != len(SAMPLE_HOLD_FIELDS):
+    if data.size != len(SAMPLE_HOLD_FIELDS) or int(dims[0].size) != data.size:
         raise MessageError(f"sample_hold: {data.size} values, expected {len(SAMPLE_HOLD_FIELDS)}")
     k_from = t_to_k(float(data[0]), "t_from_s")
     k_until = t_to_k(float(data[1]), "t_until_s")
     if k_until <= k_from:
         raise MessageError("sample_hold: t_until_s is not after t_from_s")
-    meas = data[3:]
+    meas = data[3:_N_HOLD_HEAD]
     measured = None if np.isnan(data[2]) else tuple(float(x) for x in meas)
     if measured is not None and not all(math.isfinite(x) for x in measured):
         raise MessageError("sample_hold: non-finite sensor value")
-    return Request(k_from, k_until, measured)
+    token = _id(float(data[_N_HOLD_HEAD]), "sample_hold: token", zero_ok=True)
+    controller = _id(float(data[_N_HOLD_HEAD + 1]), "sample_hold: controller id", zero_ok=True)
+    levels = tuple(check_event(n, float(v))
+                   for n, v in zip(COMMAND_NAMES, data[_N_HOLD_HEAD + 2:]))
+    return Request(k_from, k_until, measured, token, controller, levels)
+
+
+# --- diagnostics --------------------------------------------------------------------------
+
+OK, WARN, ERROR, STALE = 0, 1, 2, 3      # diagnostic_msgs/DiagnosticStatus levels
+LEVEL_NAMES = ("OK", "WARN", "ERROR", "STALE")
+
+
+@dataclass(frozen=True)
+class DiagnosticStatus:
+    """One diagnostic_msgs/DiagnosticStatus, backend-free (`diagnostic_status` builds it)."""
+    name: str
+    level: int
+    message: str
+    hardware_id: str
+    values: tuple[tuple[str, str], ...] = ()
+
+    def value(self, key: str) -> str | None:
+        return dict(self.values).get(key)
+
+
+def _text(v) -> str:
+    if isinstance(v, (bool, np.bool_)):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return f"{float(v):.6g}"
+    return "" if v is None else str(v)
+
+
+def status_name(node: str, namespace: str = "/") -> tuple[str, str]:
+    """(name, hardware_id) of a node's status: ("hiflpc_ros: plant", "hiflpc_ros") in the
+    root namespace, ("hiflpc_ros: rig1/plant", "hiflpc_ros/rig1") in /rig1."""
+    ns = namespace.strip("/")
+    return (f"hiflpc_ros: {ns + '/' if ns else ''}{node}",
+            "hiflpc_ros" + (f"/{ns}" if ns else ""))
+
+
+def diagnostic_status(name: str, level: int, message: str,
+                      values: Mapping[str, Any] | Iterable[tuple[str, Any]] = (),
+                      hardware_id: str = "hiflpc_ros") -> DiagnosticStatus:
+    """A status as rqt_robot_monitor and Foxglove's diagnostics panel read it: level OK (0),
+    WARN (1), ERROR (2) or STALE (3); values in the given order, each turned to text (floats
+    to 6 significant digits, booleans to true/false, None to '')."""
+    if level not in (OK, WARN, ERROR, STALE):
+        raise ValueError(f"diagnostic level {level!r} is not one of 0..3 (OK, WARN, ERROR, STALE)")
+    items = values.items() if isinstance(values, Mapping) else values
+    return DiagnosticStatus(str(name), int(level), str(message), str(hardware_id),
+                            tuple((str(k), _text(v)) for k, v in items))
+
+
+def encode_diagnostics(B: MsgBackend, stamp_ns: int, statuses: Iterable[DiagnosticStatus]):
+    """diagnostic_msgs/DiagnosticArray of the statuses; header.stamp = stamp_ns (the node's
+    clock), frame_id ''."""
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    header = B["std_msgs/msg/Header"](stamp=B["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
+                                      frame_id="")
+    S, KV = B["diagnostic_msgs/msg/DiagnosticStatus"], B["diagnostic_msgs/msg/KeyValue"]
+    # `byte level`: bytes of length 1 in rclpy, an int in rosbags
+    lvl = (lambda n: bytes([n])) if B.name == "rclpy" else int
+    return B[DIAGNOSTIC_ARRAY](header=header, status=[
+        S(level=lvl(s.level), name=s.name, message=s.message, hardware_id=s.hardware_id,
+          values=[KV(key=k, value=v) for k, v in s.values]) for s in statuses])
+
+
+def decode_diagnostics(msg) -> tuple[int, list[DiagnosticStatus]]:
+    """(stamp ns, statuses) of a DiagnosticArray of either backend."""
+    out = []
+    for s in msg.status:
+        lv = s.level
+        lv = lv[0] if isinstance(lv, (bytes, bytearray)) else int(lv)
+        out.append(DiagnosticStatus(str(s.name), lv, str(s.message), str(s.hardware_id),
+                                    tuple((str(kv.key), str(kv.value)) for kv in s.values)))
+    return stamp_to_ns(msg.header.stamp), out
 
 
 # --- inputs from the robot ----------------------------------------------------------------

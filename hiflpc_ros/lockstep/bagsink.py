@@ -16,14 +16,17 @@ class PlantBagSink:
     messages as a recorded graph run; log times are the simulated publication times.
     """
 
+    CONTROLLER_ID = 1   # the controller id and tokens (1, 2, ...) of a run without a graph
+
     def __init__(self, bag: BagWriter, cfg, namespace: str = ""):
         self.bag = bag
+        self.token = 0
         self.B = codec.rosbags_backend()
         self.ns = "/" + namespace.strip("/") + "/" if namespace.strip("/") else "/"
         self.noise = sensor_noise(cfg)
         self.conn = {t.name: bag.add_topic(self.full(t.name), t.msgtype, t.qos)
                      for t in codec.TOPICS if t.publisher in ("plant", "controller")
-                     and t.name != "plant_status"}
+                     and t.name not in ("plant_status", "/diagnostics")}
 
     def full(self, name: str) -> str:
         return name if name.startswith("/") else self.ns + name
@@ -31,11 +34,15 @@ class PlantBagSink:
     def _w(self, topic: str, k: int, msg) -> None:
         self.bag.write(self.conn[topic], k * SAMPLE_NS, msg)
 
-    def request(self, k_from: int, k_until: int, measured) -> None:
-        self._w("sample_hold", k_from, codec.encode_sample_hold(self.B, k_from, k_until, measured))
+    def request(self, k_from: int, k_until: int, measured, levels=None) -> None:
+        self.token += 1
+        self._w("sample_hold", k_from, codec.encode_sample_hold(
+            self.B, k_from, k_until, measured, self.token,
+            self.CONTROLLER_ID if self.token > 1 else 0, levels))
 
     def commands(self, k_from: int, k_until: int, events) -> None:
-        self._w("commands", k_from, codec.encode_commands(self.B, k_from, k_until, events))
+        self._w("commands", k_from, codec.encode_commands(
+            self.B, k_from, k_until, events, token=self.token, controller=self.CONTROLLER_ID))
 
     def step(self, step, next_request) -> None:
         """One lockstep period: the request for the next one, then what the plant publishes."""
@@ -65,5 +72,6 @@ class RunBagRecorder:
         nxt = None
         if not final:
             nxt = (k_until, min(self.sim.period_end(), self.end_k),
-                   tuple(float(x) for x in block.measured[-1]))
+                   tuple(float(x) for x in block.measured[-1]),
+                   tuple(float(x) for x in block.commands[-1]))
         self.sink.step(step, nxt)

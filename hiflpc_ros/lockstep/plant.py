@@ -13,8 +13,8 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from ..core.channels import (FLOW_SOURCES, PRESSURE_SENSORS, SAMPLE_DT_S, SENSOR_INDEX,
-                             STATE_NAMES)
+from ..core.channels import (FLOW_SOURCES, N_COMMANDS, PRESSURE_SENSORS, SAMPLE_DT_S,
+                             SENSOR_INDEX, STATE_NAMES)
 from ..core.config import Config
 from ..core.model import SampleBlock, Simulator
 from ..core.performance import CycleTracker
@@ -122,6 +122,8 @@ class PlantLogic:
         self.end_k = end_k if end_k and end_k > 0 else None
         self.finished = False
         self.last_measured: np.ndarray | None = None
+        # the command levels held at the last sample integrated (the actuators' state)
+        self.last_levels = self.sim.u[:N_COMMANDS].copy()
         self._spec = None              # look-ahead: (k_spec, events, guards)
         self.lookahead_used = 0        # look-ahead periods taken
         self.lookahead_dropped = 0     # look-aheads ended by a guard
@@ -188,7 +190,8 @@ class PlantLogic:
         if batch.k_from != self.horizon:
             raise MessageError(
                 f"commands for [{batch.k_from * SAMPLE_DT_S:.4f}, {batch.k_until * SAMPLE_DT_S:.4f}) s "
-                f"do not continue the commands held through {self.horizon * SAMPLE_DT_S:.4f} s")
+                f"do not continue the commands held through {self.horizon * SAMPLE_DT_S:.4f} s",
+                "out_of_step")
         for k, ch, v in batch.events + batch.spec_events:
             check_event(ch, v)
         try:
@@ -220,6 +223,7 @@ class PlantLogic:
             raise RuntimeError("the plant holds no commands for the next period")
         block = self.sim.advance(end - k)
         self.last_measured = block.measured[-1].copy()
+        self.last_levels = block.commands[-1].copy()
         if self.end_k is not None and self.sim.next_sample >= self.end_k:
             self.finished = True
         self._acc_now = accumulators(self.sim), self.sim.k

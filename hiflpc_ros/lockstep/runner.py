@@ -13,6 +13,7 @@ from ..core.controller import ClosedLoopSettings
 from ..core.model import SampleBlock
 from ..core.protocol import Request
 from .controller import ControllerLogic
+from .gate import CommandGate, counting_tokens
 from .plant import PlantLogic, Step
 
 @dataclass
@@ -22,6 +23,16 @@ class LockstepResult:
     fired: int = 0
     decisions: list = field(default_factory=list)
     requests: int = 0
+
+
+def plant_request(plant: PlantLogic, gate: CommandGate) -> Request:
+    """The plant's next request, as its `sample_hold` carries it: span, sensors, token, the
+    controller in charge, the actuators' levels."""
+    k_from, k_until = plant.request()
+    m = plant.last_measured
+    return Request(k_from, k_until, None if m is None else tuple(float(x) for x in m),
+                   gate.issue(k_from, k_until), gate.paired or 0,
+                   tuple(float(x) for x in plant.last_levels))
 
 
 def run_lockstep(cfg: Config, end_k: int, controller: ControllerLogic | None = None, *,
@@ -36,6 +47,7 @@ def run_lockstep(cfg: Config, end_k: int, controller: ControllerLogic | None = N
     """
     plant = PlantLogic(cfg, seed=seed, batch_samples=batch_samples, end_k=end_k)
     ctl = controller or ControllerLogic(cfg)
+    gate = CommandGate(tokens=counting_tokens())
     pending_draws = sorted(draws)
     res = LockstepResult([])
     res.requests = 0
@@ -43,11 +55,11 @@ def run_lockstep(cfg: Config, end_k: int, controller: ControllerLogic | None = N
         while pending_draws and sample_index(pending_draws[0][0]) <= plant.sim.next_sample:
             plant.push_draw(pending_draws.pop(0)[1])
         if not plant.can_step():
-            k_from, k_until = plant.request()
-            m = plant.last_measured
-            req = Request(k_from, k_until, None if m is None else tuple(float(x) for x in m))
+            req = plant_request(plant, gate)
             batch, _ = ctl.respond(req, lookahead)
-            plant.accept(batch)
+            batch = gate.admit(batch)
+            if batch is not None and plant.accept(batch):
+                gate.taken(batch)
             res.requests += 1
             continue
         step = plant.step()
