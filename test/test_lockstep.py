@@ -214,3 +214,170 @@ def test_plant_outputs_flows_and_cycles_chunk_independent():
     for a in range(0, ref.n, 100):
         cycles += out.feed(ref.slice(a, a + 100), np.zeros(7), a + 100, a + 100 >= ref.n).cycles
     assert cycles == ref_cycles
+
+
+# --- one controller in charge (lockstep.gate) and the take-over of a running plant -----------
+
+class FakeClock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+def _drive(cfg, end_k, answer, clock, lookahead=9):
+    """PlantLogic + CommandGate as the plant node runs them; `answer(req)` gives the answers
+    that arrive for each request, in arrival order (each admitted or refused by the gate)."""
+    from hiflpc_ros.lockstep.gate import CommandGate, counting_tokens
+    from hiflpc_ros.lockstep.runner import plant_request
+    plant = PlantLogic(cfg, end_k=end_k)
+    gate = CommandGate(timeout_s=1.0, clock=clock, tokens=counting_tokens(1000))
+    blocks, refused, stalls = [], [], 0
+    while not plant.finished:
+        if plant.can_step():
+            blocks.append(plant.step().block)
+            continue
+        req = plant_request(plant, gate)
+        taken = False
+        for batch in answer(req):
+            try:
+                b = gate.admit(batch)
+            except MessageError as exc:
+                gate.refuse(exc, batch.controller)
+                refused.append(exc.kind)
+                continue
+            if b is not None and plant.accept(b):
+                gate.taken(b)
+                taken = True
+        if not taken:
+            stalls += 1
+            clock.t += 0.5             # the plant waits (request_timeout_s) and asks again
+            gate.check_silence()
+            assert stalls < 50, "the plant stalled"
+    return SampleBlock.concat(blocks), gate, refused
+
+
+def test_gate_pairs_one_controller_and_refuses_others():
+    from hiflpc_ros.lockstep.gate import CommandGate, counting_tokens
+    clock = FakeClock()
+    g = CommandGate(timeout_s=1.0, clock=clock, tokens=counting_tokens(50))
+    t = g.issue(0, 100)
+    a = CommandBatch(0, 100, (), token=t, controller=0xA)
+    assert g.admit(a) is a
+    assert g.taken(a) == "controller 00000000000a is in charge" and g.paired == 0xA
+    t2 = g.issue(100, 200)
+    assert t2 != t and g.issue(100, 200) == t2          # a repeated request keeps its token
+    with pytest.raises(MessageError) as e:               # a second controller, right token
+        g.admit(CommandBatch(100, 200, (), token=t2, controller=0xB))
+    assert e.value.kind == "second_controller" and "00000000000a is in charge" in str(e.value)
+    assert g.admit(a) is None                            # a copy of an answer taken: a repeat
+    for bad in (CommandBatch(100, 200, (), token=t2 + 1, controller=0xA),   # wrong token
+                CommandBatch(100, 10**6, (), token=t2, controller=0xA)):    # not the span asked
+        with pytest.raises(MessageError) as e:
+            g.admit(bad)
+        assert e.value.kind == "stale"
+    assert g.check_silence() is None
+    clock.t += 1.01                                      # A leaves the request unanswered
+    assert "has not answered for 1 s" in g.check_silence() and g.paired is None
+    b = CommandBatch(100, 200, (), token=t2, controller=0xB)
+    assert g.admit(b) is b and g.taken(b) and g.paired == 0xB
+
+
+def test_gate_caps_the_lookahead():
+    from hiflpc_ros.lockstep.gate import CommandGate
+    g = CommandGate(max_lookahead_s=1.0)
+    t = g.issue(0, 100)
+    far = CommandBatch(0, 100, (), k_spec=10**6, spec_events=((5000, "spark", 1.0),
+                                                             (20000, "spark", 1.0)),
+                       guards=((100, "buffer", 0.0, math.inf), (50000, "buffer", 0.0, math.inf)),
+                       token=t, controller=1)
+    got = g.admit(far)
+    assert got.k_spec == 100 + 10000 and got.spec_events == ((5000, "spark", 1.0),)
+    assert got.guards == ((100, "buffer", 0.0, math.inf),) and g.capped == 1
+
+
+def test_rogue_answers_and_a_second_controller_change_nothing():
+    """Fault 4 without ROS: before each controller's answer a rogue node answers with the
+    request's token, empty and claiming 100 s, and a second controller answers too; the
+    plant's samples are those of the undisturbed run."""
+    cfg = load_config()
+    T = CycleTiming.from_config(cfg)
+    end_k = 6 * T.period
+    ref, _ = reference(cfg, 6)
+    a, b = ControllerLogic(cfg, ident=0xA), ControllerLogic(cfg, ident=0xB)
+    state = {"n": 0}
+
+    def answer(req):
+        state["n"] += 1
+        rogue = CommandBatch(req.k_from, req.k_from + 10**6, (), token=req.token, controller=0xEE)
+        ctl = [b, a] if state["n"] == 1 else [a, b]     # B wins the very first answer
+        return [rogue] + [c.respond(req, 9)[0] for c in ctl]
+    got, gate, refused = _drive(cfg, end_k, answer, FakeClock())
+    np.testing.assert_array_equal(got.measured, ref.measured)
+    assert gate.paired == 0xB and b.in_charge and not a.in_charge
+    assert set(refused) == {"second_controller", "stale"}
+
+
+def test_controller_restart_at_an_exhaust_opening_takes_over_safely():
+    """Fault 3 without ROS: the controller is lost just after an exhaust opens (its
+    look-ahead does not reach the exhaust's close), the plant waits, a new controller comes
+    into charge: it closes the exhaust on schedule and resumes at the next cycle, so every
+    cycle is the undisturbed run's."""
+    cfg = load_config()
+    T = CycleTiming.from_config(cfg)
+    cycles = 6
+    ref, ref_cycles = reference(cfg, cycles)
+    k_kill = 2 * T.period + T.exh_on + 1
+    old, new = ControllerLogic(cfg, ident=1), ControllerLogic(cfg, ident=2)
+
+    def answer(req):
+        if req.k_from < k_kill:
+            return [old.respond(req, 9)[0]]
+        return [new.respond(req, 9)[0]] if clock.t > 103.0 else []   # restarted after 2 s
+    clock = FakeClock()
+    got, gate, _ = _drive(cfg, cycles * T.period, answer, clock)
+    assert gate.paired == 2 and gate.handovers == 1
+    k_take, sent = new.takeovers[0]
+    assert k_take > k_kill and (2 * T.period + T.exh_off, "exhaust", 0.0) in sent
+    np.testing.assert_array_equal(got.commands, ref.commands)
+    np.testing.assert_array_equal(got.measured, ref.measured)
+
+
+@pytest.mark.parametrize("phase", ["injecting", "burnt", "exhaust_late"])
+def test_takeover_vents_before_the_next_cycle(phase):
+    """A take-over turns injectors and spark off at once and vents whatever the chamber
+    holds before the next cycle's injection, which starts on the grid (no cycle is fired
+    with the exhaust open)."""
+    cfg = load_config()
+    T = CycleTiming.from_config(cfg)
+    k0 = 3 * T.period
+    k = {"injecting": k0 + T.fuel_on + 50, "burnt": k0 + T.spark_on + 100,
+         "exhaust_late": k0 + T.exh_off + 50}[phase]
+    lv = {"injecting": (0, 0, 1, 0, 0, 0), "burnt": (0, 0, 0, 0, 0, 0),
+          "exhaust_late": (0, 0, 0, 1, 1, 0)}[phase]
+    p_comb = {"injecting": 1.3e5, "burnt": 2.5e6, "exhaust_late": 1.0e5}[phase]
+    ctl = ControllerLogic(cfg, ident=5)
+    p_buf = 0.5 * (cfg["controller.buf_on_pa"] + cfg["controller.buf_off_pa"])  # no decision
+    req = Request(k, k + 100, (p_comb, 2e5, 5e5, p_buf), token=9, controller=0,
+                  levels=tuple(float(x) for x in lv))
+    batch, status = ctl.respond(req, 0)
+    assert status == "takeover" and (batch.token, batch.controller) == (9, 5)
+    sent = ctl.takeovers[0][1]
+    if phase == "injecting":
+        assert (k, "fuel_inj", 0.0) in sent
+    ex = [e for e in sent if e[1] == "exhaust"]
+    if phase == "exhaust_late":
+        assert ex == [(k, "exhaust", 0.0)]
+    else:       # vented from the schedule's opening (or now), closed before the next cycle
+        assert ex[0][2] == 1.0 and ex[-1][2] == 0.0 and ex[-1][0] <= k0 + T.period
+    assert ctl.regulator.open == bool(lv[4])
+    events = list(batch.events)
+    kk = k + 100
+    while kk < k0 + T.period + T.spark_on + 1:       # plan on to the next cycle's spark
+        events += ctl.respond(Request(kk, kk + 100, (1e5, 2e5, 5e5, p_buf), token=10,
+                                      controller=5, levels=(0,) * 6), 0)[0].events
+        kk += 100
+    fires = [e[0] for e in events if e[1] in ("fuel_inj", "air_inj", "spark") and e[2] == 1.0]
+    assert min(fires) == k0 + T.period + min(T.fuel_on, T.air_on)   # the next cycle, on grid
+    assert max(e[0] for e in sent if e[1] == "exhaust") < min(fires)
