@@ -37,10 +37,22 @@ def ros_env():
     return env
 
 
+def install_base():
+    """The colcon install space of this venv's ROS 2 distribution: <repo>/install (Jazzy) or
+    <repo>/install-kilted (`make setup ROS_DISTRO=kilted`); `make test` says which in
+    HIFLPC_INSTALL_BASE."""
+    given = os.environ.get('HIFLPC_INSTALL_BASE')
+    if given:
+        return Path(given)
+    from hiflpc_ros.io.distro import ros_distro
+    d = ros_distro()
+    return REPO_ROOT / ('install' if d == 'jazzy' else f'install-{d}')
+
+
 @pytest.fixture(scope='session')
 def install_prefix():
-    """Absolute path of the colcon install space, <repo>/install."""
-    prefix = REPO_ROOT / 'install'
+    """Absolute path of the colcon install space (`install_base()`)."""
+    prefix = install_base()
     if not (prefix / PACKAGE).is_dir():
         pytest.fail(f'no colcon install space at {prefix}: run `make setup`')
     return prefix

@@ -74,7 +74,7 @@ def test_package_xml_parses_as_ament_python():
     for person in pkg.maintainers:
         assert re.fullmatch(r'[\w.+-]+@[\w-]+(\.[\w-]+)+', person.email or ''), person.email
     exec_deps = {d.name for d in pkg.exec_depends}
-    assert {'rclpy', 'std_msgs', 'sensor_msgs', 'rosgraph_msgs'} <= exec_deps
+    assert {'rclpy', 'std_msgs', 'sensor_msgs', 'rosgraph_msgs', 'diagnostic_msgs'} <= exec_deps
 
 
 def test_colcon_identifies_ros_ament_python(ros_env):

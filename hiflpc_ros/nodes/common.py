@@ -131,6 +131,38 @@ class ExitStackOf:
         return self.stack.__exit__(*exc)
 
 
+def deserialize(raw: bytes, cls):
+    """A raw (serialized) message as a `cls` message; MessageError if it is not one."""
+    from rclpy.serialization import deserialize_message
+    try:
+        return deserialize_message(raw, cls)
+    except Exception as exc:  # noqa: BLE001 - rclpy raises RuntimeError/TypeError/...
+        raise codec.MessageError(f"not a valid {cls.__name__} ({exc})") from None
+
+
+class RefusalLog:
+    """Logs refused input with its reason, at most once a second per topic and kind (with the
+    number refused in between), so a flood cannot flood the log."""
+
+    def __init__(self, logger, period_s: float = 1.0):
+        import time
+        self.logger, self.period, self.clock = logger, period_s, time.monotonic
+        self.last: dict[tuple[str, str], float] = {}
+        self.skipped: dict[tuple[str, str], int] = {}
+
+    def log(self, topic: str, exc: Exception) -> None:
+        key = (topic, getattr(exc, "kind", "malformed"))
+        now = self.clock()
+        if now - self.last.get(key, -1e9) < self.period:
+            self.skipped[key] = self.skipped.get(key, 0) + 1
+            return
+        n = self.skipped.pop(key, 0)
+        self.last[key] = now
+        self.logger.warning(f"{topic} refused ({key[1]}): {exc}"
+                            + (f" [{n} more refused for this reason since the last report]"
+                               if n else ""))
+
+
 def describe(text: str, *, read_only: bool = False, lo=None, hi=None, integer=False,
              dynamic=False) -> ParameterDescriptor:
     d = ParameterDescriptor(description=text, read_only=read_only, dynamic_typing=dynamic)
@@ -250,7 +282,9 @@ def run_main(name: str, factory: Callable[[], Node], loop: Callable | None = Non
     demos' talker: Ctrl-C and an external shutdown end the node quietly; a StartupError is
     logged and gives exit status 2."""
     try:
-        with rclpy.init(args=args, **init_kw):
+        # Kilted's rclpy.init returns a context manager, Jazzy's None: shut down by hand
+        rclpy.init(args=args, **init_kw)
+        try:
             try:
                 node = factory()
             except (StartupError, ConfigError) as exc:
@@ -271,6 +305,8 @@ def run_main(name: str, factory: Callable[[], Node], loop: Callable | None = Non
                 executor.remove_node(node)
                 node.destroy_node()
             return int(rc or 0)
+        finally:
+            rclpy.try_shutdown()
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
 

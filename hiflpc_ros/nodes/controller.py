@@ -12,6 +12,13 @@ plant's), `config_file`; `mode` (open_loop | closed_loop), `setpoint_pa`, `injec
 this many, 0 = until stopped) and `autostart` (fire from t = 0, or wait for `fire`);
 `wait_for_subscribers` (answer only once `commands` has that many subscribers).
 Topic `fire` (std_msgs/Int32): n > 0 fire n cycles, 0 stop, n < 0 fire until stopped.
+
+Each answer carries the request's token and this controller's id (random, drawn at start-up
+and logged). A controller that starts on a running plant, or comes into charge after another
+one, takes over from the plant's reported state (`lockstep.ControllerLogic`); while another
+controller is in charge it stands by (its answers are refused by the plant) and says so.
+`sample_hold` is taken as serialized bytes and refused over its size limit before decoding.
+Health: /diagnostics once a second (`lockstep.health.controller_status`).
 """
 from __future__ import annotations
 
@@ -24,9 +31,11 @@ from ..io import codec
 from ..core.channels import SAMPLE_DT_S
 from ..core.config import ConfigError, load_config
 from ..lockstep import MODES, ClosedLoopSettings, ControllerLogic, controller_keys
-from .common import (LeanSpinner, StartupError, accept, check_overrides, declare,
-                     declare_config, describe, final_log, log_refusals, refuse, run_main,
-                     topic_qos)
+from ..lockstep.gate import fmt_id, random_tokens
+from ..lockstep.health import controller_status
+from .common import (LeanSpinner, RefusalLog, StartupError, accept, check_overrides, declare,
+                     declare_config, deserialize, describe, final_log, log_refusals, refuse,
+                     run_main, topic_qos)
 
 CLOSED = ("setpoint_pa", "injection_gain", "injection_scale_min", "injection_scale_max")
 
@@ -62,9 +71,11 @@ class ControllerNode(Node):
             read_only=True,
             lo=0, hi=100, integer=True))
         p = lambda n: self.get_parameter(n).value  # noqa: E731
+        self.ident = next(random_tokens())
         try:
             self.closed = self._closed({})
-            self.logic = ControllerLogic(self.cfg, mode=p("mode"), cycles=int(p("cycles")) or None,
+            self.logic = ControllerLogic(self.cfg, ident=self.ident, mode=p("mode"),
+                                         cycles=int(p("cycles")) or None,
                                          autostart=bool(p("autostart")), closed=self.closed)
         except ConfigError as exc:
             raise StartupError(str(exc)) from None
@@ -72,8 +83,12 @@ class ControllerNode(Node):
         self.lookahead = int(p("lookahead_periods"))
         self.pub = self.create_publisher(B[codec.FLOAT64_MULTI_ARRAY], "commands",
                                          topic_qos("commands"))
+        self.pub_diag = self.create_publisher(B[codec.DIAGNOSTIC_ARRAY], "/diagnostics",
+                                              topic_qos("/diagnostics"))
+        # raw: the size is checked before anything is decoded
         self.sub_request = self.create_subscription(
-            B[codec.FLOAT64_MULTI_ARRAY], "sample_hold", self.on_request, topic_qos("sample_hold"))
+            B[codec.FLOAT64_MULTI_ARRAY], "sample_hold", self.on_request, topic_qos("sample_hold"),
+            raw=True)
         self.sub_fire = self.create_subscription(B[codec.INT32], "fire", self.on_fire,
                                                  topic_qos("fire"))
         check_overrides(self, self.cfg)
@@ -82,11 +97,19 @@ class ControllerNode(Node):
         self.deferred = None
         self.answered = False
         self.timer = self.create_timer(0.02, self.on_timer)
-        self.counts = {"new": 0, "repeat": 0, "guard": 0, "jump": 0, "restart": 0, "refused": 0}
+        self.diag_timer = self.create_timer(1.0, self.publish_diagnostics)
+        self.counts = {"new": 0, "repeat": 0, "guard": 0, "jump": 0, "restart": 0,
+                       "takeover": 0, "standby": 0}
+        self.refused = {k: 0 for k in codec.REFUSAL_KINDS}
+        self.last_refused = None
+        self.last_request = None          # monotonic time of the last request heard
+        self.plant_controller = None      # the controller the plant reports in charge
+        self.refusals = RefusalLog(self.get_logger())
+        self.status_name = codec.status_name(self.get_name(), self.get_namespace())
         self.busy = 0.0
         self.get_logger().info(
-            f"controller ready: {self.logic.mode}, {self.cfg['controller.freq_hz']:g} Hz, "
-            f"cycle {self.logic.timing.period} samples")
+            f"controller ready: id {fmt_id(self.ident)}, {self.logic.mode}, "
+            f"{self.cfg['controller.freq_hz']:g} Hz, cycle {self.logic.timing.period} samples")
 
     def _closed(self, changes: dict) -> ClosedLoopSettings:
         v = {n: changes.get(n, self.get_parameter(n).value) for n in CLOSED}
@@ -95,13 +118,17 @@ class ControllerNode(Node):
         s.check()
         return s
 
-    def on_request(self, msg) -> None:
+    def on_request(self, raw: bytes) -> None:
         try:
-            req = codec.decode_sample_hold(msg)
+            codec.check_size("sample_hold", len(raw))
+            req = codec.decode_sample_hold(deserialize(raw, self.B[codec.FLOAT64_MULTI_ARRAY]))
         except codec.MessageError as exc:
-            self.counts["refused"] += 1
-            self.get_logger().warning(f"sample_hold refused: {exc}", throttle_duration_sec=1.0)
+            self.refused[exc.kind] += 1
+            self.last_refused = time.monotonic()
+            self.refusals.log("sample_hold", exc)
             return
+        self.last_request = time.monotonic()
+        self.plant_controller = req.controller or None
         if (self.wait_for > 0 and not self.answered
                 and self.pub.get_subscription_count() < self.wait_for):
             self.deferred = req    # only before the first answer (a recorder may leave later)
@@ -117,8 +144,35 @@ class ControllerNode(Node):
             self.get_logger().warning(
                 f"plant request at t = {req.k_from * SAMPLE_DT_S:.4f} s: {status} "
                 "(the plant and this controller were not in step)")
+        elif status == "takeover":
+            k, sent = self.logic.takeovers[-1]
+            self.get_logger().warning(
+                f"taking over a running plant at t = {k * SAMPLE_DT_S:.4f} s from its reported "
+                "state: " + (", ".join(f"{ch} {v:g} at {kk * SAMPLE_DT_S:.4f} s"
+                                       for kk, ch, v in sent) or "nothing under way")
+                + f"; the first cycle from t = "
+                + (f"{self.logic.next_slot * SAMPLE_DT_S:.4f} s" if self.logic.next_slot
+                   is not None else "the next `fire`"))
+        elif status == "standby":
+            self.get_logger().warning(
+                f"standby: the plant is run by controller {fmt_id(req.controller)}; this one "
+                f"({fmt_id(self.ident)}) is refused until that one is gone",
+                throttle_duration_sec=5.0)
         self.pub.publish(codec.encode_command_batch(self.B, batch))
         self.busy += time.perf_counter() - t0
+
+    def publish_diagnostics(self) -> None:
+        now = time.monotonic()
+        st = controller_status(
+            *self.status_name, ident=self.ident, in_charge=self.logic.in_charge,
+            plant_controller=self.plant_controller, mode=self.logic.mode,
+            fired=self.logic.fired,
+            since_request_s=None if self.last_request is None else now - self.last_request,
+            answered=self.counts, refused=self.refused,
+            last_refused_age_s=None if self.last_refused is None else now - self.last_refused,
+            pending=len(self.logic.pending))
+        self.pub_diag.publish(codec.encode_diagnostics(
+            self.B, self.get_clock().now().nanoseconds, [st]))
 
     def on_timer(self) -> None:
         if self.deferred is not None and (self.answered or

@@ -10,12 +10,19 @@ goes as fast as plant and controller allow; in `realtime` mode each batch is pub
 wall time reaches its simulated end (simulated time follows wall time) and the plant still
 never passes the commands it holds: if the controller lags, the plant waits and says so.
 
-Parameters: `mode` (fast|realtime), `batch_samples` (samples per `pressures`/`state`
-message), `seed` (sensor noise), `end_s` (stop at this simulated time, publish the last
-cycle's report and exit; 0 = run until shut down), `wait_for_subscribers` (hold the first
-sample until `pressures` has that many subscribers, e.g. a recorder, then 0.5 s for their
-other subscriptions to match),
-`request_timeout_s`; `config_file` and every model key of config/hiflpc.yaml by its dotted name.
+One controller in charge (`lockstep.gate.CommandGate`): each request carries a token, and
+the plant takes only an answer that carries it, spans the request, and comes from the
+controller it is paired with; `commands` are taken as serialized bytes and refused over
+`max_commands_bytes` before they are decoded. Health: /diagnostics once a second
+(`lockstep.health.plant_status`), and `plant_status` (JSON) for scripts.
+
+Parameters: `mode` (realtime, the default, | fast), `batch_samples` (samples per
+`pressures`/`state` message), `seed` (sensor noise), `end_s` (stop at this simulated time,
+publish the last cycle's report and exit; 0 = run until shut down), `wait_for_subscribers`
+(hold the first sample until `pressures` has that many subscribers, e.g. a recorder, then
+0.5 s for their other subscriptions to match), `request_timeout_s`, `controller_timeout_s`,
+`max_lookahead_s`, `max_commands_bytes`; `config_file` and every model key of
+config/hiflpc.yaml by its dotted name.
 """
 from __future__ import annotations
 
@@ -32,9 +39,12 @@ from ..io import codec
 from ..core.channels import PRESSURE_SENSORS, SAMPLE_DT_S, sample_index
 from ..core.config import ConfigError, load_config
 from ..lockstep import PlantLogic, plant_keys, plant_restart_only, sensor_noise, step_messages
+from ..lockstep.gate import CommandGate, fmt_id
+from ..lockstep.health import plant_status
 from ..lockstep.pacer import MODES, Pacer
-from .common import (LeanSpinner, StartupError, accept, check_overrides, declare,
-                     declare_config, describe, log_refusals, refuse, run_main, topic_qos)
+from .common import (LeanSpinner, RefusalLog, StartupError, accept, check_overrides, declare,
+                     declare_config, describe, deserialize, log_refusals, refuse, run_main,
+                     topic_qos)
 
 
 class PlantNode(Node):
@@ -44,8 +54,9 @@ class PlantNode(Node):
         keys = plant_keys(load_config())
         self.cfg_keys = set(keys)
         self.cfg = declare_config(self, keys, plant_restart_only)
-        declare(self, "mode", "fast", describe(
-            "fast: as fast as the lockstep allows; realtime: simulated time follows wall time"))
+        declare(self, "mode", "realtime", describe(
+            "realtime (default): simulated time follows wall time; fast: as fast as the "
+            "lockstep allows"))
         declare(self, "batch_samples", 100, describe(
             "10 kHz samples per pressures/state message", lo=1, hi=100000, integer=True))
         declare(self, "seed", 0, describe("sensor-noise seed", read_only=True))
@@ -58,6 +69,16 @@ class PlantNode(Node):
             read_only=True, lo=0, hi=100, integer=True))
         declare(self, "request_timeout_s", 0.5, describe(
             "repeat sample_hold when no commands arrived for this long (wall)", lo=0.01, hi=60.0))
+        declare(self, "controller_timeout_s", 1.0, describe(
+            "the controller in charge is let go once it leaves a request unanswered this long "
+            "(wall); the next controller to answer takes over", read_only=True,
+            lo=0.05, hi=600.0))
+        declare(self, "max_lookahead_s", 1.0, describe(
+            "look-ahead accepted with an answer, simulated seconds (the rest is dropped and "
+            "asked for again)", read_only=True, lo=0.0, hi=60.0))
+        declare(self, "max_commands_bytes", codec.MAX_BYTES["commands"], describe(
+            "a serialized commands message over this size is refused before decoding",
+            read_only=True, lo=1024, hi=64 * 2**20, integer=True))
         p = self.get_parameter
         self.mode = p("mode").value
         if self.mode not in MODES:
@@ -68,6 +89,11 @@ class PlantNode(Node):
                                 end_k=sample_index(end_s) if end_s > 0 else None)
         self.wait_for = int(p("wait_for_subscribers").value)
         self.request_timeout = float(p("request_timeout_s").value)
+        self.gate = CommandGate(float(p("controller_timeout_s").value),
+                                float(p("max_lookahead_s").value))
+        self.max_commands_bytes = int(p("max_commands_bytes").value)
+        self.status_name = codec.status_name(self.get_name(), self.get_namespace())
+        self.refusals = RefusalLog(self.get_logger())
         self.noise = sensor_noise(self.cfg)
         self._warm_up()
 
@@ -80,9 +106,12 @@ class PlantNode(Node):
         self.pub_pressures = self.pubs["pressures"]
         self.pub_request = pub("sample_hold")
         self.pub_status = pub("plant_status")
+        self.pub_diag = pub("/diagnostics")
         self.data_pubs = list(self.pubs.values())
+        # raw: the size is checked before anything is decoded
         self.sub_commands = self.create_subscription(
-            B[codec.FLOAT64_MULTI_ARRAY], "commands", self.on_commands, topic_qos("commands"))
+            B[codec.FLOAT64_MULTI_ARRAY], "commands", self.on_commands, topic_qos("commands"),
+            raw=True)
         self.sub_draw = self.create_subscription(
             B[codec.FLOAT64], "reservoir/draw", self.on_draw, topic_qos("reservoir/draw"))
         check_overrides(self, self.cfg)
@@ -101,6 +130,7 @@ class PlantNode(Node):
         self.t_first_unix_ns = None
         self.busy = {"integrate": 0.0, "outputs": 0.0, "publish": 0.0}  # CPU seconds
         self.latency_ms: deque = deque(maxlen=20000)   # the latest batches' (realtime)
+        self.lag_max_s = None           # realtime: the largest lag since the last status
         self.counts = {"commands": 0, "commands_refused": 0, "repeats": 0, "draws": 0,
                        "draws_refused": 0, "requests": 0, "requests_repeated": 0}
         self.get_logger().info(
@@ -114,11 +144,17 @@ class PlantNode(Node):
         Simulator(self.cfg).advance(1)
 
     # --- inputs ------------------------------------------------------------------------------
-    def on_commands(self, msg) -> None:
+    def on_commands(self, raw: bytes) -> None:
+        batch = None
         try:
-            batch = codec.decode_commands(msg)
-            if self.logic.accept(batch):
+            codec.check_size("commands", len(raw), self.max_commands_bytes)
+            batch = codec.decode_commands(deserialize(raw, self.B[codec.FLOAT64_MULTI_ARRAY]))
+            admitted = self.gate.admit(batch)
+            if admitted is not None and self.logic.accept(admitted):
                 self.counts["commands"] += 1
+                paired = self.gate.taken(admitted)
+                if paired:
+                    self.get_logger().info(paired)
                 if self.t_first is None:
                     self.t_first = time.monotonic()
                     self.t_first_unix_ns = time.time_ns()
@@ -128,7 +164,8 @@ class PlantNode(Node):
                 self.counts["repeats"] += 1
         except codec.MessageError as exc:
             self.counts["commands_refused"] += 1
-            self.get_logger().warning(f"commands refused: {exc}", throttle_duration_sec=1.0)
+            self.gate.refuse(exc, batch.controller if batch is not None else None)
+            self.refusals.log("commands", exc)
 
     def on_draw(self, msg) -> None:
         try:
@@ -138,7 +175,7 @@ class PlantNode(Node):
             self.get_logger().info(f"reservoir draw {v:g} kg/s from t = {k * SAMPLE_DT_S:.4f} s")
         except codec.MessageError as exc:
             self.counts["draws_refused"] += 1
-            self.get_logger().warning(f"reservoir/draw refused: {exc}", throttle_duration_sec=1.0)
+            self.refusals.log("reservoir/draw", exc)
 
     def on_parameters(self, params):
         cfg_changes = {p.name: p.value for p in params if p.name in self.cfg_keys}
@@ -181,7 +218,9 @@ class PlantNode(Node):
         k_from, k_until = self.logic.request()
         m = self.logic.last_measured
         self.last_request = (k_from, k_until)
-        self.pub_request.publish(codec.encode_sample_hold(self.B, k_from, k_until, m))
+        token = self.gate.issue(k_from, k_until)
+        self.pub_request.publish(codec.encode_sample_hold(
+            self.B, k_from, k_until, m, token, self.gate.paired or 0, self.logic.last_levels))
         self.last_request_wall = time.monotonic()
         self.counts["requests"] += 1
         if repeat:
@@ -225,6 +264,10 @@ class PlantNode(Node):
             return self.pacer.wait_s(self.logic.request()[0] if self.logic.can_step() else None)
         timeout = self.request_timeout if self.t_first is not None else min(
             0.2, self.request_timeout)  # the very first request may race discovery
+        let_go = self.gate.check_silence()
+        if let_go:      # ask again at once: a controller standing by takes over
+            self.get_logger().warning(let_go)
+            self._send_request(repeat=True)
         wait = self.last_request_wall + timeout - time.monotonic()
         if wait <= 0 and not self.logic.finished:
             k_from, k_until = self.last_request
@@ -265,7 +308,9 @@ class PlantNode(Node):
         self.pubs[topic].publish(msg)
         if topic == "pressures":
             if self.pacer.paced:
-                self.latency_ms.append(1e3 * self.pacer.late_s(k_due))
+                late = self.pacer.late_s(k_due)
+                self.latency_ms.append(1e3 * late)
+                self.lag_max_s = late if self.lag_max_s is None else max(self.lag_max_s, late)
             self.published_k = k_due
         self.busy["publish"] += time.perf_counter() - t0
 
@@ -289,15 +334,34 @@ class PlantNode(Node):
             "busy_s": {k: round(v, 4) for k, v in self.busy.items()},
             "lookahead_periods_used": self.logic.lookahead_used,
             "lookaheads_ended_by_guard": self.logic.lookahead_dropped,
+            "controller_in_charge": fmt_id(self.gate.paired),
+            "refused_by_kind": dict(self.gate.refused),
+            "lookaheads_capped": self.gate.capped,
             **self.counts,
         }
         self.pub_status.publish(codec.encode_string(self.B, json.dumps(status)))
+        self.publish_diagnostics()
+
+    def publish_diagnostics(self) -> None:
+        g = self.gate
+        waiting = (time.monotonic() - g.sent_at
+                   if g.sent_at is not None and not g.answered and self.started else None)
+        lag = max(0.0, self.pacer.late_s(self.published_k)) if self.pacer.paced else None
+        st = plant_status(
+            *self.status_name, mode=self.mode, started=self.started,
+            finished=self.logic.finished, sim_t_s=self.published_k * SAMPLE_DT_S, lag_s=lag,
+            lag_max_s=self.lag_max_s if self.pacer.paced else None, waiting_s=waiting,
+            gate=g, queue_depth=len(self.pacer.queue),
+            horizon_s=self.logic.horizon * SAMPLE_DT_S, counts=self.counts)
+        self.lag_max_s = None
+        self.pub_diag.publish(codec.encode_diagnostics(
+            self.B, self.get_clock().now().nanoseconds, [st]))
 
     def linger(self, timeout_s: float = 3.0) -> None:
         """At the end of a run: until every subscriber has acknowledged everything."""
         self.publish_status()
         deadline = Duration(seconds=timeout_s)
-        for p in self.data_pubs + [self.pub_status]:
+        for p in self.data_pubs + [self.pub_status, self.pub_diag]:
             p.wait_for_all_acked(deadline)
 
 
