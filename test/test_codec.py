@@ -3,6 +3,7 @@
 Both backends are exercised: the rclpy message classes the nodes publish and the rosbags
 classes the bag writer uses; their CDR bytes must be identical.
 """
+import array
 import math
 
 import numpy as np
@@ -255,6 +256,8 @@ def _plain(msg):
         return msg
     if isinstance(msg, np.ndarray):
         return msg.tolist()
+    if isinstance(msg, array.array):
+        return msg.tolist()
     if isinstance(msg, (list, tuple)):
         return [_plain(x) for x in msg]
     fields = getattr(msg, "__dataclass_fields__", None) or getattr(msg, "__slots__", ())
@@ -309,3 +312,28 @@ def test_distro_from_the_installed_wheels():
     from hiflpc_ros.io.distro import RCLPY_MAJOR, ros_distro
     major = int(metadata.version("ros-rclpy").split(".")[0])
     assert ros_distro() == RCLPY_MAJOR[major]
+
+
+def test_cdr_bytes_are_the_messages(rb, rc):
+    """The plant publishes io.cdr's bytes: each deserializes (rclpy and rosbags) to the
+    message the codec builds, and is as long as rclpy's own serialization of it."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from hiflpc_ros.io.cdr import CdrMessages
+    ts = codec.typestore()
+    enc, obj_rc, obj_rb = CdrMessages(), codec.ObjectMessages(rc), codec.ObjectMessages(rb)
+    t_s, meas, true, cmds = block(n=37)
+    rows = codec.state_rows(t_s, true, cmds, meas, np.ones(len(codec.FLOW_CHANNELS)))
+    cycle = {k: 1.5 for k in CYCLE_FIELDS} | {"fuel_method": "eq13", "peak_comb_pa": math.nan}
+    cases = [(codec.FLOAT64_MULTI_ARRAY, "pressures", (t_s, meas)),
+             (codec.FLOAT64_MULTI_ARRAY, "state", (rows,)),
+             (codec.FLUID_PRESSURE, "fluid_pressure", ("compression", 12345, 3.2e5, 40.0)),
+             (codec.CLOCK, "clock", (10**9 + 7,)),
+             (codec.STRING, "cycle", (cycle,))]
+    for msgtype, method, args in cases:
+        raw = getattr(enc, method)(*args)
+        assert isinstance(raw, bytes) and raw[:4] == b"\x00\x01\x00\x00"
+        want = getattr(obj_rc, method)(*args)
+        assert len(raw) == len(bytes(serialize_message(want))), method
+        assert _plain(deserialize_message(raw, rc[msgtype])) == _plain(want), method
+        assert _plain(ts.deserialize_cdr(raw, msgtype)) == _plain(getattr(obj_rb, method)(*args))
+    assert enc.pressures(t_s, meas) == enc.pressures(t_s, meas)   # cached layouts reused

@@ -391,7 +391,7 @@ def decode_state(msg) -> tuple[tuple[str, ...], np.ndarray]:
 
 # --- cycle report -------------------------------------------------------------------------
 
-def _jsonable(v):
+def jsonable(v):
     if isinstance(v, (np.floating, np.integer)):
         v = v.item()
     if isinstance(v, float) and not math.isfinite(v):
@@ -401,7 +401,7 @@ def _jsonable(v):
 
 def encode_cycle(B: MsgBackend, cycle: Mapping[str, Any]):
     fields = list(CYCLE_FIELDS) + [k for k in cycle if k not in CYCLE_FIELDS]
-    return B[STRING](data=json.dumps({k: _jsonable(cycle[k]) for k in fields if k in cycle}))
+    return B[STRING](data=json.dumps({k: jsonable(cycle[k]) for k in fields if k in cycle}))
 
 
 def decode_cycle(msg) -> dict:
@@ -622,6 +622,30 @@ def decode_draw(msg) -> float:
         return float(msg.data)
     except (TypeError, ValueError):
         raise MessageError(f"reservoir/draw: {msg.data!r} is not a number") from None
+
+
+class ObjectMessages:
+    """The plant's output messages as message objects of a backend; `io.cdr.CdrMessages` has
+    the same methods giving serialized bytes (what the plant node publishes). `lockstep.
+    step_messages` takes either."""
+
+    def __init__(self, B: MsgBackend):
+        self.B = B
+
+    def pressures(self, t_s, measured):
+        return encode_pressures(self.B, t_s, measured)
+
+    def state(self, rows):
+        return encode_state(self.B, rows)
+
+    def fluid_pressure(self, sensor: str, k: int, value: float, noise_pa: float):
+        return encode_fluid_pressure(self.B, sensor, k, value, noise_pa)
+
+    def clock(self, k: int):
+        return encode_clock(self.B, k)
+
+    def cycle(self, cycle: Mapping[str, Any]):
+        return encode_cycle(self.B, cycle)
 
 
 def encode_float(B: MsgBackend, value: float):

@@ -22,6 +22,7 @@ class PlantBagSink:
         self.bag = bag
         self.token = 0
         self.B = codec.rosbags_backend()
+        self.enc = codec.ObjectMessages(self.B)
         self.ns = "/" + namespace.strip("/") + "/" if namespace.strip("/") else "/"
         self.noise = sensor_noise(cfg)
         self.conn = {t.name: bag.add_topic(self.full(t.name), t.msgtype, t.qos)
@@ -48,7 +49,7 @@ class PlantBagSink:
         """One lockstep period: the request for the next one, then what the plant publishes."""
         if next_request is not None:
             self.request(*next_request)
-        for k, topic, msg in step_messages(self.B, step, self.noise):
+        for k, topic, msg in step_messages(self.enc, step, self.noise):
             self._w(topic, k, msg)
 
 

@@ -244,26 +244,28 @@ class PlantLogic:
         self.cfg = self.sim.retune({k: new[k] for k in changed})
 
 
-def step_messages(B: codec.MsgBackend, step: Step, noise_pa: dict[str, float]
+def step_messages(enc, step: Step, noise_pa: dict[str, float]
                   ) -> Iterator[tuple[int, str, object]]:
     """(due sample, topic, message) of everything the plant publishes for one integrated
     period, in publication order: each batch's `pressures`, `<sensor>/pressure` and `state`,
     then the completed cycles' `cycle_report`, then each batch's `/clock`. A message is due
     when simulated time reaches its last sample (the sample after it: `k_end`).
-    `noise_pa`: the configured noise std of each pressure sensor (FluidPressure variance)."""
+    `enc`: codec.ObjectMessages(backend) for message objects, io.cdr.CdrMessages() for
+    serialized bytes (the plant node's). `noise_pa`: the configured noise std of each pressure
+    sensor (FluidPressure variance)."""
     for b in step.batches:
-        yield b.k_end, "pressures", codec.encode_pressures(B, b.t_s, b.measured)
+        yield b.k_end, "pressures", enc.pressures(b.t_s, b.measured)
         last = b.measured[-1]
         for s in PRESSURE_SENSORS:
-            yield b.k_end, f"{s}/pressure", codec.encode_fluid_pressure(
-                B, s, b.k_end - 1, last[SENSOR_INDEX[s]], noise_pa[s])
+            yield b.k_end, f"{s}/pressure", enc.fluid_pressure(
+                s, b.k_end - 1, last[SENSOR_INDEX[s]], noise_pa[s])
         rows = codec.state_rows(b.t_s, b.true, b.commands, b.measured, b.flows)
-        yield b.k_end, "state", codec.encode_state(B, rows)
+        yield b.k_end, "state", enc.state(rows)
     k_end = step.block.k0 + step.block.n
     for c in step.cycles:
-        yield k_end, "cycle_report", codec.encode_cycle(B, c)
+        yield k_end, "cycle_report", enc.cycle(c)
     for b in step.batches:
-        yield b.k_end, "/clock", codec.encode_clock(B, b.k_end)
+        yield b.k_end, "/clock", enc.clock(b.k_end)
 
 
 def sensor_noise(cfg: Config) -> dict[str, float]:

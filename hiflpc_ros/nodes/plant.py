@@ -36,6 +36,7 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 
 from ..io import codec
+from ..io.cdr import CdrMessages
 from ..core.channels import PRESSURE_SENSORS, SAMPLE_DT_S, sample_index
 from ..core.config import ConfigError, load_config
 from ..lockstep import PlantLogic, plant_keys, plant_restart_only, sensor_noise, step_messages
@@ -95,6 +96,7 @@ class PlantNode(Node):
         self.status_name = codec.status_name(self.get_name(), self.get_namespace())
         self.refusals = RefusalLog(self.get_logger())
         self.noise = sensor_noise(self.cfg)
+        self.cdr = CdrMessages()
         self._warm_up()
 
         pub = lambda name: self.create_publisher(  # noqa: E731
@@ -279,8 +281,24 @@ class PlantNode(Node):
         return wait
 
     def _publish_due(self) -> None:
-        for publish in self.pacer.pop_due():
-            publish()
+        due = self.pacer.pop_due()
+        if not due:
+            return
+        t0 = time.perf_counter()
+        for item in due:
+            if callable(item):        # a request due with its batch (realtime)
+                item()
+                continue
+            topic, raw, k_due = item
+            self.pubs[topic].publish(raw)
+            if topic == "pressures":
+                if self.pacer.paced:
+                    late = self.pacer.late_s(k_due)
+                    self.latency_ms.append(1e3 * late)
+                    self.lag_max_s = late if self.lag_max_s is None else max(self.lag_max_s,
+                                                                             late)
+                self.published_k = k_due
+        self.busy["publish"] += time.perf_counter() - t0
 
     def _step(self) -> None:
         t0 = time.perf_counter()
@@ -299,20 +317,11 @@ class PlantNode(Node):
                 self._send_request()
         t1 = time.perf_counter()
         step = self.logic.outputs_of(block)
-        for k_due, topic, msg in step_messages(self.B, step, self.noise):
-            self.pacer.push(k_due, lambda t=topic, m=msg, k=k_due: self._publish(t, m, k))
+        push = self.pacer.push
+        # serialized here (io.cdr) and published as bytes: no message objects on this path
+        for k_due, topic, raw in step_messages(self.cdr, step, self.noise):
+            push(k_due, (topic, raw, k_due))
         self.busy["outputs"] += time.perf_counter() - t1
-
-    def _publish(self, topic: str, msg, k_due: int) -> None:
-        t0 = time.perf_counter()
-        self.pubs[topic].publish(msg)
-        if topic == "pressures":
-            if self.pacer.paced:
-                late = self.pacer.late_s(k_due)
-                self.latency_ms.append(1e3 * late)
-                self.lag_max_s = late if self.lag_max_s is None else max(self.lag_max_s, late)
-            self.published_k = k_due
-        self.busy["publish"] += time.perf_counter() - t0
 
     def publish_status(self) -> None:
         self.last_status_wall = time.monotonic()
