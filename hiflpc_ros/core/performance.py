@@ -20,6 +20,8 @@ from .channels import C, CYCLE_FIELDS, O, SAMPLE_DT_S, SENSOR_NAMES
 from .model import SampleBlock
 
 _SI = {name: i for i, name in enumerate(SENSOR_NAMES)}
+_PEAK_COLS = [_SI["combustion"], _SI["compression"]]
+_NONE = np.empty(0, dtype=np.int64)
 
 
 class CycleTracker:
@@ -53,9 +55,12 @@ class CycleTracker:
         cmd = block.commands
         inj = (cmd[:, C["air_inj"]] > 0) | (cmd[:, C["fuel_inj"]] > 0)
         spark = cmd[:, C["spark"]] > 0
-        inj_rise = np.flatnonzero(inj & ~np.concatenate([[self._inj_prev], inj[:-1]]))
-        spark_rise = np.flatnonzero(spark & ~np.concatenate([[self._spark_prev], spark[:-1]]))
         starts = []
+        inj_rise = spark_rise = _NONE
+        if inj.any() or spark.any():    # (most periods have neither: skip the edge search)
+            inj_rise = np.flatnonzero(inj & ~np.concatenate([[self._inj_prev], inj[:-1]]))
+            spark_rise = np.flatnonzero(spark & ~np.concatenate([[self._spark_prev],
+                                                                 spark[:-1]]))
         if inj_rise.size:
             edges = sorted([(int(i), 1) for i in inj_rise] + [(int(i), 0) for i in spark_rise])
             for i, is_inj in edges:
@@ -103,10 +108,10 @@ class CycleTracker:
 
     def _extend(self, block, a, b):
         c = self._cur
-        m = block.measured[a:b]
-        c["peak_comb_pa"] = max(c["peak_comb_pa"], float(m[:, _SI["combustion"]].max()))
-        c["peak_comp_pa"] = max(c["peak_comp_pa"], float(m[:, _SI["compression"]].max()))
-        if (block.commands[a:b, C["buf_valve"]] > 0).any():
+        peak = block.measured[a:b, _PEAK_COLS].max(axis=0)
+        c["peak_comb_pa"] = max(c["peak_comb_pa"], float(peak[0]))
+        c["peak_comp_pa"] = max(c["peak_comp_pa"], float(peak[1]))
+        if not c["refilled"] and block.commands[a:b, C["buf_valve"]].max() > 0:
             c["refilled"] = True
 
     def _close(self, block, i):

@@ -18,10 +18,12 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..core.channels import CYCLE_FIELDS, SENSOR_FRAME
+from ..core.channels import CYCLE_FIELDS, SAMPLE_NS, SENSOR_FRAME
 from . import codec
 
 _ENCAPSULATION = b"\x00\x01\x00\x00"   # CDR_LE
+_TIME = struct.Struct("<iI")
+_TWO_F8 = struct.Struct("<dd")
 
 
 def _pad(n: int, align: int) -> int:
@@ -65,6 +67,7 @@ class CdrMessages:
 
     def __init__(self):
         self._heads: dict[tuple, bytes] = {}
+        self._frames: dict[str, bytes] = {}
 
     def _multi_array(self, label0: str, rows: np.ndarray, label1: str = "sample") -> bytes:
         c, n = rows.shape
@@ -82,11 +85,13 @@ class CdrMessages:
         return self._multi_array(codec.STATE_LABEL, rows)
 
     def fluid_pressure(self, sensor: str, k: int, value: float, noise_pa: float) -> bytes:
-        sec, nsec = codec.k_to_stamp(k)
-        frame, at = _string(SENSOR_FRAME[sensor], 8)
-        p = _pad(at, 8)
-        return (_ENCAPSULATION + struct.pack("<iI", sec, nsec) + frame + b"\x00" * p
-                + struct.pack("<dd", float(value), float(noise_pa) ** 2))
+        frame = self._frames.get(sensor)
+        if frame is None:
+            s, at = _string(SENSOR_FRAME[sensor], 8)
+            frame = self._frames[sensor] = s + b"\x00" * _pad(at, 8)
+        ns = int(k) * SAMPLE_NS
+        return b"".join((_ENCAPSULATION, _TIME.pack(ns // 1_000_000_000, ns % 1_000_000_000),
+                         frame, _TWO_F8.pack(float(value), float(noise_pa) ** 2)))
 
     def clock(self, k: int) -> bytes:
         return _ENCAPSULATION + struct.pack("<iI", *codec.k_to_stamp(k))

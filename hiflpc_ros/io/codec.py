@@ -335,10 +335,15 @@ def _matrix_from(msg, label0: str | None, label1: str = "sample",
 
 # --- pressures, sensors, clock ------------------------------------------------------------
 
+_PRESSURE_COLS = [SENSOR_INDEX[s] for s in PRESSURE_SENSORS]
+
+
 def pressure_rows(t_s: np.ndarray, measured: np.ndarray) -> np.ndarray:
     """(4, n) rows of the pressures message from sample times and the (n, 4) sensor block."""
-    cols = [SENSOR_INDEX[s] for s in PRESSURE_SENSORS]
-    return np.vstack([t_s, measured[:, cols].T])
+    out = np.empty((1 + len(_PRESSURE_COLS), t_s.shape[0]))
+    out[0] = t_s
+    out[1:] = measured[:, _PRESSURE_COLS].T
+    return out
 
 
 def encode_pressures(B: MsgBackend, t_s: np.ndarray, measured: np.ndarray):
@@ -368,12 +373,22 @@ def encode_clock(B: MsgBackend, k: int):
 STATE_LABEL = "channel:" + ",".join(STATE_CHANNELS)
 
 
+_N_OUT, _N_CMD = len(OUTPUT_NAMES), len(COMMAND_NAMES)
+
+
 def state_rows(t_s, true, commands, measured, flows) -> np.ndarray:
     """(len(STATE_CHANNELS), n) rows; flows is (len(FLOW_CHANNELS),) or (n, ...)."""
     n = true.shape[0]
-    fl = np.broadcast_to(np.asarray(flows, dtype=np.float64), (n, len(FLOW_CHANNELS)))
-    return np.vstack([t_s[None, :], true.T, commands.T,
-                      measured[:, SENSOR_INDEX["buffer"]][None, :], fl.T])
+    out = np.empty((len(STATE_CHANNELS), n))
+    out[0] = t_s
+    a = 1 + _N_OUT
+    out[1:a] = true.T
+    out[a:a + _N_CMD] = commands.T
+    a += _N_CMD
+    out[a] = measured[:, SENSOR_INDEX["buffer"]]
+    fl = np.asarray(flows, dtype=np.float64)
+    out[a + 1:] = fl[:, None] if fl.ndim == 1 else fl.T
+    return out
 
 
 def encode_state(B: MsgBackend, rows: np.ndarray):

@@ -40,7 +40,10 @@ class Batch:
 
     @property
     def t_s(self) -> np.ndarray:
-        return (self.k0 + np.arange(self.n)) * SAMPLE_DT_S
+        t = self.__dict__.get("_t_s")
+        if t is None:
+            t = self.__dict__["_t_s"] = (self.k0 + np.arange(self.n)) * SAMPLE_DT_S
+        return t
 
 
 @dataclass

@@ -129,6 +129,7 @@ class PlantNode(Node):
         self.last_status_wall = 0.0
         self.published_k = 0            # samples published so far
         self.t_first = None             # wall time the first commands arrived
+        self.cpu_first = 0.0            # process CPU time (all threads) then
         self.t_first_unix_ns = None
         self.busy = {"integrate": 0.0, "outputs": 0.0, "publish": 0.0}  # CPU seconds
         self.latency_ms: deque = deque(maxlen=20000)   # the latest batches' (realtime)
@@ -160,6 +161,7 @@ class PlantNode(Node):
                 if self.t_first is None:
                     self.t_first = time.monotonic()
                     self.t_first_unix_ns = time.time_ns()
+                    self.cpu_first = time.process_time()
                 if self.pacer.anchor is None and self.mode == "realtime":
                     self._anchor(0)
             else:
@@ -383,12 +385,14 @@ def loop(node: PlantNode, executor) -> int:
             break
         spinner.spin_once(wait)
     wall = time.monotonic() - (node.t_first or time.monotonic())
+    cpu = time.process_time() - node.cpu_first
     sim = node.published_k * SAMPLE_DT_S
     node.get_logger().info(
         f"run complete at t = {sim:.4f} s: {wall:.2f} s wall since the first commands "
         f"({sim / max(wall, 1e-9):.1f}x real time); {node.counts['commands']} command "
         f"messages, {node.counts['commands_refused']} refused; busy "
-        + ", ".join(f"{k} {v:.2f} s" for k, v in node.busy.items()))
+        + ", ".join(f"{k} {v:.2f} s" for k, v in node.busy.items())
+        + f"; process CPU {cpu:.2f} s ({1e3 * cpu / max(sim, 1e-9):.1f} ms per simulated s)")
     node.linger()
     return 0
 
