@@ -40,6 +40,25 @@ def param_args(params: Mapping[str, object]) -> list[str]:
     return out
 
 
+def env_for_python(env: Mapping[str, str], python: str) -> dict:
+    """`env` for a process of another venv's `python` (e.g. the other ROS 2 distribution's):
+    without this venv's library directories on LD_LIBRARY_PATH and without the ROS wheels'
+    bootstrap guard, so that the other venv's bootstrapper sets up its own libraries."""
+    out = dict(env)
+    here = os.path.realpath(sys.prefix)
+    if os.path.realpath(os.path.dirname(os.path.dirname(python))) == here:
+        return out
+    out.pop("_ROS_WHEELS_BOOTSTRAP_COMPLETE", None)
+    parts = [p for p in out.get("LD_LIBRARY_PATH", "").split(os.pathsep)
+             if p and not os.path.realpath(p).startswith(here + os.sep)
+             and os.path.realpath(p) != here]
+    if parts:
+        out["LD_LIBRARY_PATH"] = os.pathsep.join(parts)
+    else:
+        out.pop("LD_LIBRARY_PATH", None)
+    return out
+
+
 class NodeProcess:
     def __init__(self, name: str, argv: list[str], env: Mapping[str, str], log: Path,
                  cwd: str | None = None):
@@ -93,8 +112,8 @@ class Graph:
                  namespace: str | None = None):
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        self.env = dict(os.environ if env is None else env)
         self.python = python or sys.executable
+        self.env = env_for_python(os.environ if env is None else env, self.python)
         self.exe_dir = Path(exe_dir) if exe_dir else None   # installed lib/hiflpc_ros
         self.namespace = namespace
         self.nodes: list[NodeProcess] = []
@@ -173,6 +192,10 @@ class Listener:
         self.recv: list[tuple[int, int]] = []   # (k_end, receipt time.monotonic_ns)
         self.commands = 0
         self.on_cycle: Callable[[dict], None] | None = None
+        self.diagnostics: list[tuple[int, codec.DiagnosticStatus]] = []  # (receipt ns, status)
+        self.requests: list = []                 # decoded sample_hold (codec.Request)
+        self.on_request: Callable[[object], None] | None = None
+        self.on_state: Callable[[tuple, np.ndarray], None] | None = None
         subs = []
         want = topics or ("pressures", "/clock", "cycle_report", "plant_status", "state",
                           *(f"{s}/pressure" for s in codec.PRESSURE_SENSORS))
@@ -196,6 +219,10 @@ class Listener:
                 sub(t, self._on_state)
             elif t == "commands":
                 sub(t, self._on_commands)
+            elif t == "/diagnostics":
+                sub(t, self._on_diagnostics)
+            elif t == "sample_hold":
+                sub(t, self._on_request)
             elif t.endswith("/pressure"):
                 sub(t, lambda m, s=t.split("/")[0]: self._on_fluid(s, m))
         self.executor = make_executor()
@@ -226,8 +253,27 @@ class Listener:
             self.samples.append(rows)
 
     def _on_state(self, msg) -> None:
-        if self.keep_state:
-            self.state.append(codec.decode_state(msg))
+        if self.keep_state or self.on_state is not None:
+            names, rows = codec.decode_state(msg)
+            if self.keep_state:
+                self.state.append((names, rows))
+            if self.on_state is not None:
+                self.on_state(names, rows)
+
+    def _on_diagnostics(self, msg) -> None:
+        now = time.monotonic_ns()
+        self.diagnostics += [(now, s) for s in codec.decode_diagnostics(msg)[1]]
+
+    def _on_request(self, msg) -> None:
+        req = codec.decode_sample_hold(msg)
+        self.requests.append(req)
+        if self.on_request is not None:
+            self.on_request(req)
+
+    def statuses(self, name_suffix: str) -> list[codec.DiagnosticStatus]:
+        """The /diagnostics statuses heard whose name ends with `name_suffix` ('/plant')."""
+        return [s for _, s in self.diagnostics
+                if s.name.endswith(name_suffix) or s.name.endswith(" " + name_suffix.lstrip("/"))]
 
     def _on_clock(self, msg) -> None:
         self.clock_ns.append(codec.stamp_to_ns(msg.clock))
