@@ -57,7 +57,9 @@ class LeanSpinner:
         from rclpy.signals import SignalHandlerGuardCondition
         self.node, self.executor = node, executor
         self.ctx = node.context
-        self.subs = list(subscriptions)          # (subscription, handler(msg))
+        # (subscription, handler(msg)[, most messages taken per wake-up]): a limit keeps a
+        # burst of costly messages (the plant's `commands` flood) from holding up the caller
+        self.subs = list(subscriptions)
         self.slow = slow_period_s
         self.coalesce = coalesce_s   # after a wake-up, let more messages arrive (throughput)
         self.next_slow = 0.0
@@ -67,16 +69,18 @@ class LeanSpinner:
 
     def _take_all(self, ready) -> int:
         n = 0
-        for sub, handler in self.subs:
+        for sub, handler, *limit in self.subs:
             if ready is not None and sub.handle.pointer not in ready:
                 continue
-            while True:
+            left = limit[0] if limit else -1
+            while left:
                 with sub.handle:
                     info = sub.handle.take_message(sub.msg_type, sub.raw)
                 if info is None:
                     break
                 handler(info[0])
                 n += 1
+                left -= 1
         self.taken += n
         return n
 
@@ -99,9 +103,9 @@ class LeanSpinner:
         wait = self.next_slow - time.monotonic()
         if timeout_s is not None:
             wait = min(wait, timeout_s)
-        with ExitStackOf([s.handle for s, _ in self.subs] + [self.gc.handle, self.ctx.handle]):
+        with ExitStackOf([s[0].handle for s in self.subs] + [self.gc.handle, self.ctx.handle]):
             self.ws.clear_entities()
-            for sub, _ in self.subs:
+            for sub, *_ in self.subs:
                 self.ws.add_subscription(sub.handle)
             self.ws.add_guard_condition(self.gc.handle)
             self.ws.wait(max(0, int(wait * 1e9)))
@@ -129,6 +133,38 @@ class ExitStackOf:
 
     def __exit__(self, *exc):
         return self.stack.__exit__(*exc)
+
+
+def _libc():
+    import ctypes
+    import ctypes.util
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    except OSError:
+        return None
+
+
+def keep_large_buffers(limit_bytes: int = 64 * 2**20) -> None:
+    """glibc: serve buffers up to `limit_bytes` from the heap and keep freed ones there, so
+    that taking a huge message (refused at once) does not map, fault in and unmap fresh
+    pages each time (a 10 MiB take: ~4 ms instead of 15-50); `release_memory` gives them
+    back once such a burst is over. No-op elsewhere."""
+    libc = _libc()
+    try:
+        libc.mallopt(-3, int(limit_bytes))          # M_MMAP_THRESHOLD
+        libc.mallopt(-1, int(2 * limit_bytes))      # M_TRIM_THRESHOLD
+    except AttributeError:
+        pass
+
+
+def release_memory() -> None:
+    """Give freed heap memory back to the system (glibc malloc_trim), e.g. after a huge
+    message was refused: the allocator would otherwise keep its pages. No-op elsewhere."""
+    libc = _libc()
+    try:
+        libc.malloc_trim(0)
+    except AttributeError:
+        pass
 
 
 def deserialize(raw: bytes, cls):

@@ -44,8 +44,8 @@ from ..lockstep.gate import CommandGate, fmt_id
 from ..lockstep.health import plant_status
 from ..lockstep.pacer import MODES, Pacer
 from .common import (LeanSpinner, RefusalLog, StartupError, accept, check_overrides, declare,
-                     declare_config, describe, deserialize, log_refusals, refuse, run_main,
-                     topic_qos)
+                     declare_config, describe, deserialize, keep_large_buffers, log_refusals,
+                     refuse, release_memory, run_main, topic_qos)
 
 
 class PlantNode(Node):
@@ -134,6 +134,7 @@ class PlantNode(Node):
         self.busy = {"integrate": 0.0, "outputs": 0.0, "publish": 0.0}  # CPU seconds
         self.latency_ms: deque = deque(maxlen=20000)   # the latest batches' (realtime)
         self.lag_max_s = None           # realtime: the largest lag since the last status
+        self.trim_at = None             # huge messages were refused: give memory back then
         self.counts = {"commands": 0, "commands_refused": 0, "repeats": 0, "draws": 0,
                        "draws_refused": 0, "requests": 0, "requests_repeated": 0}
         self.get_logger().info(
@@ -170,6 +171,8 @@ class PlantNode(Node):
             self.counts["commands_refused"] += 1
             self.gate.refuse(exc, batch.controller if batch is not None else None)
             self.refusals.log("commands", exc)
+            if exc.kind == "too_large":   # once the flood is over (`work`)
+                self.trim_at = time.monotonic() + 0.5
 
     def on_draw(self, msg) -> None:
         try:
@@ -246,6 +249,10 @@ class PlantNode(Node):
 
     def work(self) -> float | None:
         """Integrate and publish what is allowed now; the seconds to wait for more."""
+        if self.trim_at is not None and time.monotonic() >= self.trim_at \
+                and not self.pacer.due_soon(0.005):
+            self.trim_at = None
+            release_memory()
         if time.monotonic() - self.last_status_wall >= 1.0 and not self.pacer.due_soon():
             self.publish_status()
         if not self.started:
@@ -377,7 +384,8 @@ class PlantNode(Node):
 
 
 def loop(node: PlantNode, executor) -> int:
-    spinner = LeanSpinner(node, executor, [(node.sub_commands, node.on_commands),
+    # one `commands` message per wake-up: between two, due batches are published
+    spinner = LeanSpinner(node, executor, [(node.sub_commands, node.on_commands, 1),
                                            (node.sub_draw, node.on_draw)])
     while not node.done:
         wait = node.work()
@@ -398,6 +406,7 @@ def loop(node: PlantNode, executor) -> int:
 
 
 def main(args=None) -> int:
+    keep_large_buffers()
     return run_main("plant", PlantNode, loop, args=args)
 
 
