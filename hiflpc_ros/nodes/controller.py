@@ -63,9 +63,10 @@ class ControllerNode(Node):
             "cycles to fire (0: until stopped)", read_only=True, lo=0, hi=10**9, integer=True))
         declare(self, "autostart", True, describe(
             "fire from the first sample (false: wait for a `fire` message)", read_only=True))
-        declare(self, "lookahead_periods", 9, describe(
+        declare(self, "lookahead_periods", 49, describe(
             "periods of guarded look-ahead sent with each answer (0: strict one-period "
-            "lockstep); fewer round trips, same samples", lo=0, hi=1000, integer=True))
+            "lockstep); fewer round trips, same samples (a realtime plant takes 0.1 s of it)",
+            lo=0, hi=1000, integer=True))
         declare(self, "wait_for_subscribers", 0, describe(
             "give the first answer only once `commands` has this many subscribers",
             read_only=True,

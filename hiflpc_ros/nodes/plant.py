@@ -48,6 +48,10 @@ from .common import (LeanSpinner, RefusalLog, StartupError, accept, check_overri
                      refuse, release_memory, run_main, topic_qos)
 
 
+# realtime: the look-ahead the plant takes with an answer (fast mode: max_lookahead_s)
+REALTIME_LOOKAHEAD_S = 0.1
+
+
 class PlantNode(Node):
     def __init__(self):
         super().__init__("plant")
@@ -76,7 +80,9 @@ class PlantNode(Node):
             lo=0.05, hi=600.0))
         declare(self, "max_lookahead_s", 1.0, describe(
             "look-ahead accepted with an answer, simulated seconds (the rest is dropped and "
-            "asked for again)", read_only=True, lo=0.0, hi=60.0))
+            f"asked for again); in realtime mode at most {REALTIME_LOOKAHEAD_S:g} s, so that "
+            "`fire` and parameter changes reach the plant as promptly as without look-ahead",
+            read_only=True, lo=0.0, hi=60.0))
         declare(self, "max_commands_bytes", codec.MAX_BYTES["commands"], describe(
             "a serialized commands message over this size is refused before decoding",
             read_only=True, lo=1024, hi=64 * 2**20, integer=True))
@@ -90,8 +96,8 @@ class PlantNode(Node):
                                 end_k=sample_index(end_s) if end_s > 0 else None)
         self.wait_for = int(p("wait_for_subscribers").value)
         self.request_timeout = float(p("request_timeout_s").value)
-        self.gate = CommandGate(float(p("controller_timeout_s").value),
-                                float(p("max_lookahead_s").value))
+        self.max_lookahead = float(p("max_lookahead_s").value)
+        self.gate = CommandGate(float(p("controller_timeout_s").value), self._lookahead_cap())
         self.max_commands_bytes = int(p("max_commands_bytes").value)
         self.status_name = codec.status_name(self.get_name(), self.get_namespace())
         self.refusals = RefusalLog(self.get_logger())
@@ -141,6 +147,10 @@ class PlantNode(Node):
             f"plant ready: mode {self.mode}, {self.logic.batch_samples} samples a batch, "
             f"period {self.logic.sim.period} samples"
             + (f", ends at {end_s:g} s" if end_s > 0 else ""))
+
+    def _lookahead_cap(self) -> float:
+        return (min(self.max_lookahead, REALTIME_LOOKAHEAD_S) if self.mode == "realtime"
+                else self.max_lookahead)
 
     def _warm_up(self) -> None:
         """Load the compiled kernel now (~0.3 s on its first call), not in the first period."""
@@ -206,6 +216,7 @@ class PlantNode(Node):
             self.logic.batch_samples = int(other["batch_samples"])
         if "mode" in other and other["mode"] != self.mode:
             self.mode = other["mode"]
+            self.gate.max_lookahead_s = self._lookahead_cap()
             self.pacer.set_mode(self.mode)
             if self.mode == "realtime" and self.started:
                 self._anchor(self.published_k)

@@ -45,7 +45,11 @@ def _plant_summary(log: str) -> dict:
                   r"\(([\d.]+)x real time\)", log)
     if not m:
         return {}
-    return {"sim_s": float(m.group(1)), "wall_s": float(m.group(2)), "x": float(m.group(3))}
+    out = {"sim_s": float(m.group(1)), "wall_s": float(m.group(2)), "x": float(m.group(3))}
+    cpu = re.search(r"process CPU ([\d.]+) s \(([\d.]+) ms per simulated s\)", log)
+    if cpu:
+        out.update(cpu_s=float(cpu.group(1)), cpu_ms_per_sim_s=float(cpu.group(2)))
+    return out
 
 
 def bench_fast(sim_s: float = FAST_SIM_S, batch: int = 100, workdir: Path | None = None) -> dict:
@@ -80,13 +84,15 @@ def bench_fast(sim_s: float = FAST_SIM_S, batch: int = 100, workdir: Path | None
         e2e = (last_ns - first_ns) * 1e-9 if first_ns else None
     expected = int(round(sim_s / SAMPLE_DT_S))
     out = {"sim_s": sim_s, "batch_samples": batch, "plant_wall_s": s.get("wall_s"),
-           "x_plant": s.get("x"), "e2e_wall_s": e2e,
+           "x_plant": s.get("x"), "plant_cpu_ms_per_sim_s": s.get("cpu_ms_per_sim_s"),
+           "e2e_wall_s": e2e,
            "x_end_to_end": sim_s / e2e if e2e else None,
            "bag_samples": n, "lost_samples": expected - n}
     print(f"graph fast: plant + controller + recorder, {sim_s:g} s simulated, "
           f"{batch} samples a batch: {out['x_plant']:.1f}x real time at the plant, "
           f"{out['x_end_to_end']:.1f}x end to end into the bag ({e2e:.2f} s wall); "
-          f"bag holds {n} of {expected} samples", flush=True)
+          f"bag holds {n} of {expected} samples; plant CPU "
+          f"{out['plant_cpu_ms_per_sim_s'] or float('nan'):.0f} ms per simulated s", flush=True)
     return out
 
 
