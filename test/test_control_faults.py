@@ -117,9 +117,10 @@ def test_second_controller_refused_until_the_first_is_gone(cfg, T, ros_env, tmp_
         assert lis.spin_until(warned, 30), g.logs()[-4000:]
         st = [s for s in lis.statuses("/plant") if "second controller" in s.message][-1]
         in_charge = st.value("controller in charge")
-        first, second = (a, b) if in_charge in a.log() else (b, a)
-        assert in_charge in first.log()
-        assert st.value("second controllers refused (last 5 s)") in second.log()
+        ident = lambda c: f"controller ready: id {c}"  # noqa: E731
+        first, second = (a, b) if ident(in_charge) in a.log() else (b, a)
+        assert ident(in_charge) in first.log()
+        assert ident(st.value("second controllers refused (last 5 s)")) in second.log()
         standby = lambda: any(s.message.startswith("standby")  # noqa: E731
                               and s.level == codec.WARN for s in lis.statuses("/controller"))
         assert lis.spin_until(standby, 5)
@@ -227,7 +228,7 @@ def test_flood_of_huge_commands(cfg, T, ros_env, tmp_path, request):
         ctl.stop()
         log = plant.log()
     lis.close()
-    during = [s for _, s in lis.diagnostics[n_diag:] if s.name.endswith("/plant")]
+    during = [s for _, s in lis.diagnostics[n_diag:] if s.name == f"hiflpc_ros: {ns}/plant"]
     lag = [float(s.value("realtime lag max ms (last 1 s)") or 0) for s in during]
     print(f"flood: plant RSS {[round(r / 1024) for r in rss]} MiB; lag max per second {lag} ms")
     assert lag and max(lag) < 1000.0, lag          # decoding them took ~1 s each, in turn

@@ -270,10 +270,11 @@ class Listener:
         if self.on_request is not None:
             self.on_request(req)
 
-    def statuses(self, name_suffix: str) -> list[codec.DiagnosticStatus]:
-        """The /diagnostics statuses heard whose name ends with `name_suffix` ('/plant')."""
-        return [s for _, s in self.diagnostics
-                if s.name.endswith(name_suffix) or s.name.endswith(" " + name_suffix.lstrip("/"))]
+    def statuses(self, node: str) -> list[codec.DiagnosticStatus]:
+        """The /diagnostics statuses heard of node `node` ('plant', '/plant') in this
+        listener's namespace (/diagnostics is one topic for every namespace)."""
+        name, _ = codec.status_name(node.lstrip("/"), self.node.get_namespace())
+        return [s for _, s in self.diagnostics if s.name == name]
 
     def _on_clock(self, msg) -> None:
         self.clock_ns.append(codec.stamp_to_ns(msg.clock))
