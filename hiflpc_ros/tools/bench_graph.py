@@ -11,7 +11,10 @@ realtime: plant (realtime) + controller + recorder + an rclpy listener in this p
   CLOCK_MONOTONIC (the plant's pacing clock; this machine's wall clock is slewed against it by
   up to 0.5 %); lost samples = expected minus received.
 
-`python -m hiflpc_ros.tools.bench_graph [--fast-only|--realtime-only] [--rt-seconds S]`.
+flood: a realtime plant + controller sent two bursts of ten 10 MiB `commands` (fault 5): its
+  realtime lag (from /diagnostics) and resident memory.
+
+`python -m hiflpc_ros.tools.bench_graph [--fast-only|--realtime-only|--flood] [--rt-seconds S]`.
 Asserts nothing: speed is measured, never a test.
 """
 from __future__ import annotations
@@ -137,6 +140,66 @@ def bench_realtime(sim_s: float = RT_SIM_S, workdir: Path | None = None) -> dict
     return out
 
 
+def _rss_mib(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def bench_flood(floods: int = 2, workdir: Path | None = None) -> dict:
+    """A realtime plant + controller; this process sends `floods` bursts of ten 10 MiB
+    well-formed `commands` (fault 5) and reads the plant's realtime lag from /diagnostics
+    (the largest publication lag of each second) and its resident memory after each burst."""
+    from ..io import codec
+    from .launcher import Graph, Listener
+    env = _env()
+    rows = np.zeros((10 * 2**20 // 32, 4))
+    rows[:, 1] = 4.0
+    with tempfile.TemporaryDirectory(dir=workdir) as d:
+        lis = Listener("flood_bench", topics=("pressures", "plant_status", "/diagnostics"))
+        huge = codec._matrix_msg(lis.B, "row", rows, codec.COMMAND_FIELDS_LABEL,
+                                 offset_data=(0.0, 0.01, 0.01, 1.0, 1.0))
+        pub = lis.publisher("commands")
+        with Graph(Path(d) / "logs", env=env) as g:
+            g.start("controller", {})
+            plant = g.start("plant", {"end_s": 3.0 + 2.0 * floods, "wait_for_subscribers": 1})
+            ok = lis.spin_until(lambda: lis.n_samples >= 20000, 60)
+            lag_before = [float(s.value("realtime lag max ms (last 1 s)") or 0)
+                          for s in lis.statuses("plant")]
+            rss = [_rss_mib(plant.pid)]
+            n0 = len(lis.diagnostics)
+            for _ in range(floods):
+                for _ in range(10):
+                    pub.publish(huge)
+                    lis.spin_for(0.02)
+                lis.spin_for(1.5)
+                rss.append(_rss_mib(plant.pid))
+            ok = ok and lis.spin_until(lambda: plant.poll() is not None, 60)
+            lis.spin_for(0.3)
+            logs = g.logs()
+        name = codec.status_name("plant", "/")[0]
+        lag = [float(s.value("realtime lag max ms (last 1 s)") or 0)
+               for _, s in lis.diagnostics[n0:] if s.name == name]
+        status = lis.status or {}
+        got = lis.n_samples
+        lis.close()
+    if not ok or not lag:
+        return {"error": "the flood run failed", "log": logs[-3000:]}
+    out = {"floods": floods, "messages": 10 * floods, "lag_max_ms_per_second": lag,
+           "lag_max_ms": max(lag), "lag_before_ms": lag_before, "rss_mib": rss,
+           "refused_too_large": (status.get("refused_by_kind") or {}).get("too_large"),
+           "lost_samples": int(round((3.0 + 2.0 * floods) / SAMPLE_DT_S)) - got}
+    print(f"graph flood: {10 * floods} commands of 10 MiB at a realtime plant: realtime lag "
+          f"max {max(lag):.1f} ms (largest of each second: "
+          f"{', '.join(f'{x:.1f}' for x in lag)}; before the flood "
+          f"{', '.join(f'{x:.1f}' for x in lag_before)}); plant RSS "
+          f"{' -> '.join(f'{x:.0f}' for x in rss)} MiB; {out['refused_too_large']} refused by "
+          f"size; lost samples {out['lost_samples']}", flush=True)
+    return out
+
+
 def bench_closed_loop(sim_s: float = 40.0, setpoint_pa: float = 4.5e5, p_res0: float = 4.0e5,
                       settle_s: float = 5.0, draws=None, mode: str = "fast",
                       workdir: Path | None = None, namespace: str | None = None,
@@ -196,6 +259,7 @@ def run(fast: bool = True, realtime: bool = True, rt_seconds: float = RT_SIM_S,
         res["fast_batch1000"] = bench_fast(fast_seconds, 1000)
     if realtime:
         res["realtime"] = bench_realtime(rt_seconds)
+        res["flood"] = bench_flood()
     return res
 
 
@@ -207,7 +271,12 @@ def main(argv=None) -> int:
     ap.add_argument("--fast-seconds", type=float, default=FAST_SIM_S)
     ap.add_argument("--closed-loop", action="store_true",
                     help="only the closed-loop setpoint error on the graph (40 s, fast)")
+    ap.add_argument("--flood", action="store_true",
+                    help="only the flood of 10 MiB commands at a realtime plant (fault 5)")
     a = ap.parse_args(argv)
+    if a.flood:
+        print(json.dumps({"flood": bench_flood()}, indent=1))
+        return 0
     if a.closed_loop:
         res = {"closed_loop": bench_closed_loop()}
         print(json.dumps(res, indent=1))

@@ -174,6 +174,7 @@ class Listener:
         else:
             self._own_init = False
         self.node = Node(name, namespace=namespace or "")
+        self.namespace = self.node.get_namespace()
         self.B = codec.rclpy_backend()
         self.keep_samples, self.keep_state = keep_samples, keep_state
         self.samples: list[np.ndarray] = []
@@ -273,7 +274,7 @@ class Listener:
     def statuses(self, node: str) -> list[codec.DiagnosticStatus]:
         """The /diagnostics statuses heard of node `node` ('plant', '/plant') in this
         listener's namespace (/diagnostics is one topic for every namespace)."""
-        name, _ = codec.status_name(node.lstrip("/"), self.node.get_namespace())
+        name, _ = codec.status_name(node.lstrip("/"), self.namespace)
         return [s for _, s in self.diagnostics if s.name == name]
 
     def _on_clock(self, msg) -> None:
