@@ -305,6 +305,17 @@ def test_jazzy_and_kilted_types_are_the_same():
         assert j.hash_rihs01(t) == k.hash_rihs01(t), t
     with pytest.raises(ValueError, match="humble"):
         codec.typestore("humble")
+    # and a message serialized with one store's classes is read back by the other's
+    t_s, meas, true, cmds = block(n=5)
+    for a_, b_ in (("jazzy", "kilted"), ("kilted", "jazzy")):
+        A, tb = codec.rosbags_backend(a_), codec.typestore(b_)
+        msgs = [(codec.FLOAT64_MULTI_ARRAY, codec.encode_pressures(A, t_s, meas)),
+                (codec.FLUID_PRESSURE, codec.encode_fluid_pressure(A, "reservoir", 9, 5e5, 3.0)),
+                (codec.DIAGNOSTIC_ARRAY, codec.encode_diagnostics(A, 7, [
+                    codec.diagnostic_status("hiflpc_ros: plant", codec.WARN, "m", {"k": 1})]))]
+        for t, m in msgs:
+            raw = codec.typestore(a_).serialize_cdr(m, t)
+            assert _plain(tb.deserialize_cdr(raw, t)) == _plain(m), (a_, b_, t)
 
 
 def test_distro_from_the_installed_wheels():
