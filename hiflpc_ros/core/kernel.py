@@ -1,29 +1,48 @@
 """The compiled hot path: right-hand side of the HIFLPC model and its integrator.
 
-Numba-compiled, SI units, no Python objects. `rhs` is the model (ch. 5 Eq 13-38, ch. 6 Eq 20);
-`advance` integrates it over whole 1e-4 s samples with an adaptive two-stage Rosenbrock-W
-method (ROS2, Verwer et al. 1999) whose W-matrix is the analytic diagonal of the Jacobian:
+Compiled (numba, ahead of time where possible), SI units, no Python objects. `rhs` is the model
+(ch. 5 Eq 13-38, ch. 6 Eq 20); `advance` integrates it over whole 1e-4 s samples with an
+adaptive four-stage Rosenbrock-W method (ROS34PW2, Rang & Angermann 2005):
 
-    (I - g h D) k1 = f(y_n)
-    (I - g h D) k2 = f(y_n + h k1) - 2 k1,        g = 1 + 1/sqrt(2)
-    y_{n+1} = y_n + h (3/2 k1 + 1/2 k2)
+    (I - g h W) k_i = h f(y_n + sum_j a_ij k_j) + h W sum_j c_ij k_j,   i = 1..4
+    y_{n+1} = y_n + sum_i b_i k_i,   error estimate sum_i (b_i - b^_i) k_i (second order)
 
-ROS2 is second order for *any* matrix D (a W-method), so D only has to capture the stiff modes
-for stability: here those are the small chambers' pressures relaxing through orifices (the
-sqrt(dP) flow law near equal pressures, the 20 mm^3 end volume with the pump valve open) and
-the combustion poles. The embedded estimate is the linearly implicit Euler solution y_n + h k1.
-Samples between steps come from cubic Hermite interpolation; commands change only at sample
-instants, where a step always ends. End stops (piston, pump check valve) are projections with
-the seed's restitution coefficients.
+ROS34PW2 is third order for *any* W (a W-method), L-stable and stiffly accurate, so W only has
+to capture the stiff modes: the Jacobian's diagonal (the small chambers' pressures relaxing
+through orifices - the sqrt(dP) flow law near equal pressures, the 20 mm^3 end volume with the
+pump valve open - the combustion poles, the valve and damper rates) plus the couplings of the
+masses (and mass or enthalpy accounts) to the three pressures through the orifice flows, so that
+a mass follows its chamber's stiff pressure instead of being updated explicitly beside it. W is
+lower block-triangular: one pass solves it. The error is measured per state against rtol x
+(typical magnitude + size) in the max norm (`_err_norm`). Samples between steps come from cubic
+Hermite interpolation; commands change only at sample instants, where a step always ends. End
+stops (piston, pump check valve) are located inside a step to within a contact tolerance and
+applied there with the seed's restitution coefficients (`_impact_fraction`, `project_stops`).
 
 State, command and output indices come from `channels`; parameter indices are below.
 """
 import math
 
 import numpy as np
-from numba import njit
 
 from .channels import C, O, S, N_OUTPUTS, N_STATES, FIRST_ACCUMULATOR, SAMPLE_DT_S
+
+# --- compilation ---------------------------------------------------------------------------
+# Every function below marked @compiled is plain Python until the kernel is compiled. The
+# integrator `advance` comes from an ahead-of-time compiled extension module built once per
+# kernel version and machine (numba.pycc, cached next to this file like numba's own cache), so
+# a process that only simulates never imports numba; without a C compiler it falls back to
+# numba's JIT (same machine code target, same bits). See `advance` at the end of this file.
+_COMPILED: list = []  # (function, numba options), in definition order
+
+
+def compiled(**options):
+    """Mark a function as part of the compiled kernel (numba nopython mode)."""
+    def mark(fn):
+        _COMPILED.append((fn, options))
+        return fn
+    return mark
+
 
 # --- kernel parameter vector (filled by model.pack_params) -----------------------------------
 KPARAMS = (
@@ -116,27 +135,32 @@ O_E_RELEASE_J = O["e_release_j"]
 U_SPARK, U_AIR, U_FUEL, U_EXH, U_BFV, U_DRAW = (C["spark"], C["air_inj"], C["fuel_inj"],
                                                 C["exhaust"], C["buf_valve"], C["draw_kg_s"])
 
-# error-control absolute tolerances per state (SI); accumulators are not error-controlled
-ATOL = np.zeros(N_STATES)
-for _name, _tol in (("p_comb_pa", 10.0), ("m_comb_kg", 1e-10), ("m_fuel_comb_kg", 1e-11),
-                    ("m_prod_comb_kg", 1e-10), ("p_comp_pa", 10.0), ("m_comp_kg", 1e-10),
-                    ("p_res_pa", 10.0), ("m_res_kg", 1e-9), ("m_buf_kg", 1e-10),
-                    ("v_comb_m3", 1e-9), ("q_m3_s", 1e-6), ("x_check_m", 1e-6),
-                    ("v_check_m_s", 1e-4), ("a_air", 1e-4), ("da_air_1_s", 0.1),
-                    ("a_fuel", 1e-4), ("da_fuel_1_s", 0.1), ("a_exh", 1e-4),
-                    ("da_exh_1_s", 0.1), ("a_int", 1e-4), ("da_int_1_s", 0.1),
-                    ("a_bfv", 1e-4), ("da_bfv_1_s", 0.1), ("e_unburnt_j", 1e-3),
-                    ("e_flame_j", 1e-3)):
-    ATOL[S[_name]] = _tol
+# error control: each controlled state's error is measured against rtol x (its typical
+# magnitude + its size), so one tolerance governs every state and a tighter rtol converges all
+# of them (an absolute floor independent of rtol would cap the accuracy). Accumulators are not
+# error-controlled. The piston's volume is scaled by the smaller of the two chambers it bounds;
+# the reservoir's and the buffer's pressure and masses by their typical change alone (a cycle
+# moves the reservoir by 0.6 %, and that change is the figure of merit).
+ERR_SCALE = np.zeros(N_STATES)
+for _name, _sc in (("p_comb_pa", 1e5), ("m_comb_kg", 1e-5), ("m_fuel_comb_kg", 1e-6),
+                   ("m_prod_comb_kg", 1e-5), ("p_comp_pa", 1e5), ("m_comp_kg", 1e-5),
+                   ("p_res_pa", 1e4), ("m_res_kg", 1e-5), ("m_buf_kg", 1e-6),
+                   ("v_comb_m3", 1e-6), ("q_m3_s", 1e-3), ("x_check_m", 1e-3),
+                   ("v_check_m_s", 0.1), ("a_air", 1.0), ("da_air_1_s", 1e3),
+                   ("a_fuel", 1.0), ("da_fuel_1_s", 1e3), ("a_exh", 1.0),
+                   ("da_exh_1_s", 1e3), ("a_int", 1.0), ("da_int_1_s", 1e3),
+                   ("a_bfv", 1.0), ("da_bfv_1_s", 1e3), ("e_unburnt_j", 10.0),
+                   ("e_flame_j", 10.0)):
+    ERR_SCALE[S[_name]] = _sc
 N_CTRL = FIRST_ACCUMULATOR  # states 0..N_CTRL-1 are error-controlled
 
 
-@njit(cache=True, inline="always")
+@compiled(inline="always")
 def _clip01(x):
     return 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
 
 
-@njit(cache=True)
+@compiled()
 def orifice(cda, p1, t1, p2, t2, gam, c1, c2, pcr, psi_lam, r_lam):
     """Isentropic orifice mass flow from side 1 to side 2 (Eq 30-31, Richer & Hurmuzlu).
 
@@ -160,7 +184,7 @@ def orifice(cda, p1, t1, p2, t2, gam, c1, c2, pcr, psi_lam, r_lam):
         dmd = 0.0
     elif r < r_lam:  # subsonic
         a = r ** (1.0 / gam)
-        b = r ** ((gam - 1.0) / gam)
+        b = r / a  # r ** ((gam - 1) / gam)
         s = math.sqrt(1.0 - b)
         psi = a * s
         dpsi = a * s / (gam * r) - a * b * (gam - 1.0) / (gam * r) / (2.0 * s)
@@ -177,7 +201,7 @@ def orifice(cda, p1, t1, p2, t2, gam, c1, c2, pcr, psi_lam, r_lam):
     return -m, -dmd, -dmu
 
 
-@njit(cache=True, inline="always")
+@compiled(inline="always")
 def flap(dp, crack, full):
     """Injector check-flap effective-area factor (Eq 34-36): 0 below cracking, linear, 1."""
     if dp <= crack:
@@ -187,7 +211,7 @@ def flap(dp, crack, full):
     return (dp - crack) / (full - crack)
 
 
-@njit(cache=True, inline="always")
+@compiled(inline="always")
 def diaphragm_pressure(dv, p):
     """Pressure held by the two diaphragms at displacement dv [m^3] (Eq 33, P = K_tot dV)."""
     x = dv * 1e9  # mm^3, the units of the Eq 33 fit
@@ -195,7 +219,7 @@ def diaphragm_pressure(dv, p):
     return 1e3 * k * x
 
 
-@njit(cache=True)
+@compiled()
 def diaphragm_energy(dv, p):
     """Energy stored in the diaphragms at displacement dv [J]: integral of P dV."""
     x = dv * 1e9
@@ -203,7 +227,7 @@ def diaphragm_energy(dv, p):
     return e * 1e-6  # kPa mm^3 = 1e-6 J
 
 
-@njit(cache=True)
+@compiled()
 def temperatures(y, p):
     """Gas temperatures of the three control volumes (Eq 19-21: T = P V / (m R))."""
     vc = y[VC]
@@ -214,14 +238,14 @@ def temperatures(y, p):
     return tc, tp, tr
 
 
-@njit(cache=True, inline="always")
+@compiled(inline="always")
 def _valve(y, dy, ia, ida, u, wn, zeta):
     """Second-order valve opening (Eq 32): a/u = wn^2 / (s^2 + 2 zeta wn s + wn^2)."""
     dy[ia] = y[ida]
     dy[ida] = wn * wn * (u - y[ia]) - 2.0 * zeta * wn * y[ida]
 
 
-@njit(cache=True)
+@compiled()
 def combustion_poles(tc, p):
     """The two real poles of Eq 28 with the Arrhenius-like rate of Eq 29, wc = K exp(-A/T)."""
     wc = p[COMB_K] * math.exp(-p[COMB_A] / max(tc, 1.0))
@@ -230,9 +254,13 @@ def combustion_poles(tc, p):
     return wc * (z - root), wc * (z + root)
 
 
-@njit(cache=True)
-def rhs(y, u, p, dy, dg):
-    """dy = f(y, u); dg = the diagonal of df/dy used as the W-matrix (stiff terms only)."""
+@compiled()
+def rhs(y, u, p, dy, dg, wl, jac):
+    """dy = f(y, u) and, if jac, the W-matrix of the Rosenbrock steps: dg its diagonal (the
+    stiff terms of df/dy), wl[i, 0..2] the coupling of state i to the three pressures (p_comb,
+    p_comp, p_res) through the orifice flows, for every mass (and mass or enthalpy account)
+    those flows feed. A pressure relaxing stiffly through an open valve then carries the masses
+    along with it instead of leaving them to an explicit update (W is lower block-triangular)."""
     gm1 = p[GAM] - 1.0
     cp = p[CP]
     p_atm = p[P_ATM]
@@ -299,8 +327,11 @@ def rhs(y, u, p, dy, dg):
     # --- liquid piston (Eq 17-18, 33) with its end stops ------------------------------------
     dv = vc - p[V_COMB_MIN]
     f = (pc - pp - diaphragm_pressure(dv, p) - p[FRIC] * abs(q) * q - p[DIA_DAMP] * q)
-    if (dv <= 0.0 and f <= 0.0) or (vp <= p[V_COMP_MIN] and f >= 0.0):
-        dy[VC] = 0.0  # resting on a stop: held there by the net force (the restitution
+    # resting on a stop (put there by project_stops, so not moving into it) and pressed onto
+    # it: held. A trial stage past a stop while still moving into it flies on, so that the
+    # impact is located on a smooth path.
+    if (dv <= 0.0 and f <= 0.0 and q >= 0.0) or (vp <= p[V_COMP_MIN] and f >= 0.0 and q <= 0.0):
+        dy[VC] = 0.0  # held there by the net force (the restitution
         dy[Q] = 0.0   # rebound, 1e-4 of the impact speed, is not integrated)
     else:
         dy[VC] = q
@@ -308,7 +339,8 @@ def rhs(y, u, p, dy, dg):
 
     # --- pump check valve (Eq 37-38) ----------------------------------------------------------
     fk = (pp - pr) * p[CK_A] - p[CK_K] * (x + p[CK_X0]) - p[CK_B] * y[VK]
-    if (x <= 0.0 and fk <= 0.0) or (x >= p[CK_XMAX] and fk >= 0.0):
+    if (x <= 0.0 and fk <= 0.0 and y[VK] >= 0.0) or (x >= p[CK_XMAX] and fk >= 0.0
+                                                      and y[VK] <= 0.0):
         dy[XK] = 0.0  # on its seat or its lift stop, held there
         dy[VK] = 0.0
     else:
@@ -344,6 +376,8 @@ def rhs(y, u, p, dy, dg):
     dy[ACC_MR] = m_draw + m_leak
     dy[ACC_MB] = m_fill
 
+    if not jac:
+        return
     # --- W-matrix diagonal: d(dP/dt)/dP through the orifices, combustion poles, dampers -------
     tu_air = tr if m_air > 0.0 else tc
     tu_fuel = t_amb if m_fuel > 0.0 else tc
@@ -363,9 +397,31 @@ def rhs(y, u, p, dy, dg):
     dg[DAB] = -2.0 * z * p[WN_BFV]
     dg[E1] = -p1
     dg[E2] = -p2
+    # couplings to the pressures: d(dy_i)/dP of the flows (temperatures held)
+    mc_i = 1.0 / mc
+    oc_c = ((dexh_c if m_exh > 0.0 else 0.0) - (dfu_c if m_fuel < 0.0 else 0.0)
+            - (dair_c if m_air < 0.0 else 0.0))
+    oc_r = -(dair_r if m_air < 0.0 else 0.0)
+    wl[MC, 0], wl[MC, 1], wl[MC, 2] = dair_c + dfu_c - dexh_c, 0.0, dair_r
+    wl[MFC, 0] = (dfu_c if m_fuel > 0.0 else 0.0) - y[MFC] * mc_i * oc_c
+    wl[MFC, 1], wl[MFC, 2] = 0.0, -y[MFC] * mc_i * oc_r
+    wl[MPC, 0], wl[MPC, 1], wl[MPC, 2] = -y[MPC] * mc_i * oc_c, 0.0, -y[MPC] * mc_i * oc_r
+    wl[MP, 0], wl[MP, 1], wl[MP, 2] = 0.0, dint_p - dpu_p, -dpu_r
+    wl[MR, 0], wl[MR, 1], wl[MR, 2] = -dair_c, dpu_p, dpu_r - dair_r - dlk_r
+    wl[MB, 0], wl[MB, 1], wl[MB, 2] = -dfu_c, 0.0, 0.0
+    wl[ACC_MF, 0], wl[ACC_MF, 1], wl[ACC_MF, 2] = dfu_c, 0.0, 0.0
+    wl[ACC_MA, 0], wl[ACC_MA, 1], wl[ACC_MA, 2] = dair_c, 0.0, dair_r
+    wl[ACC_MP, 0], wl[ACC_MP, 1], wl[ACC_MP, 2] = 0.0, dpu_p, dpu_r
+    wl[ACC_MX, 0], wl[ACC_MX, 1], wl[ACC_MX, 2] = dexh_c, 0.0, 0.0
+    wl[ACC_MI, 0], wl[ACC_MI, 1], wl[ACC_MI, 2] = 0.0, dint_p, 0.0
+    wl[ACC_MR, 0], wl[ACC_MR, 1], wl[ACC_MR, 2] = 0.0, 0.0, dlk_r
+    wl[ACC_HX, 0], wl[ACC_HX, 1], wl[ACC_HX, 2] = cp * tu_exh * dexh_c, 0.0, 0.0
+    wl[ACC_HI, 0], wl[ACC_HI, 1], wl[ACC_HI, 2] = 0.0, cp * tu_int * dint_p, 0.0
+    wl[ACC_HR, 0], wl[ACC_HR, 1], wl[ACC_HR, 2] = 0.0, 0.0, cp * tr * dlk_r
+    wl[ACC_HF, 0], wl[ACC_HF, 1], wl[ACC_HF, 2] = cp * tu_fuel * dfu_c, 0.0, 0.0
 
 
-@njit(cache=True)
+@compiled()
 def outputs(y, p, out):
     """The per-sample output row (channels.OUTPUTS) from a state vector."""
     tc, tp, tr = temperatures(y, p)
@@ -380,7 +436,8 @@ def outputs(y, p, out):
     out[O_T_COMB_K] = tc
     out[O_T_COMP_K] = tp
     out[O_T_RES_K] = tr
-    out[O_QDOT_COMB_W] = combustion_poles(tc, p)[1] * y[E2]
+    # (a flame stage below 1e-30 J, long burnt out, releases nothing worth an exp per sample)
+    out[O_QDOT_COMB_W] = combustion_poles(tc, p)[1] * y[E2] if y[E2] > 1e-30 else 0.0
     out[O_A_AIR] = y[AA]
     out[O_A_FUEL] = y[AF]
     out[O_A_EXH] = y[AX]
@@ -389,47 +446,108 @@ def outputs(y, p, out):
     out[O_E_RELEASE_J] = y[ACC_QC]
 
 
-@njit(cache=True)
+@compiled(inline="always")
+def _stop_tols(p):
+    """Contact tolerances: how close to a stop a body counts as on it. Piston: a millionth of
+    the end volume of the chamber that stop closes (so the isentropic snap onto it moves no gas
+    measurably); check valve: a millionth of its lift."""
+    return 1e-6 * p[V_COMB_MIN], 1e-6 * p[V_COMP_MIN], 1e-6 * p[CK_XMAX]
+
+
+@compiled()
+def _snap_volume(y, v_new, p):
+    """Put the piston at v_new, compressing or expanding both chambers' gas isentropically by
+    the (tolerance-sized) move, so pressure, mass and temperature stay consistent."""
+    vc = y[VC]
+    if v_new == vc:
+        return
+    g = p[GAM]
+    y[PC] *= (vc / v_new) ** g
+    y[PP] *= ((p[V_SUM] - vc) / (p[V_SUM] - v_new)) ** g
+    y[VC] = v_new
+
+
+@compiled()
 def project_stops(y, p):
-    """End stops as projections with restitution (App. B coefficients); losses are booked."""
-    dv = y[VC] - p[V_COMB_MIN]
-    vmax = p[V_SUM] - p[V_COMP_MIN]
-    if dv < 0.0 or y[VC] > vmax:
-        y[VC] = p[V_COMB_MIN] if dv < 0.0 else vmax
-        q0 = y[Q]
-        if (dv < 0.0 and q0 < 0.0) or (dv >= 0.0 and q0 > 0.0):
+    """End stops (App. B restitution coefficients), applied where a step ends on a stop.
+
+    A body within the contact tolerance of a stop, or past it, and moving into it, is put on
+    the stop with its velocity reversed times the restitution; the kinetic energy lost is
+    booked. Returns 1 if it changed a position or a velocity.
+    """
+    tol_lo, tol_hi, tol_x = _stop_tols(p)
+    vmin, vmax = p[V_COMB_MIN], p[V_SUM] - p[V_COMP_MIN]
+    hit = 0
+    vc, q0 = y[VC], y[Q]
+    at_lo = vc < vmin + tol_lo and (q0 < 0.0 or vc < vmin)
+    at_hi = vc > vmax - tol_hi and (q0 > 0.0 or vc > vmax)
+    if at_lo or at_hi:
+        _snap_volume(y, vmin if at_lo else vmax, p)
+        if (at_lo and q0 < 0.0) or (at_hi and q0 > 0.0):
             y[Q] = -p[RESTI] * q0
             y[ACC_WD] += 0.5 * p[INERT] * (q0 * q0 - y[Q] * y[Q])
-    x = y[XK]
-    if x < 0.0 or x > p[CK_XMAX]:
-        y[XK] = 0.0 if x < 0.0 else p[CK_XMAX]
-        v0 = y[VK]
-        if (x < 0.0 and v0 < 0.0) or (x > 0.0 and v0 > 0.0):
+        hit = 1
+    x, v0 = y[XK], y[VK]
+    at_lo = x < tol_x and (v0 < 0.0 or x < 0.0)
+    at_hi = x > p[CK_XMAX] - tol_x and (v0 > 0.0 or x > p[CK_XMAX])
+    if at_lo or at_hi:
+        y[XK] = 0.0 if at_lo else p[CK_XMAX]
+        if (at_lo and v0 < 0.0) or (at_hi and v0 > 0.0):
             y[VK] = -p[CK_E] * v0
+        hit = 1
     for i in (AA, AF, AX, AI, AB, E1, E2, MFC, MPC):
         if y[i] < 0.0:
             y[i] = 0.0
+    return hit
 
 
-@njit(cache=True)
-def _impact_fraction(y0, y1, p):
-    """Where in a step (0..1) the piston or the check valve first crosses a stop; 1 if none."""
+@compiled(inline="always")
+def _crossing(a, b, va, vb, h, s):
+    """First root in (0, 1] of the step's cubic Hermite position through (a, va), (b, vb)
+    minus the stop s, given a on the near side and b past it: secant start, Newton steps."""
+    th = (a - s) / (a - b)
+    for _ in range(6):
+        t2 = th * th
+        om = 1.0 - th
+        pos = ((1.0 + 2.0 * th) * om * om * a + th * om * om * h * va
+               + t2 * (3.0 - 2.0 * th) * b + t2 * (th - 1.0) * h * vb) - s
+        dpos = 6.0 * th * (th - 1.0) * (a - b) + h * (om * (1.0 - 3.0 * th) * va
+                                                     + th * (3.0 * th - 2.0) * vb)
+        if dpos == 0.0:
+            break
+        nt = th - pos / dpos
+        if not (0.0 < nt <= 1.0):
+            break
+        done = abs(nt - th) < 1e-12
+        th = nt
+        if done:
+            break
+    return min(max(th, 0.0), 1.0)
+
+
+@compiled()
+def _impact_fraction(y0, y1, h, p):
+    """Where in a step (0..1) the piston or the check valve first passes a stop by more than
+    its contact tolerance; 1 if none does (a landing within the tolerance is taken as is).
+    Positions move on a cubic through both ends' positions and velocities."""
+    tol_lo, tol_hi, tol_x = _stop_tols(p)
     th = 1.0
     vmin, vmax = p[V_COMB_MIN], p[V_SUM] - p[V_COMP_MIN]
-    a, b = y0[VC], y1[VC]
-    if a > vmin and b < vmin:
-        th = min(th, (a - vmin) / (a - b))
-    if a < vmax and b > vmax:
-        th = min(th, (vmax - a) / (b - a))
-    a, b = y0[XK], y1[XK]
-    if a > 0.0 and b < 0.0:
-        th = min(th, a / (a - b))
-    if a < p[CK_XMAX] and b > p[CK_XMAX]:
-        th = min(th, (p[CK_XMAX] - a) / (b - a))
+    a, b, va, vb = y0[VC], y1[VC], y0[Q], y1[Q]
+    if a >= vmin and b < vmin - tol_lo:
+        th = min(th, _crossing(a, b, va, vb, h, vmin))
+    if a <= vmax and b > vmax + tol_hi:
+        th = min(th, _crossing(a, b, va, vb, h, vmax))
+    a, b, va, vb = y0[XK], y1[XK], y0[VK], y1[VK]
+    if a >= 0.0 and b < -tol_x:
+        th = min(th, _crossing(a, b, va, vb, h, 0.0))
+    xm = p[CK_XMAX]
+    if a <= xm and b > xm + tol_x:
+        th = min(th, _crossing(a, b, va, vb, h, xm))
     return th
 
 
-@njit(cache=True)
+@compiled()
 def apply_event(y, u, ch, val, p):
     """A command taking effect at a sample instant. Returns 1 if it ignited a charge."""
     if ch == U_IGNITE:
@@ -452,42 +570,111 @@ def apply_event(y, u, ch, val, p):
     return 0
 
 
-@njit(cache=True)
-def _err_norm(y0, y1, e, rtol):
+@compiled()
+def _err_norm(y0, y1, e, rtol, p):
+    """The step's error in the max norm over the controlled states, each relative to
+    rtol x (typical magnitude + size); 1 is the tolerance."""
     s = 0.0
+    vmax = p[V_SUM]
     for i in range(N_CTRL):
-        sc = ATOL[i] + rtol * max(abs(y0[i]), abs(y1[i]))
-        r = e[i] / sc
-        s += r * r
-    return math.sqrt(s / N_CTRL)
+        if i == VC:
+            mag = min(min(y0[i], vmax - y0[i]), min(y1[i], vmax - y1[i]))
+        elif i == PR or i == MR or i == MB:
+            mag = 0.0
+        else:
+            mag = max(abs(y0[i]), abs(y1[i]))
+        s = max(s, abs(e[i]) / (rtol * (ERR_SCALE[i] + mag)))
+    return s
 
 
-@njit(cache=True)
-def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
+# ROS34PW2 (Rang & Angermann 2005): a 4-stage Rosenbrock-W method, third order for any W
+# (here the diagonal of the Jacobian plus the masses' couplings to the pressures), L-stable,
+# stiffly accurate, with an embedded second-order solution for the error estimate. Form of
+# Hairer & Wanner (IV.7): (I - g h W) k_i = h f(y + sum_j a_ij k_j) + h W sum_j c_ij k_j.
+RW_G = 4.3586652150845900e-01
+RW_A = np.zeros((4, 4))
+RW_A[1, 0] = 8.7173304301691801e-01
+RW_A[2, :2] = (8.4457060015369423e-01, -1.1299064236484185e-01)
+RW_A[3, 2] = 1.0
+RW_C = np.zeros((4, 4))
+RW_C[1, 0] = -8.7173304301691801e-01
+RW_C[2, :2] = (-9.0338057013044082e-01, 5.4180672388095326e-02)
+RW_C[3, :3] = (2.4212380706095346e-01, -1.2232505839045147e+00, 5.4526025533510214e-01)
+RW_B = np.array((2.4212380706095346e-01, -1.2232505839045147e+00, 1.5452602553351020e+00,
+                 4.3586652150845900e-01))
+RW_E = RW_B - np.array((3.7810903145819369e-01, -9.6042292212423178e-02, 0.5,
+                        2.1793326075422950e-01))  # third- minus second-order weights
+
+
+RW_A21, RW_A31, RW_A32 = RW_A[1, 0], RW_A[2, 0], RW_A[2, 1]  # RW_A[3] = (0, 0, 1)
+RW_C21, RW_C31, RW_C32 = RW_C[1, 0], RW_C[2, 0], RW_C[2, 1]
+RW_C41, RW_C42, RW_C43 = RW_C[3, 0], RW_C[3, 1], RW_C[3, 2]
+# the states with a coupling to the pressures in W (rhs sets wl only for these)
+COUPLED = np.array(sorted({MC, MFC, MPC, MP, MR, MB, ACC_MF, ACC_MA, ACC_MP, ACC_MX, ACC_MI,
+                           ACC_MR, ACC_HX, ACC_HI, ACC_HR, ACC_HF}), dtype=np.int64)
+
+
+@compiled(inline="always")
+def _stage(k, f, v, dg, wl, inv, hh, gh):
+    """One Rosenbrock-W stage: k = (I - gh W)^-1 hh (f + W v), W = diag(dg) + the pressure
+    couplings wl (lower triangular: the pressures first, then the states coupled to them);
+    inv = 1 / (1 - gh dg)."""
+    n = k.shape[0]
+    vc, vp, vr = v[PC], v[PP], v[PR]
+    for i in range(n):
+        k[i] = hh * (f[i] + dg[i] * v[i]) * inv[i]
+    kc, kp, kr = k[PC], k[PP], k[PR]
+    for m in range(COUPLED.shape[0]):
+        i = COUPLED[m]
+        k[i] += (hh * (wl[i, 0] * vc + wl[i, 1] * vp + wl[i, 2] * vr)
+                 + gh * (wl[i, 0] * kc + wl[i, 1] * kp + wl[i, 2] * kr)) * inv[i]
+
+
+H_RESTART = 1e-6  # [s] first step after an impact
+
+# states the output row is computed from (the dense output interpolates only these)
+OUT_STATES = np.array(sorted({PC, PP, PR, MB, VC, Q, XK, MC, MP, MR, AA, AF, AX, AI, E2,
+                              ACC_MF, ACC_QC}), dtype=np.int64)
+
+
+@compiled()
+def _advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
     """Integrate n samples from the current state.
 
     y: state at sample 0 of this call (updated in place to the state at sample n).
     u: command levels in force (updated in place). ev_k/ev_ch/ev_val: events at relative sample
     indices 0..n-1, sorted by index. out[j] / cmd_out[j]: output row and command levels of
-    sample j (commands as applied at that sample). hstate[0]: step size carried between calls.
-    stats: [accepted steps, rejected steps, ignitions] accumulated.
+    sample j (commands as applied at that sample). hstate[0]: the step size proposed by the
+    controller, carried between calls. stats: [accepted steps, rejected steps, ignitions,
+    right-hand-side evaluations, steps rejected for a stop passed inside them] accumulated.
+
+    Steps are ROS34PW2 steps with the error of the embedded second-order solution held below
+    the tolerance (max norm, _err_norm); a step always ends at a command sample and on an end
+    stop it reaches (within the contact tolerance); samples in between come from the cubic
+    Hermite interpolant of the step's ends (third order, as the method).
     """
-    g = 1.0 + 1.0 / math.sqrt(2.0)
     dt = SAMPLE_DT_S
     rtol = p[RTOL]
     hmax = p[H_MAX]
     nst = N_STATES
     f0 = np.empty(nst)
     dg = np.zeros(nst)
+    wl = np.zeros((nst, 3))
     dtmp = np.zeros(nst)
+    wtmp = np.zeros((nst, 3))
+    k0 = np.empty(nst)
     k1 = np.empty(nst)
     k2 = np.empty(nst)
+    k3 = np.empty(nst)
+    inv = np.empty(nst)
     y1 = np.empty(nst)
     ytmp = np.empty(nst)
     f1 = np.empty(nst)
     err = np.empty(nst)
-    yi = np.empty(nst)
+    wv = np.empty(nst)
+    yi = y.copy()
     row = np.empty(out.shape[1])
+    n_out = OUT_STATES.shape[0]
     h = hstate[0]
     e_ptr = 0
     n_ev = ev_k.shape[0]
@@ -507,40 +694,60 @@ def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             cmd_out[j, :] = u[:cmd_out.shape[1]]
             j += 1
             stop_k = ev_k[e_ptr] if e_ptr < n_ev else n
-            rhs(y, u, p, f0, dg)
+            rhs(y, u, p, f0, dg, wl, True)
+            stats[3] += 1
             at_stop = False
         t_stop = stop_k * dt
-        # --- one adaptive ROS2 step toward t_stop ---------------------------------------------
+        # --- one adaptive ROS34PW2 step toward t_stop -----------------------------------------
         last = False
         hh = min(h, hmax)
         if t + hh >= t_stop - 1e-12:
             hh = t_stop - t
             last = True
+        gh = RW_G * hh
         for i in range(nst):
-            k1[i] = f0[i] / (1.0 - g * hh * dg[i])
-            ytmp[i] = y[i] + hh * k1[i]
-        rhs(ytmp, u, p, f1, dtmp)
+            inv[i] = 1.0 / (1.0 - gh * dg[i])
+            wv[i] = 0.0
+        _stage(k0, f0, wv, dg, wl, inv, hh, gh)
         for i in range(nst):
-            k2[i] = (f1[i] - 2.0 * k1[i]) / (1.0 - g * hh * dg[i])
-            y1[i] = y[i] + hh * (1.5 * k1[i] + 0.5 * k2[i])
-            err[i] = 0.5 * hh * (k1[i] + k2[i])
-        en = _err_norm(y, y1, err, rtol)
+            ytmp[i] = y[i] + RW_A21 * k0[i]
+            wv[i] = RW_C21 * k0[i]
+        rhs(ytmp, u, p, f1, dtmp, wtmp, False)
+        _stage(k1, f1, wv, dg, wl, inv, hh, gh)
+        for i in range(nst):
+            ytmp[i] = y[i] + RW_A31 * k0[i] + RW_A32 * k1[i]
+            wv[i] = RW_C31 * k0[i] + RW_C32 * k1[i]
+        rhs(ytmp, u, p, f1, dtmp, wtmp, False)
+        _stage(k2, f1, wv, dg, wl, inv, hh, gh)
+        for i in range(nst):
+            ytmp[i] = y[i] + k2[i]
+            wv[i] = RW_C41 * k0[i] + RW_C42 * k1[i] + RW_C43 * k2[i]
+        rhs(ytmp, u, p, f1, dtmp, wtmp, False)
+        _stage(k3, f1, wv, dg, wl, inv, hh, gh)
+        for i in range(nst):
+            y1[i] = y[i] + (RW_B[0] * k0[i] + RW_B[1] * k1[i] + RW_B[2] * k2[i]
+                            + RW_B[3] * k3[i])
+            err[i] = RW_E[0] * k0[i] + RW_E[1] * k1[i] + RW_E[2] * k2[i] + RW_E[3] * k3[i]
+        stats[3] += 3
+        en = _err_norm(y, y1, err, rtol, p)
         if not (en <= 1.0):
             stats[1] += 1
-            h = hh * max(0.2, 0.9 / math.sqrt(en)) if math.isfinite(en) else hh * 0.2
+            h = hh * max(0.2, 0.9 * en ** (-1.0 / 3.0)) if math.isfinite(en) else hh * 0.2
             if h < 1e-13:
                 raise FloatingPointError("step size underflow")
             continue
-        # an end stop reached inside the step: shorten the step to land on it (secant)
-        th_hit = _impact_fraction(y, y1, p)
-        if th_hit < 1.0 and hh > 1e-6:
+        # an end stop passed inside the step: shorten the step to land on it (within the
+        # contact tolerance), where the impact is applied
+        th_hit = _impact_fraction(y, y1, hh, p)
+        if th_hit < 1.0 and hh * th_hit > 1e-13:
             stats[1] += 1
-            h = max(hh * th_hit, 1e-6)
+            stats[4] += 1
+            h = hh * th_hit
             continue
         stats[0] += 1
-        project_stops(y1, p)
         t_new = t_stop if last else t + hh
-        rhs(y1, u, p, f1, dtmp)
+        rhs(y1, u, p, f1, dtmp, wtmp, True)  # the end before any impact: samples use it
+        stats[3] += 1
         # emit the samples inside (t, t_new]; the one at t_stop waits for its events
         while j < n and (j * dt < t_new - 1e-12 or (j * dt <= t_new + 1e-12 and j != stop_k)):
             th = (j * dt - t) / hh
@@ -550,7 +757,8 @@ def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             h10 = th * (1.0 - th) ** 2
             h01 = th * th * (3.0 - 2.0 * th)
             h11 = th * th * (th - 1.0)
-            for i in range(nst):
+            for m in range(n_out):
+                i = OUT_STATES[m]
                 yi[i] = h00 * y[i] + hh * h10 * f0[i] + h01 * y1[i] + hh * h11 * f1[i]
             yi[VC] = min(max(yi[VC], p[V_COMB_MIN]), p[V_SUM] - p[V_COMP_MIN])
             yi[XK] = min(max(yi[XK], 0.0), p[CK_XMAX])
@@ -562,8 +770,170 @@ def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
             y[i] = y1[i]
             f0[i] = f1[i]
             dg[i] = dtmp[i]
+        for m in range(COUPLED.shape[0]):
+            i = COUPLED[m]
+            wl[i, 0], wl[i, 1], wl[i, 2] = wtmp[i, 0], wtmp[i, 1], wtmp[i, 2]
+        hit = project_stops(y, p)
+        if hit:  # an impact at the step's end: the next step starts after it
+            rhs(y, u, p, f0, dg, wl, True)
+            stats[3] += 1
         t = t_new
-        if not last or hh >= h:
-            h = hh * min(5.0, max(0.2, 0.9 / math.sqrt(max(en, 1e-10))))
+        if not last or hh >= h:  # a step cut short by t_stop leaves the proposal as it was
+            h = hh * min(5.0, max(0.2, 0.9 * max(en, 1e-10) ** (-1.0 / 3.0)))
+        if hit:
+            # restart small: the jump in velocity starts stiff transients (a chamber venting
+            # through an open valve) that an L-stable step would damp over unseen
+            h = min(h, H_RESTART)
         at_stop = last
     hstate[0] = h
+
+
+# --- loading the compiled kernel ---------------------------------------------------------------
+_AOT_SIGNATURE = ("void(f8[::1], f8[::1], f8[::1], i8, i8[::1], i8[::1], f8[::1], f8[:, ::1], "
+                  "f8[:, ::1], f8[::1], f8[::1])")
+_jitted = False
+
+
+def jit_compile() -> None:
+    """Replace every @compiled function of this module by its numba-compiled version (JIT,
+    with numba's on-disk cache). Needed only without the ahead-of-time module, or to build it."""
+    global _jitted
+    if _jitted:
+        return
+    from numba import njit
+    g = globals()
+    for fn, options in _COMPILED:
+        g[fn.__name__] = njit(cache=True, **options)(fn)
+    _jitted = True
+
+
+def _cpu_fingerprint() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            lines = [ln for ln in fh.read().splitlines()
+                     if ln.startswith(("model name", "flags"))][:2]
+        return "\n".join(lines)
+    except OSError:
+        import platform
+        return platform.machine() + platform.processor()
+
+
+def aot_key() -> str:
+    """What the compiled module depends on: this file and the channel indices it freezes, the
+    numba and Python versions, the CPU (it is compiled for the host's instruction set)."""
+    import hashlib
+    import importlib.util
+    import sys
+    from pathlib import Path
+    here = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in (here / "kernel.py", here / "channels.py"):
+        h.update(f.read_bytes())
+    spec = importlib.util.find_spec("numba")
+    if spec is not None and spec.origin:
+        ver = Path(spec.origin).with_name("_version.py")
+        h.update(ver.read_bytes() if ver.exists() else spec.origin.encode())
+    h.update(sys.version.encode())
+    h.update(_cpu_fingerprint().encode())
+    return h.hexdigest()[:16]
+
+
+def _aot_paths():
+    """(module name, candidate directories) of the ahead-of-time module."""
+    import os
+    from pathlib import Path
+    name = f"_hiflpc_kernel_{aot_key()}"
+    dirs = []
+    if os.environ.get("HIFLPC_KERNEL_CACHE"):
+        dirs.append(Path(os.environ["HIFLPC_KERNEL_CACHE"]))
+    dirs.append(Path(__file__).resolve().parent / "__pycache__")
+    dirs.append(Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "hiflpc_ros")
+    return name, dirs
+
+
+def _load_extension(name, path):
+    import importlib.machinery
+    import importlib.util
+    loader = importlib.machinery.ExtensionFileLoader(name, str(path))
+    spec = importlib.util.spec_from_file_location(name, str(path), loader=loader)
+    mod = importlib.util.module_from_spec(spec)
+    loader.exec_module(mod)
+    return mod
+
+
+def build_aot(directory) -> "Path":
+    """Compile `advance` ahead of time into `directory` (atomically); returns the module path."""
+    import os
+    import shutil
+    import tempfile
+    import warnings
+    from pathlib import Path
+    jit_compile()
+    name, _ = _aot_paths()
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".aot-", dir=directory))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # numba.pycc is pending deprecation (numba 0.57+)
+            from numba.pycc import CC
+            cc = CC(name)
+            cc.output_dir = str(tmp)
+            cc.target_cpu = "host"  # the JIT's target: the same machine code, the same bits
+            cc.verbose = False
+            cc.export("advance", _AOT_SIGNATURE)(_advance.py_func)
+            cc.compile()
+        built = next(tmp.glob(name + "*"))
+        dest = directory / built.name
+        os.replace(built, dest)
+        for old in directory.glob("_hiflpc_kernel_*"):  # earlier kernel versions' modules
+            if not old.name.startswith(name):
+                try:
+                    old.unlink()
+                except OSError:
+                    pass
+        return dest
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def load_advance(build: bool = True):
+    """The compiled integrator: the ahead-of-time module if there is one for this kernel
+    version (built now if `build` and possible), else numba's JIT. HIFLPC_KERNEL_AOT=0 forces
+    the JIT."""
+    import os
+    import sys
+    if os.environ.get("HIFLPC_KERNEL_AOT", "1") != "0":
+        name, dirs = _aot_paths()
+        for d in dirs:
+            for f in sorted(d.glob(name + ".*")) if d.is_dir() else []:
+                if f.suffix in (".so", ".pyd"):
+                    try:
+                        return _load_extension(name, f).advance
+                    except ImportError:
+                        pass
+        if build:
+            for d in dirs:
+                if (d / f"{name}.failed").exists():
+                    break
+                try:
+                    return _load_extension(name, build_aot(d)).advance
+                except (OSError, PermissionError):
+                    continue  # not writable: try the next directory
+                except Exception as exc:  # noqa: BLE001 - no compiler, pycc unavailable, ...
+                    print(f"hiflpc_ros: ahead-of-time kernel build failed ({exc}); using the "
+                          "JIT", file=sys.stderr)
+                    try:
+                        (d / f"{name}.failed").write_text(repr(exc))
+                    except OSError:
+                        pass
+                    break
+    jit_compile()
+    return globals()["_advance"]
+
+
+def advance(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats):
+    """Integrate n samples (see `_advance`); replaced by the compiled kernel on its first call."""
+    fn = load_advance()
+    globals()["advance"] = fn
+    return fn(y, u, p, n, ev_k, ev_ch, ev_val, out, cmd_out, hstate, stats)
