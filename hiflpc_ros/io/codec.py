@@ -145,11 +145,15 @@ TOPICS: tuple[Topic, ...] = (
           "actuation events stamped in simulated time, complete through t_until_s"),
     Topic("reservoir/draw", FLOAT64, "robot", "control", "air drawn from the reservoir, kg/s"),
     Topic("fire", INT32, "robot", "control", "fire n cycles (n>0), stop (0), run (n<0)"),
-    Topic("/diagnostics", DIAGNOSTIC_ARRAY, "every node", "control",
-          "health of plant, controller and recorder, 1 Hz, for rqt_robot_monitor / Foxglove"),
 )
-TOPIC = {t.name: t for t in TOPICS}
-MSGTYPES = sorted({t.msgtype for t in TOPICS})
+# Not one of the rig's topics (TOPICS, what the recorder records by default): one topic for
+# every node of every namespace, published for as long as the nodes live (a recorder's
+# idle_timeout_s would never expire on it). `topics:=[..., /diagnostics]` records it.
+DIAGNOSTICS = Topic("/diagnostics", DIAGNOSTIC_ARRAY, "every node", "control",
+                    "health of plant, controller and recorder, 1 Hz, for rqt_robot_monitor "
+                    "and Foxglove")
+TOPIC = {t.name: t for t in TOPICS + (DIAGNOSTICS,)}
+MSGTYPES = sorted({t.msgtype for t in TOPIC.values()})
 
 # QoS of each kind (plain data; the nodes turn it into rclpy QoSProfile). Everything is
 # reliable: a lost `commands` or `sample_hold` would stall the lockstep, a lost batch is a gap.
