@@ -27,7 +27,10 @@ def diag_listener(lis, seen):
     from diagnostic_msgs.msg import DiagnosticArray
     from hiflpc_ros.nodes.common import qos
     lis.node.create_subscription(DiagnosticArray, "/diagnostics",
-                                 lambda m: seen.extend(codec.decode_diagnostics(m)),
+                                 lambda m: seen.extend(
+                                     {"name": s.name, "level": s.level, "message": s.message,
+                                      "values": dict(s.values)}
+                                     for s in codec.decode_diagnostics(m)[1]),
                                  qos("control"))
 
 

@@ -13,8 +13,8 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from ..core.channels import (FLOW_SOURCES, PRESSURE_SENSORS, SAMPLE_DT_S, SENSOR_INDEX,
-                             STATE_NAMES)
+from ..core.channels import (FLOW_SOURCES, N_COMMANDS, PRESSURE_SENSORS, SAMPLE_DT_S,
+                             SENSOR_INDEX, STATE_NAMES)
 from ..core.config import Config
 from ..core.model import SampleBlock, Simulator
 from ..core.performance import CycleTracker
@@ -40,7 +40,10 @@ class Batch:
 
     @property
     def t_s(self) -> np.ndarray:
-        return (self.k0 + np.arange(self.n)) * SAMPLE_DT_S
+        t = self.__dict__.get("_t_s")
+        if t is None:
+            t = self.__dict__["_t_s"] = (self.k0 + np.arange(self.n)) * SAMPLE_DT_S
+        return t
 
 
 @dataclass
@@ -122,6 +125,8 @@ class PlantLogic:
         self.end_k = end_k if end_k and end_k > 0 else None
         self.finished = False
         self.last_measured: np.ndarray | None = None
+        # the command levels held at the last sample integrated (the actuators' state)
+        self.last_levels = self.sim.u[:N_COMMANDS].copy()
         self._spec = None              # look-ahead: (k_spec, events, guards)
         self.lookahead_used = 0        # look-ahead periods taken
         self.lookahead_dropped = 0     # look-aheads ended by a guard
@@ -188,7 +193,8 @@ class PlantLogic:
         if batch.k_from != self.horizon:
             raise MessageError(
                 f"commands for [{batch.k_from * SAMPLE_DT_S:.4f}, {batch.k_until * SAMPLE_DT_S:.4f}) s "
-                f"do not continue the commands held through {self.horizon * SAMPLE_DT_S:.4f} s")
+                f"do not continue the commands held through {self.horizon * SAMPLE_DT_S:.4f} s",
+                "out_of_step")
         for k, ch, v in batch.events + batch.spec_events:
             check_event(ch, v)
         try:
@@ -220,6 +226,7 @@ class PlantLogic:
             raise RuntimeError("the plant holds no commands for the next period")
         block = self.sim.advance(end - k)
         self.last_measured = block.measured[-1].copy()
+        self.last_levels = block.commands[-1].copy()
         if self.end_k is not None and self.sim.next_sample >= self.end_k:
             self.finished = True
         self._acc_now = accumulators(self.sim), self.sim.k
@@ -240,26 +247,28 @@ class PlantLogic:
         self.cfg = self.sim.retune({k: new[k] for k in changed})
 
 
-def step_messages(B: codec.MsgBackend, step: Step, noise_pa: dict[str, float]
+def step_messages(enc, step: Step, noise_pa: dict[str, float]
                   ) -> Iterator[tuple[int, str, object]]:
     """(due sample, topic, message) of everything the plant publishes for one integrated
     period, in publication order: each batch's `pressures`, `<sensor>/pressure` and `state`,
     then the completed cycles' `cycle_report`, then each batch's `/clock`. A message is due
     when simulated time reaches its last sample (the sample after it: `k_end`).
-    `noise_pa`: the configured noise std of each pressure sensor (FluidPressure variance)."""
+    `enc`: codec.ObjectMessages(backend) for message objects, io.cdr.CdrMessages() for
+    serialized bytes (the plant node's). `noise_pa`: the configured noise std of each pressure
+    sensor (FluidPressure variance)."""
     for b in step.batches:
-        yield b.k_end, "pressures", codec.encode_pressures(B, b.t_s, b.measured)
+        yield b.k_end, "pressures", enc.pressures(b.t_s, b.measured)
         last = b.measured[-1]
         for s in PRESSURE_SENSORS:
-            yield b.k_end, f"{s}/pressure", codec.encode_fluid_pressure(
-                B, s, b.k_end - 1, last[SENSOR_INDEX[s]], noise_pa[s])
+            yield b.k_end, f"{s}/pressure", enc.fluid_pressure(
+                s, b.k_end - 1, last[SENSOR_INDEX[s]], noise_pa[s])
         rows = codec.state_rows(b.t_s, b.true, b.commands, b.measured, b.flows)
-        yield b.k_end, "state", codec.encode_state(B, rows)
+        yield b.k_end, "state", enc.state(rows)
     k_end = step.block.k0 + step.block.n
     for c in step.cycles:
-        yield k_end, "cycle_report", codec.encode_cycle(B, c)
+        yield k_end, "cycle_report", enc.cycle(c)
     for b in step.batches:
-        yield b.k_end, "/clock", codec.encode_clock(B, b.k_end)
+        yield b.k_end, "/clock", enc.clock(b.k_end)
 
 
 def sensor_noise(cfg: Config) -> dict[str, float]:

@@ -10,12 +10,19 @@ goes as fast as plant and controller allow; in `realtime` mode each batch is pub
 wall time reaches its simulated end (simulated time follows wall time) and the plant still
 never passes the commands it holds: if the controller lags, the plant waits and says so.
 
-Parameters: `mode` (fast|realtime), `batch_samples` (samples per `pressures`/`state`
-message), `seed` (sensor noise), `end_s` (stop at this simulated time, publish the last
-cycle's report and exit; 0 = run until shut down), `wait_for_subscribers` (hold the first
-sample until `pressures` has that many subscribers, e.g. a recorder, then 0.5 s for their
-other subscriptions to match),
-`request_timeout_s`; `config_file` and every model key of config/hiflpc.yaml by its dotted name.
+One controller in charge (`lockstep.gate.CommandGate`): each request carries a token, and
+the plant takes only an answer that carries it, spans the request, and comes from the
+controller it is paired with; `commands` are taken as serialized bytes and refused over
+`max_commands_bytes` before they are decoded. Health: /diagnostics once a second
+(`lockstep.health.plant_status`), and `plant_status` (JSON) for scripts.
+
+Parameters: `mode` (realtime, the default, | fast), `batch_samples` (samples per
+`pressures`/`state` message), `seed` (sensor noise), `end_s` (stop at this simulated time,
+publish the last cycle's report and exit; 0 = run until shut down), `wait_for_subscribers`
+(hold the first sample until `pressures` has that many subscribers, e.g. a recorder, then
+0.5 s for their other subscriptions to match), `request_timeout_s`, `controller_timeout_s`,
+`max_lookahead_s`, `max_commands_bytes`; `config_file` and every model key of
+config/hiflpc.yaml by its dotted name.
 """
 from __future__ import annotations
 
@@ -29,12 +36,20 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 
 from ..io import codec
+from ..io.cdr import CdrMessages
 from ..core.channels import PRESSURE_SENSORS, SAMPLE_DT_S, sample_index
 from ..core.config import ConfigError, load_config
 from ..lockstep import PlantLogic, plant_keys, plant_restart_only, sensor_noise, step_messages
+from ..lockstep.gate import CommandGate, fmt_id
+from ..lockstep.health import plant_status
 from ..lockstep.pacer import MODES, Pacer
-from .common import (LeanSpinner, StartupError, accept, check_overrides, declare,
-                     declare_config, describe, log_refusals, refuse, run_main, topic_qos)
+from .common import (LeanSpinner, RefusalLog, StartupError, accept, check_overrides, declare,
+                     declare_config, describe, deserialize, keep_large_buffers, log_refusals,
+                     refuse, release_memory, run_main, topic_qos)
+
+
+# realtime: the look-ahead the plant takes with an answer (fast mode: max_lookahead_s)
+REALTIME_LOOKAHEAD_S = 0.1
 
 
 class PlantNode(Node):
@@ -44,8 +59,9 @@ class PlantNode(Node):
         keys = plant_keys(load_config())
         self.cfg_keys = set(keys)
         self.cfg = declare_config(self, keys, plant_restart_only)
-        declare(self, "mode", "fast", describe(
-            "fast: as fast as the lockstep allows; realtime: simulated time follows wall time"))
+        declare(self, "mode", "realtime", describe(
+            "realtime (default): simulated time follows wall time; fast: as fast as the "
+            "lockstep allows"))
         declare(self, "batch_samples", 100, describe(
             "10 kHz samples per pressures/state message", lo=1, hi=100000, integer=True))
         declare(self, "seed", 0, describe("sensor-noise seed", read_only=True))
@@ -58,6 +74,18 @@ class PlantNode(Node):
             read_only=True, lo=0, hi=100, integer=True))
         declare(self, "request_timeout_s", 0.5, describe(
             "repeat sample_hold when no commands arrived for this long (wall)", lo=0.01, hi=60.0))
+        declare(self, "controller_timeout_s", 1.0, describe(
+            "the controller in charge is let go once it leaves a request unanswered this long "
+            "(wall); the next controller to answer takes over", read_only=True,
+            lo=0.05, hi=600.0))
+        declare(self, "max_lookahead_s", 1.0, describe(
+            "look-ahead accepted with an answer, simulated seconds (the rest is dropped and "
+            f"asked for again); in realtime mode at most {REALTIME_LOOKAHEAD_S:g} s, so that "
+            "`fire` and parameter changes reach the plant as promptly as without look-ahead",
+            read_only=True, lo=0.0, hi=60.0))
+        declare(self, "max_commands_bytes", codec.MAX_BYTES["commands"], describe(
+            "a serialized commands message over this size is refused before decoding",
+            read_only=True, lo=1024, hi=64 * 2**20, integer=True))
         p = self.get_parameter
         self.mode = p("mode").value
         if self.mode not in MODES:
@@ -68,7 +96,13 @@ class PlantNode(Node):
                                 end_k=sample_index(end_s) if end_s > 0 else None)
         self.wait_for = int(p("wait_for_subscribers").value)
         self.request_timeout = float(p("request_timeout_s").value)
+        self.max_lookahead = float(p("max_lookahead_s").value)
+        self.gate = CommandGate(float(p("controller_timeout_s").value), self._lookahead_cap())
+        self.max_commands_bytes = int(p("max_commands_bytes").value)
+        self.status_name = codec.status_name(self.get_name(), self.get_namespace())
+        self.refusals = RefusalLog(self.get_logger())
         self.noise = sensor_noise(self.cfg)
+        self.cdr = CdrMessages()
         self._warm_up()
 
         pub = lambda name: self.create_publisher(  # noqa: E731
@@ -80,9 +114,12 @@ class PlantNode(Node):
         self.pub_pressures = self.pubs["pressures"]
         self.pub_request = pub("sample_hold")
         self.pub_status = pub("plant_status")
+        self.pub_diag = pub("/diagnostics")
         self.data_pubs = list(self.pubs.values())
+        # raw: the size is checked before anything is decoded
         self.sub_commands = self.create_subscription(
-            B[codec.FLOAT64_MULTI_ARRAY], "commands", self.on_commands, topic_qos("commands"))
+            B[codec.FLOAT64_MULTI_ARRAY], "commands", self.on_commands, topic_qos("commands"),
+            raw=True)
         self.sub_draw = self.create_subscription(
             B[codec.FLOAT64], "reservoir/draw", self.on_draw, topic_qos("reservoir/draw"))
         check_overrides(self, self.cfg)
@@ -98,9 +135,12 @@ class PlantNode(Node):
         self.last_status_wall = 0.0
         self.published_k = 0            # samples published so far
         self.t_first = None             # wall time the first commands arrived
+        self.cpu_first = 0.0            # process CPU time (all threads) then
         self.t_first_unix_ns = None
         self.busy = {"integrate": 0.0, "outputs": 0.0, "publish": 0.0}  # CPU seconds
         self.latency_ms: deque = deque(maxlen=20000)   # the latest batches' (realtime)
+        self.lag_max_s = None           # realtime: the largest lag since the last status
+        self.trim_at = None             # huge messages were refused: give memory back then
         self.counts = {"commands": 0, "commands_refused": 0, "repeats": 0, "draws": 0,
                        "draws_refused": 0, "requests": 0, "requests_repeated": 0}
         self.get_logger().info(
@@ -108,27 +148,41 @@ class PlantNode(Node):
             f"period {self.logic.sim.period} samples"
             + (f", ends at {end_s:g} s" if end_s > 0 else ""))
 
+    def _lookahead_cap(self) -> float:
+        return (min(self.max_lookahead, REALTIME_LOOKAHEAD_S) if self.mode == "realtime"
+                else self.max_lookahead)
+
     def _warm_up(self) -> None:
         """Load the compiled kernel now (~0.3 s on its first call), not in the first period."""
         from ..core.model import Simulator
         Simulator(self.cfg).advance(1)
 
     # --- inputs ------------------------------------------------------------------------------
-    def on_commands(self, msg) -> None:
+    def on_commands(self, raw: bytes) -> None:
+        batch = None
         try:
-            batch = codec.decode_commands(msg)
-            if self.logic.accept(batch):
+            codec.check_size("commands", len(raw), self.max_commands_bytes)
+            batch = codec.decode_commands(deserialize(raw, self.B[codec.FLOAT64_MULTI_ARRAY]))
+            admitted = self.gate.admit(batch)
+            if admitted is not None and self.logic.accept(admitted):
                 self.counts["commands"] += 1
+                paired = self.gate.taken(admitted)
+                if paired:
+                    self.get_logger().info(paired)
                 if self.t_first is None:
                     self.t_first = time.monotonic()
                     self.t_first_unix_ns = time.time_ns()
+                    self.cpu_first = time.process_time()
                 if self.pacer.anchor is None and self.mode == "realtime":
                     self._anchor(0)
             else:
                 self.counts["repeats"] += 1
         except codec.MessageError as exc:
             self.counts["commands_refused"] += 1
-            self.get_logger().warning(f"commands refused: {exc}", throttle_duration_sec=1.0)
+            self.gate.refuse(exc, batch.controller if batch is not None else None)
+            self.refusals.log("commands", exc)
+            if exc.kind == "too_large":   # once the flood is over (`work`)
+                self.trim_at = time.monotonic() + 0.5
 
     def on_draw(self, msg) -> None:
         try:
@@ -138,7 +192,7 @@ class PlantNode(Node):
             self.get_logger().info(f"reservoir draw {v:g} kg/s from t = {k * SAMPLE_DT_S:.4f} s")
         except codec.MessageError as exc:
             self.counts["draws_refused"] += 1
-            self.get_logger().warning(f"reservoir/draw refused: {exc}", throttle_duration_sec=1.0)
+            self.refusals.log("reservoir/draw", exc)
 
     def on_parameters(self, params):
         cfg_changes = {p.name: p.value for p in params if p.name in self.cfg_keys}
@@ -162,6 +216,7 @@ class PlantNode(Node):
             self.logic.batch_samples = int(other["batch_samples"])
         if "mode" in other and other["mode"] != self.mode:
             self.mode = other["mode"]
+            self.gate.max_lookahead_s = self._lookahead_cap()
             self.pacer.set_mode(self.mode)
             if self.mode == "realtime" and self.started:
                 self._anchor(self.published_k)
@@ -181,7 +236,9 @@ class PlantNode(Node):
         k_from, k_until = self.logic.request()
         m = self.logic.last_measured
         self.last_request = (k_from, k_until)
-        self.pub_request.publish(codec.encode_sample_hold(self.B, k_from, k_until, m))
+        token = self.gate.issue(k_from, k_until)
+        self.pub_request.publish(codec.encode_sample_hold(
+            self.B, k_from, k_until, m, token, self.gate.paired or 0, self.logic.last_levels))
         self.last_request_wall = time.monotonic()
         self.counts["requests"] += 1
         if repeat:
@@ -203,6 +260,10 @@ class PlantNode(Node):
 
     def work(self) -> float | None:
         """Integrate and publish what is allowed now; the seconds to wait for more."""
+        if self.trim_at is not None and time.monotonic() >= self.trim_at \
+                and not self.pacer.due_soon(0.005):
+            self.trim_at = None
+            release_memory()
         if time.monotonic() - self.last_status_wall >= 1.0 and not self.pacer.due_soon():
             self.publish_status()
         if not self.started:
@@ -225,6 +286,10 @@ class PlantNode(Node):
             return self.pacer.wait_s(self.logic.request()[0] if self.logic.can_step() else None)
         timeout = self.request_timeout if self.t_first is not None else min(
             0.2, self.request_timeout)  # the very first request may race discovery
+        let_go = self.gate.check_silence()
+        if let_go:      # ask again at once: a controller standing by takes over
+            self.get_logger().warning(let_go)
+            self._send_request(repeat=True)
         wait = self.last_request_wall + timeout - time.monotonic()
         if wait <= 0 and not self.logic.finished:
             k_from, k_until = self.last_request
@@ -236,8 +301,24 @@ class PlantNode(Node):
         return wait
 
     def _publish_due(self) -> None:
-        for publish in self.pacer.pop_due():
-            publish()
+        due = self.pacer.pop_due()
+        if not due:
+            return
+        t0 = time.perf_counter()
+        for item in due:
+            if callable(item):        # a request due with its batch (realtime)
+                item()
+                continue
+            topic, raw, k_due = item
+            self.pubs[topic].publish(raw)
+            if topic == "pressures":
+                if self.pacer.paced:
+                    late = self.pacer.late_s(k_due)
+                    self.latency_ms.append(1e3 * late)
+                    self.lag_max_s = late if self.lag_max_s is None else max(self.lag_max_s,
+                                                                             late)
+                self.published_k = k_due
+        self.busy["publish"] += time.perf_counter() - t0
 
     def _step(self) -> None:
         t0 = time.perf_counter()
@@ -256,18 +337,11 @@ class PlantNode(Node):
                 self._send_request()
         t1 = time.perf_counter()
         step = self.logic.outputs_of(block)
-        for k_due, topic, msg in step_messages(self.B, step, self.noise):
-            self.pacer.push(k_due, lambda t=topic, m=msg, k=k_due: self._publish(t, m, k))
+        push = self.pacer.push
+        # serialized here (io.cdr) and published as bytes: no message objects on this path
+        for k_due, topic, raw in step_messages(self.cdr, step, self.noise):
+            push(k_due, (topic, raw, k_due))
         self.busy["outputs"] += time.perf_counter() - t1
-
-    def _publish(self, topic: str, msg, k_due: int) -> None:
-        t0 = time.perf_counter()
-        self.pubs[topic].publish(msg)
-        if topic == "pressures":
-            if self.pacer.paced:
-                self.latency_ms.append(1e3 * self.pacer.late_s(k_due))
-            self.published_k = k_due
-        self.busy["publish"] += time.perf_counter() - t0
 
     def publish_status(self) -> None:
         self.last_status_wall = time.monotonic()
@@ -289,20 +363,40 @@ class PlantNode(Node):
             "busy_s": {k: round(v, 4) for k, v in self.busy.items()},
             "lookahead_periods_used": self.logic.lookahead_used,
             "lookaheads_ended_by_guard": self.logic.lookahead_dropped,
+            "controller_in_charge": fmt_id(self.gate.paired),
+            "refused_by_kind": dict(self.gate.refused),
+            "lookaheads_capped": self.gate.capped,
             **self.counts,
         }
         self.pub_status.publish(codec.encode_string(self.B, json.dumps(status)))
+        self.publish_diagnostics()
+
+    def publish_diagnostics(self) -> None:
+        g = self.gate
+        waiting = (time.monotonic() - g.sent_at
+                   if g.sent_at is not None and not g.answered and self.started else None)
+        lag = max(0.0, self.pacer.late_s(self.published_k)) if self.pacer.paced else None
+        st = plant_status(
+            *self.status_name, mode=self.mode, started=self.started,
+            finished=self.logic.finished, sim_t_s=self.published_k * SAMPLE_DT_S, lag_s=lag,
+            lag_max_s=self.lag_max_s if self.pacer.paced else None, waiting_s=waiting,
+            gate=g, queue_depth=len(self.pacer.queue),
+            horizon_s=self.logic.horizon * SAMPLE_DT_S, counts=self.counts)
+        self.lag_max_s = None
+        self.pub_diag.publish(codec.encode_diagnostics(
+            self.B, self.get_clock().now().nanoseconds, [st]))
 
     def linger(self, timeout_s: float = 3.0) -> None:
         """At the end of a run: until every subscriber has acknowledged everything."""
         self.publish_status()
         deadline = Duration(seconds=timeout_s)
-        for p in self.data_pubs + [self.pub_status]:
+        for p in self.data_pubs + [self.pub_status, self.pub_diag]:
             p.wait_for_all_acked(deadline)
 
 
 def loop(node: PlantNode, executor) -> int:
-    spinner = LeanSpinner(node, executor, [(node.sub_commands, node.on_commands),
+    # one `commands` message per wake-up: between two, due batches are published
+    spinner = LeanSpinner(node, executor, [(node.sub_commands, node.on_commands, 1),
                                            (node.sub_draw, node.on_draw)])
     while not node.done:
         wait = node.work()
@@ -310,17 +404,20 @@ def loop(node: PlantNode, executor) -> int:
             break
         spinner.spin_once(wait)
     wall = time.monotonic() - (node.t_first or time.monotonic())
+    cpu = time.process_time() - node.cpu_first
     sim = node.published_k * SAMPLE_DT_S
     node.get_logger().info(
         f"run complete at t = {sim:.4f} s: {wall:.2f} s wall since the first commands "
         f"({sim / max(wall, 1e-9):.1f}x real time); {node.counts['commands']} command "
         f"messages, {node.counts['commands_refused']} refused; busy "
-        + ", ".join(f"{k} {v:.2f} s" for k, v in node.busy.items()))
+        + ", ".join(f"{k} {v:.2f} s" for k, v in node.busy.items())
+        + f"; process CPU {cpu:.2f} s ({1e3 * cpu / max(sim, 1e-9):.1f} ms per simulated s)")
     node.linger()
     return 0
 
 
 def main(args=None) -> int:
+    keep_large_buffers()
     return run_main("plant", PlantNode, loop, args=args)
 
 

@@ -173,8 +173,8 @@ class RecorderNode(Node):
             while self.bunches and now - self.bunches[0][0] > 1.0:
                 self.bunches.pop(0)
 
-    def status(self) -> dict:
-        """The /diagnostics status of the recording (a plain dict, codec.encode_diagnostics)."""
+    def status(self) -> codec.DiagnosticStatus:
+        """The /diagnostics status of the recording."""
         bag = self.bags.current
         free = free_bytes(bag.path.parent)
         now = time.monotonic()
@@ -184,29 +184,29 @@ class RecorderNode(Node):
         if now - t0 >= 5.0:
             self._rate = (now, written)
         bunch = max((n for t, n in self.bunches if now - t <= 1.0), default=0)
-        level, msg = "OK", f"recording to {bag.path}"
+        level, msg = codec.OK, f"recording to {bag.path}"
         if self.error is not None:
-            level, msg = "ERROR", self.error
+            level, msg = codec.ERROR, self.error
         elif free is not None and rate > 0 and free < 60 * rate:
-            level, msg = "WARN", (f"disk space for {free / rate:.0f} s of recording left "
+            level, msg = codec.WARN, (f"disk space for {free / rate:.0f} s of recording left "
                                   f"({free / 1e6:.0f} MB)")
         elif bunch >= self.queue_depth // 2:
-            level, msg = "WARN", (f"falling behind: {bunch} messages taken at once "
+            level, msg = codec.WARN, (f"falling behind: {bunch} messages taken at once "
                                   f"(queue depth {self.queue_depth})")
-        return {"name": f"{self.get_fully_qualified_name()}: bag", "level": level,
-                "message": msg, "hardware_id": "",
-                "values": {"bag": str(bag.path), "runs": len(self.bags.bags),
-                           "samples written": self.bags.samples,
-                           "messages written": self.bags.messages,
-                           "unflushed messages": self.bags.pending_messages,
-                           "queue depth": f"{bunch} of {self.queue_depth}",
-                           "disk space left (bytes)": "unknown" if free is None else free,
-                           "recording rate (bytes/s)": f"{rate:.0f}"}}
+        name, hw = codec.status_name(self.get_name(), self.get_namespace())
+        return codec.diagnostic_status(
+            f"{name}: bag", level, msg,
+            {"bag": str(bag.path), "runs": len(self.bags.bags),
+             "samples written": self.bags.samples, "messages written": self.bags.messages,
+             "unflushed messages": self.bags.pending_messages,
+             "queue depth": f"{bunch} of {self.queue_depth}",
+             "disk space left (bytes)": "unknown" if free is None else free,
+             "recording rate (bytes/s)": f"{rate:.0f}"}, hw)
 
     def publish_diagnostics(self) -> None:
         try:
             self.diag_pub.publish(codec.encode_diagnostics(
-                self.B, [self.status()], self.get_clock().now().nanoseconds))
+                self.B, self.get_clock().now().nanoseconds, [self.status()]))
         except Exception as exc:  # noqa: BLE001 - a context shutting down: not worth a crash
             if self.context.ok():
                 self.get_logger().warning(f"/diagnostics not published: {exc}")

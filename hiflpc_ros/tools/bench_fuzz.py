@@ -111,10 +111,10 @@ def target_decoders(n: int, derandomize: bool = True, counter: Counter | None = 
             except MessageError:
                 c.refused += 1
         try:
-            d = codec.encode_diagnostics(B, [{"name": text, "level": level, "message": text,
-                                              "values": {text: value}}])
+            d = codec.encode_diagnostics(B, 0, [codec.diagnostic_status(
+                text, level, text, {text: value})])
             codec.decode_diagnostics(d)
-        except MessageError:
+        except (MessageError, ValueError):
             c.refused += 1
         # raw bytes: random, and a serialised message with bytes changed
         good = bytearray(ts.serialize_cdr(msg, codec.FLOAT64_MULTI_ARRAY))

@@ -80,8 +80,8 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
         bunches = []
         try:
             for _t, t_ns, msg in read_messages(bag, ["/diagnostics"]):
-                for st in codec.decode_diagnostics(msg):
-                    q = st["values"].get("queue depth", "")
+                for st in codec.decode_diagnostics(msg)[1]:
+                    q = st.value("queue depth") or ""
                     if q.split(" ")[0].isdigit():
                         bunches.append(int(q.split(" ")[0]))
         except BagError:
