@@ -10,8 +10,8 @@ import pytest
 
 from hiflpc_ros.core.config import load_config
 from hiflpc_ros.diagnosis.data import load_csv
-from hiflpc_ros.diagnosis.replay import (Replay, unexplained_buffer_rises,
-                                         valve_close_samples)
+from hiflpc_ros.diagnosis.replay import (Replay, reconstruct_buffer_valve,
+                                         unexplained_buffer_rises, valve_close_samples)
 
 
 def hiflpc(*args, cwd=None):
@@ -78,22 +78,26 @@ def test_simulate_checks_every_output_first(tmp_path):
 
 
 def test_a_clean_run_has_no_replay_warning(runs):
-    """The controller shuts the buffer valve at 3.03 s on the default run; the valve (a
-    second-order lag) is still closing for ~16 ms, and the pressure rises meanwhile: that
-    rise is the model's own, not an unexplained one."""
+    """The controller opens the buffer's regulating valve for one period and shuts it (the
+    default run's refill); the valve (a second-order lag) is still closing for ~16 ms, and the
+    pressure rises meanwhile: that rise is the model's own, not an unexplained one."""
     cfg = load_config()
-    rep = Replay(load_csv(runs / "c16.csv"), cfg)
+    run = load_csv(runs / "c16.csv")
+    rep = Replay(run, cfg)
     assert rep.warnings == []
     closing = valve_close_samples(cfg["valves.bfv_wn_rad_s"], cfg["valves.zeta"])
     assert 100 < closing < 200                          # ~16 ms for wn 419 rad/s, zeta 1
-    # the rule itself: without the closing time the same run is flagged at 3.03 s
-    run = load_csv(runs / "c16.csv")
+    # the rule itself: without the closing time the same run is flagged where the valve shuts
+    ev = reconstruct_buffer_valve(run.measured[:, 3], rep.cfg)
+    assert [v for _, _, v in ev][:2] == [1.0, 0.0]       # the run has a refill
+    k_open, k_shut = ev[0][0], ev[1][0]
     p = run.measured[:, 3]
     level = np.zeros(run.n, bool)
-    level[30200:30300] = True                           # the controller's valve command
-    assert unexplained_buffer_rises(p, level, closing=0) == [30300]
+    level[k_open:k_shut] = True                          # the controller's valve command
+    flagged = unexplained_buffer_rises(p, level, closing=0)
+    assert flagged and abs(flagged[0] - k_shut) <= 2
     assert unexplained_buffer_rises(p, level, closing=closing) == []
     # and a rise while the valve has long been shut is still reported
     q = p.copy()
-    q[20000:] += np.minimum(np.arange(q.size - 20000) * 50.0, 10000.0)
+    q[k_open - 5000:] += np.minimum(np.arange(q.size - k_open + 5000) * 50.0, 10000.0)
     assert unexplained_buffer_rises(q, level, closing=closing) != []

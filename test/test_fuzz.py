@@ -24,7 +24,7 @@ def test_found_by_fuzzing_a_huge_time_is_refused_not_a_crash():
     from hiflpc_ros.io import codec
     B = codec.rosbags_backend()
     msg = codec._matrix_msg(B, "row", np.zeros((0, 4)), codec.COMMAND_FIELDS_LABEL,
-                            offset_data=(1.8e304, 1.8e304, 1.8e304))
+                            offset_data=(1.8e304, 1.8e304, 1.8e304, 1.0, 1.0))
     with pytest.raises(MessageError, match="out of range"):
         codec.decode_commands(msg)
     with pytest.raises(MessageError):

@@ -66,7 +66,7 @@ def _valid_commands(draw, B):
     evs = sorted(draw(st.lists(st.tuples(st.integers(k0, k0 + n - 1),
                                          st.sampled_from(codec.COMMAND_NAMES[:5]),
                                          st.sampled_from([0.0, 1.0])), max_size=10)))
-    msg = codec.encode_commands(B, k0, k0 + n, evs)
+    msg = codec.encode_commands(B, k0, k0 + n, evs, token=1, controller=1)
     return msg, (k0, n, evs)
 
 
