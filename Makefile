@@ -40,7 +40,7 @@ BUILD_BASE   := build$(SUFFIX)
 INSTALL_BASE := install$(SUFFIX)
 LOG_BASE     := log$(SUFFIX)
 PKG_PREFIX   := $(INSTALL_BASE)/$(PKG)
-EXES         := plant controller recorder hiflpc
+EXES         := plant controller recorder monitor hiflpc
 
 # Stamps live inside the directories they describe, so deleting .venv or
 # install/ by hand also invalidates them. The venv records its distribution in

@@ -49,6 +49,7 @@ setup(
             'plant = hiflpc_ros.nodes.plant:main',
             'controller = hiflpc_ros.nodes.controller:main',
             'recorder = hiflpc_ros.nodes.recorder:main',
+            'monitor = hiflpc_ros.nodes.monitor:main',
             'hiflpc = hiflpc_ros.cli:main',
         ],
     },

@@ -1,4 +1,4 @@
-"""`hiflpc`: the command-line front end (simulate, demo, record, export, diagnose, study).
+"""`hiflpc`: the command-line front end (simulate, demo, record, export, diagnose, monitor, play, study).
 
 Each subcommand lives in `hiflpc_ros.commands.<name>` with `add_arguments(parser)` and
 `run(args) -> int`; modules are imported only when their subcommand runs, so `hiflpc simulate`
@@ -16,6 +16,8 @@ SUBCOMMANDS = {
     "record": "record the ROS graph's topics to a rosbag2 bag",
     "export": "a recorded bag as the simulate CSV",
     "diagnose": "locate and explain the gap between recorded data and the model",
+    "monitor": "the live gap monitor: the model beside a running rig, cycle by cycle",
+    "play": "play a rosbag2 bag onto the ROS graph with its recorded timing and /clock",
     "study": "the seed's model-based design study (A2, L2, stiffness sweeps) on Dask",
 }
 

@@ -16,12 +16,13 @@ EXECUTABLES = {
     'plant': 'hiflpc_ros/nodes/plant.py',
     'controller': 'hiflpc_ros/nodes/controller.py',
     'recorder': 'hiflpc_ros/nodes/recorder.py',
+    'monitor': 'hiflpc_ros/nodes/monitor.py',
     'hiflpc': 'hiflpc_ros/cli.py',
 }
 
 # `hiflpc`'s subcommands (hiflpc_ros/cli.py SUBCOMMANDS), in the order `hiflpc --help` lists
 # them
-SUBCOMMANDS = ('simulate', 'demo', 'record', 'export', 'diagnose', 'study')
+SUBCOMMANDS = ('simulate', 'demo', 'record', 'export', 'diagnose', 'monitor', 'play', 'study')
 
 
 # Same algorithm as ros2run.api.get_executable_path (via

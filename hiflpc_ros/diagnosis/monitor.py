@@ -72,10 +72,9 @@ class Grow:
         return self.a[:self.n]
 
 
-def _verdict_job(t_s, measured, commands, cfg_values, effect_ids):
+def _verdict_job(t_s, measured, commands, cfg, effect_ids):
     """The diagnosis of one window (runs in the worker process)."""
     from .engine import diagnose
-    cfg = load_config(None, cfg_values) if cfg_values else load_config()
     run = from_arrays(t_s, measured, commands, source="monitor window")
     t0 = time.perf_counter()
     out = diagnose(run, cfg, effect_ids, progress=False, workers=1)
@@ -320,7 +319,8 @@ class MonitorCore:
         cb = self.cycle_base
         return {"kind": "gap", "cycle": c.index + cb, "t_start_s": (k0 + c.start) * SAMPLE_DT_S,
                 "t_end_s": (k0 + c.end) * SAMPLE_DT_S, "window": [i + cb for i in win],
-                "full": len(win) >= self.window,
+                "full": len(win) >= self.window, "restarts": self.restarts,
+                "start_s": k0 * SAMPLE_DT_S,
                 "gap": g["gap"], "floor": g["floor"], "raw": g["raw"], "gap_total": g["total"],
                 "scale_pa": gm.scales, "significant": sig,
                 "figures": {"data": fd[0] if fd else None, "model": fm[0] if fm else None}}
@@ -328,10 +328,10 @@ class MonitorCore:
     def _maybe_verdict(self, cycles, msg) -> None:
         if self.pool is None or not msg["full"]:
             return
+        # the first full window, then every verdict_every cycles
         self.since_verdict += 1
-        if self.since_verdict < self.verdict_every:
+        if (self.since_verdict - 1) % self.verdict_every:
             return
-        self.since_verdict = 0
         if self.pending is not None:
             self.verdicts_skipped += 1
             return
@@ -342,7 +342,7 @@ class MonitorCore:
         a, b = warm.start, by[win[-1]].end
         t = (self.origin + self.base + np.arange(a, b)) * SAMPLE_DT_S
         fut = self.pool.submit(_verdict_job, t, self.meas[a:b].copy(), self.cmds[a:b].copy(),
-                               self.cfg_overrides, self.effect_ids)
+                               self.cfg, self.effect_ids)
         self.pending = (fut, msg["window"], msg["cycle"])
 
     def close(self) -> None:
