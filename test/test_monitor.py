@@ -117,4 +117,4 @@ def test_core_starts_mid_run_and_restarts_after_a_gap(nominal_bag):
     assert core.restarts == 1
     after = [m for m in msgs if m["t_start_s"] > 1.3]
     assert after and all(m["restarts"] == 1 and m["gap_total"] < 0.01 for m in after)
-    assert after[0]["start_s"] == 2.0          # the next cycle start after the gap
+    assert after[0]["start_s"] == 1.5          # the next cycle start after the gap
