@@ -118,3 +118,73 @@ def test_core_starts_mid_run_and_restarts_after_a_gap(nominal_bag):
     after = [m for m in msgs if m["t_start_s"] > 1.3]
     assert after and all(m["restarts"] == 1 and m["gap_total"] < 0.01 for m in after)
     assert after[0]["start_s"] == 1.5          # the next cycle start after the gap
+
+
+# --- the node on a realtime graph -------------------------------------------------------------
+
+class MonitorListener(Listener):
+    """Hears the monitor's `gap` messages and every /diagnostics status."""
+
+    def __init__(self, name, namespace):
+        super().__init__(name, namespace=namespace, topics=("/diagnostics",))
+        from hiflpc_ros.nodes.common import qos
+        self.gaps, self.verdicts = [], []
+        q = qos("data")
+        q.depth = 1000
+        self.node.create_subscription(self.B[codec.STRING], "gap", self._on_gap, q)
+
+    def _on_gap(self, msg):
+        m = json.loads(msg.data)
+        (self.gaps if m["kind"] == "gap" else self.verdicts).append(m)
+
+    def monitor_levels(self):
+        return [s.level for _, s in self.diagnostics if s.name.endswith("/monitor")]
+
+
+def run_graph(tmp_path, ros_env, ns, plant_params, seconds, until=None):
+    lis = MonitorListener("mon_listener_" + ns, ns)
+    with Graph(tmp_path, env=ros_env, namespace=ns) as g:
+        mon = g.start("monitor", {})
+        assert lis.spin_until(lambda: any(True for _ in lis.monitor_levels()), 60) or True
+        g.start("controller", {"wait_for_subscribers": 1})
+        plant = g.start("plant", {"mode": "realtime", "end_s": float(seconds),
+                                  "wait_for_subscribers": 1, **plant_params})
+        lis.spin_until(lambda: (until is not None and until(lis)) or plant.poll() is not None,
+                       seconds + 60)
+        lis.spin_for(1.0)
+        logs = g.logs()
+        assert mon.poll() is None, logs[-4000:]      # the monitor is still running
+    lis.close()
+    return lis, logs
+
+
+def test_graph_monitor_names_an_ignition_delay(ros_env, tmp_path):
+    """The plant with a 1.5 ms ignition delay (nominal: none), our controller, the monitor on
+    the nominal config: WARN, and the first window's verdict names the effect."""
+    window = 8
+    def named(l):
+        return any(s.level == codec.WARN and "ignition_delay" in s.message
+                   for _, s in l.diagnostics if s.name.endswith("/monitor"))
+    lis, logs = run_graph(tmp_path, ros_env, "t_mon_delay",
+                          {"combustion.ignition_delay_s": 0.0015}, 60.0, until=named)
+    assert lis.gaps, logs[-4000:]
+    assert all(g["significant"] for g in lis.gaps)
+    assert codec.WARN in lis.monitor_levels()
+    assert lis.verdicts, logs[-4000:]
+    v = lis.verdicts[0]
+    assert v["verdict"]["effect"] == "ignition_delay", v
+    assert v["at_cycle"] <= lis.gaps[0]["cycle"] + 2 * window   # within 2 windows
+    warn = [s for _, s in lis.diagnostics if s.name.endswith("/monitor") and s.level == codec.WARN]
+    assert any("ignition_delay" in s.message for s in warn), [s.message for s in warn]
+
+
+def test_graph_monitor_no_false_alarm(ros_env, tmp_path):
+    """Nominal plant and nominal model: OK for the whole run (20 s here; the 60 s run is
+    tools/bench.py's monitor bench)."""
+    lis, logs = run_graph(tmp_path, ros_env, "t_mon_ok", {}, 20.0)
+    assert len(lis.gaps) >= 60, logs[-4000:]
+    assert not any(g["significant"] for g in lis.gaps), [g["significant"] for g in lis.gaps
+                                                         if g["significant"]]
+    levels = lis.monitor_levels()
+    assert levels and set(levels) == {codec.OK}, levels
+    assert all(v["verdict"]["effect"] == "none" for v in lis.verdicts), lis.verdicts

@@ -363,7 +363,7 @@ def status_of(gap: dict | None, verdict: dict | None, stalled_s: float | None,
     else:
         lead = None
     if stalled_s is not None and stalled_s > stall_after_s:
-        return 2, f"no data for {stalled_s:.1f} s", vals
+        return 2, f"no data for {stalled_s:.1f} s" + (f"; last verdict: {lead}" if lead else ""), vals
     if behind_s > behind_limit_s:
         return 2, f"the model cannot follow: {behind_s:.1f} s behind the data", vals
     if gap is None:
