@@ -135,10 +135,12 @@ class MonitorListener(Listener):
 
     def _on_gap(self, msg):
         m = json.loads(msg.data)
+        self.last_gap_ns = time.monotonic_ns()
         (self.gaps if m["kind"] == "gap" else self.verdicts).append(m)
 
-    def monitor_levels(self):
-        return [s.level for _, s in self.diagnostics if s.name.endswith("/monitor")]
+    def monitor_levels(self, before_ns=None):
+        return [s.level for t, s in self.diagnostics if s.name.endswith("/monitor")
+                and (before_ns is None or t < before_ns)]
 
 
 def run_graph(tmp_path, ros_env, ns, plant_params, seconds, until=None):
@@ -151,6 +153,7 @@ def run_graph(tmp_path, ros_env, ns, plant_params, seconds, until=None):
                                   "wait_for_subscribers": 1, **plant_params})
         lis.spin_until(lambda: (until is not None and until(lis)) or plant.poll() is not None,
                        seconds + 60)
+        lis.t_end = time.monotonic_ns()
         lis.spin_for(1.0)
         logs = g.logs()
         assert mon.poll() is None, logs[-4000:]      # the monitor is still running
@@ -185,6 +188,9 @@ def test_graph_monitor_no_false_alarm(ros_env, tmp_path):
     assert len(lis.gaps) >= 60, logs[-4000:]
     assert not any(g["significant"] for g in lis.gaps), [g["significant"] for g in lis.gaps
                                                          if g["significant"]]
-    levels = lis.monitor_levels()
-    assert levels and set(levels) == {codec.OK}, levels
+    levels = lis.monitor_levels(before_ns=lis.last_gap_ns)   # while the plant ran
+    assert len(levels) >= 15 and set(levels) == {codec.OK}, [
+        (t, s.level, s.message) for t, s in lis.diagnostics
+        if s.level and s.name.endswith("/monitor")][:5] + [lis.t_end]
+    assert codec.ERROR in lis.monitor_levels()      # and once the data stopped: ERROR
     assert all(v["verdict"]["effect"] == "none" for v in lis.verdicts), lis.verdicts
