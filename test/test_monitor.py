@@ -194,3 +194,42 @@ def test_graph_monitor_no_false_alarm(ros_env, tmp_path):
         if s.level and s.name.endswith("/monitor")][:5] + [lis.t_end]
     assert codec.ERROR in lis.monitor_levels()      # and once the data stopped: ERROR
     assert all(v["verdict"]["effect"] == "none" for v in lis.verdicts), lis.verdicts
+
+
+# --- hiflpc play into the monitor ----------------------------------------------------------------
+
+@pytest.mark.parametrize("rate", [1.0, 10.0])
+def test_play_into_the_monitor_gives_the_diagnosis_gaps(nominal_bag, ros_env, tmp_path, rate):
+    """A recorded bag played at real time and at 10x: the monitor's `gap` messages are the
+    diagnosis's gap maps of the same windows (the replay of `diagnose` on the whole bag)."""
+    ns = f"t_mon_play_{int(rate)}"
+    lis = MonitorListener("play_listener_" + ns, ns)
+    with Graph(tmp_path, env=ros_env, namespace=ns) as g:
+        mon = g.start("monitor", {"verdict_every_cycles": 0})
+        assert lis.spin_until(lambda: bool(lis.monitor_levels()), 60), g.logs()
+        lis.spin_for(0.5)
+        play = subprocess.Popen([sys.executable, "-m", "hiflpc_ros.cli", "play", str(nominal_bag),
+                                 "--rate", str(rate), "--namespace", ns,
+                                 "--topics", "/pressures", "/state", "/clock"],
+                                env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        lis.spin_until(lambda: play.poll() is not None, 120)
+        out, err = play.communicate(timeout=30)
+        assert play.returncode == 0, err
+        lis.spin_until(lambda: len(lis.gaps) >= 9, 10)
+        assert mon.poll() is None, g.logs()
+    lis.close()
+    run = read_bag(nominal_bag)
+    assert [m["cycle"] for m in lis.gaps] == list(range(2, 11)), (lis.gaps, g.logs())
+    assert all(m["restarts"] == 0 for m in lis.gaps)
+    assert_same_gaps(lis.gaps, reference_gaps(run, lis.gaps))
+
+
+def test_read_bag_takes_the_sensor_readings_not_the_truth(nominal_bag):
+    """The state topic's true pressures share the sensor columns' names; a bag's run is what
+    the sensors read (noisy here), as the monitor hears it on `pressures`."""
+    from hiflpc_ros.io.bag import read_messages
+    run = read_bag(nominal_bag)
+    rows = np.concatenate([codec.decode_pressures(m) for _, _, m in
+                           read_messages(nominal_bag, ["/pressures"])])
+    np.testing.assert_array_equal(run.measured[:, :3], rows[:run.n, 1:4])

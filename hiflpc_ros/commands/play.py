@@ -12,6 +12,10 @@ def add_arguments(p) -> None:
     p.add_argument("--rate", type=float, default=1.0, help="playback speed (default 1: real time)")
     p.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
                    help="only these topics (default: every topic of the bag)")
+    p.add_argument("--wait", type=float, default=5.0, metavar="S",
+                   help="wait up to S s for a subscriber on every topic before playing")
+    p.add_argument("--namespace", default="", metavar="NS",
+                   help="publish the bag's topics under /NS (not /clock, /diagnostics)")
 
 
 def run(args) -> int:
@@ -35,14 +39,23 @@ def run(args) -> int:
         for topic, msgtype in player.topics.items():
             pkg, _, name = msgtype.split("/")
             cls = getattr(importlib.import_module(f"{pkg}.msg"), name)
-            pubs[topic] = node.create_publisher(cls, topic, q)
+            out = topic
+            if args.namespace and topic not in ("/clock", "/diagnostics", "/rosout"):
+                out = "/" + args.namespace.strip("/") + topic
+            pubs[topic] = node.create_publisher(cls, out, q)
         clock = None
         if not player.has_clock:
             from rosgraph_msgs.msg import Clock
             clock = node.create_publisher(Clock, "/clock", q)
         B = codec.rclpy_backend()
         import time
-        time.sleep(0.5)            # let subscribers match before the first message
+        # let subscribers match before the first message (up to --wait s for every topic to
+        # have one, then 0.5 s for their other subscriptions)
+        t_wait = time.monotonic() + args.wait
+        while time.monotonic() < t_wait and not all(
+                p.get_subscription_count() > 0 for t, p in pubs.items() if t != "/clock"):
+            time.sleep(0.05)
+        time.sleep(0.5)
 
         def publish(topic, msgtype, raw, t_ns):
             if clock is not None:

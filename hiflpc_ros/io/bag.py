@@ -281,7 +281,11 @@ def bag_samples(path: str | os.PathLike, namespace: str | None = None) -> dict[s
     P, S = P[a - kp:b - kp], S[a - ks:b - ks]
     cols = {n: P[:, i] for i, n in enumerate(codec.PRESSURE_CHANNELS)}
     for i, n in enumerate(names):
-        if n != "t_s":
+        # the state's true pressures share the sensor columns' names: the sensors' readings
+        # (what a rig records) keep them; the truth is under "true_" + name
+        if n in cols:
+            cols["true_" + n] = S[:, i]
+        elif n != "t_s":
             cols[n] = S[:, i]
     return cols
 
