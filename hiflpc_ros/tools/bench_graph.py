@@ -24,6 +24,7 @@ import json
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -137,6 +138,62 @@ def bench_realtime(sim_s: float = RT_SIM_S, workdir: Path | None = None) -> dict
           f"{pub.get('p50', float('nan')):.2f} ms, p99 {pub.get('p99', float('nan')):.2f} ms); "
           f"lost samples {out['lost_samples']} ({got} of {expected} received, "
           f"{listener.gaps} gaps)", flush=True)
+    return out
+
+
+def bench_monitor(sim_s: float = 60.0, workdir: Path | None = None) -> dict:
+    """A realtime run with the gap monitor beside it: how late each cycle's `gap` message is
+    after the cycle's end (the plant's realtime anchor + the cycle end's sample time), and the
+    plant's own publication latency (compare with bench_realtime, without a monitor)."""
+    import json as _json
+
+    from ..io import codec
+    from ..nodes.common import qos
+    from .launcher import Graph, Listener
+    env = _env()
+    with tempfile.TemporaryDirectory(dir=workdir) as d:
+        d = Path(d)
+        listener = Listener("bench_mon_listener", topics=("plant_status",))
+        gaps: list[tuple[int, dict]] = []
+        q = qos("data")
+        q.depth = 1000
+        listener.node.create_subscription(
+            listener.B[codec.STRING], "gap",
+            lambda m: gaps.append((time.monotonic_ns(), _json.loads(m.data))), q)
+        with Graph(d / "logs", env=env) as g:
+            mon = g.start("monitor", {})
+            listener.spin_for(3.0)
+            ctl = g.start("controller", {"wait_for_subscribers": 1})
+            plant = g.start("plant", {"mode": "realtime", "end_s": float(sim_s),
+                                      "wait_for_subscribers": 1})   # the monitor
+            ok = listener.spin_until(lambda: plant.poll() is not None, sim_s + 120)
+            listener.spin_for(1.0)
+            mon.stop()
+            ctl.stop()
+            logs = g.logs()
+        status = listener.status or {}
+        anchor = status.get("anchor_monotonic_ns")
+        listener.close()
+    if not ok or plant.poll() != 0 or anchor is None:
+        return {"error": "the realtime run with the monitor failed", "log": logs[-3000:]}
+    cyc = [(t, m) for t, m in gaps if m.get("kind") == "gap"]
+    lat = np.array([(t - (anchor + m["t_end_s"] * 1e9)) * 1e-9 for t, m in cyc])
+    verdicts = [m for _, m in gaps if m.get("kind") == "verdict"]
+    pub = status.get("publish_latency_ms") or {}
+    out = {"sim_s": sim_s, "gap_messages": len(cyc), "verdicts": len(verdicts),
+           "significant_cycles": sum(1 for _, m in cyc if m["significant"]),
+           "gap_latency_s": ({"p50": float(np.percentile(lat, 50)),
+                              "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+                             if lat.size else None),
+           "verdict_wall_s": [v.get("wall_s") for v in verdicts],
+           "plant_publish_latency_ms": pub}
+    gl = out["gap_latency_s"] or {}
+    print(f"graph realtime + monitor: {sim_s:g} s, {len(cyc)} gap messages "
+          f"({out['significant_cycles']} with a significant cell), {len(verdicts)} verdicts; "
+          f"gap after the cycle's end p50 {gl.get('p50', float('nan')):.3f} s, p99 "
+          f"{gl.get('p99', float('nan')):.3f} s, max {gl.get('max', float('nan')):.3f} s; plant "
+          f"publication latency p50 {pub.get('p50', float('nan')):.2f} ms, p99 "
+          f"{pub.get('p99', float('nan')):.2f} ms", flush=True)
     return out
 
 
@@ -259,6 +316,7 @@ def run(fast: bool = True, realtime: bool = True, rt_seconds: float = RT_SIM_S,
         res["fast_batch1000"] = bench_fast(fast_seconds, 1000)
     if realtime:
         res["realtime"] = bench_realtime(rt_seconds)
+        res["monitor"] = bench_monitor(60.0)
         res["flood"] = bench_flood()
     return res
 
@@ -273,7 +331,12 @@ def main(argv=None) -> int:
                     help="only the closed-loop setpoint error on the graph (40 s, fast)")
     ap.add_argument("--flood", action="store_true",
                     help="only the flood of 10 MiB commands at a realtime plant (fault 5)")
+    ap.add_argument("--monitor", action="store_true",
+                    help="only the 60 s realtime run with the gap monitor")
     a = ap.parse_args(argv)
+    if a.monitor:
+        print(json.dumps({"monitor": bench_monitor(60.0)}, indent=1))
+        return 0
     if a.flood:
         print(json.dumps({"flood": bench_flood()}, indent=1))
         return 0
