@@ -154,7 +154,9 @@ def run_graph(tmp_path, ros_env, ns, plant_params, seconds, until=None):
         lis.spin_until(lambda: (until is not None and until(lis)) or plant.poll() is not None,
                        seconds + 60)
         lis.t_end = time.monotonic_ns()
-        lis.spin_for(1.0)
+        if until is None:      # the data stop: the monitor turns ERROR within ~2 s
+            lis.spin_until(lambda: codec.ERROR in lis.monitor_levels(), 10)
+        lis.spin_for(0.5)
         logs = g.logs()
         assert mon.poll() is None, logs[-4000:]      # the monitor is still running
     lis.close()
