@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
-from .bag import BagError, _open_reader
+from .bag import BagError, open_reader
 
 
 class BagPlayer:
@@ -22,7 +22,7 @@ class BagPlayer:
             raise BagError(f"--rate {rate}: must be > 0")
         self.path = Path(path)
         self.rate = float(rate)
-        reader = _open_reader(self.path)
+        reader = open_reader(Path(self.path))
         try:
             self.topics = {c.topic: c.msgtype for c in reader.connections}
         finally:
@@ -37,7 +37,7 @@ class BagPlayer:
         self.has_clock = "/clock" in self.topics
 
     def messages(self) -> Iterator[tuple[str, str, bytes, int]]:
-        reader = _open_reader(self.path)
+        reader = open_reader(Path(self.path))
         try:
             conns = [c for c in reader.connections if c.topic in self.topics]
             for conn, t_ns, raw in reader.messages(connections=conns):
