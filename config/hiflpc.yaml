@@ -114,6 +114,35 @@ sensors:
   reservoir_bandwidth_hz:  {value: 0.0, min: 0.0, max: 5.0e4, source: "ideal by default"}
   buffer_noise_pa:         {value: 0.0, min: 0.0, max: 1.0e5, source: "ideal by default"}
   buffer_bandwidth_hz:     {value: 0.0, min: 0.0, max: 5.0e4, source: "ideal by default"}
+  # The transducer chain beyond noise and bandwidth (core/sensors.py, in this order: recess,
+  # bandwidth, lag, calibration, offset jumps). Every default leaves the reading untouched;
+  # `hiflpc diagnose --emit-config` writes fitted values of these keys (docs/diagnosis.md).
+  combustion_gain: {value: 1.0, min: 0.5, max: 2.0, source: "ideal by default; calibration gain (ch. 6 transducer calibrations; diagnosis effect sensor_gain)"}
+  combustion_offset_pa: {value: 0.0, min: -2.0e5, max: 2.0e5, source: "ideal by default; calibration offset (diagnosis effect sensor_gain)"}
+  combustion_lag_s: {value: 0.0, min: 0.0, max: 0.1, source: "ideal by default; a further first-order lag, time constant (ch. 6 recessed mounting, DAQ filtering; diagnosis effect sensor_lag)"}
+  combustion_jump_spark_pa: {value: 0.0, min: -2.0e5, max: 2.0e5, source: "ideal by default; DC offset step at each spark (ch. 7.1 offset jumps from coil currents; diagnosis effect sensor_offset_jump)"}
+  combustion_jump_inj_pa: {value: 0.0, min: -2.0e5, max: 2.0e5, source: "ideal by default; DC offset step at each injector opening (ch. 7.1; sensor_offset_jump)"}
+  combustion_jump_tau_s: {value: 0.1, min: 1.0e-3, max: 10.0, source: "decay time constant of the offset steps (sensor_offset_jump); no effect while both steps are 0"}
+  compression_gain: {value: 1.0, min: 0.5, max: 2.0, source: "ideal by default; calibration gain (ch. 6 transducer calibrations; diagnosis effect sensor_gain)"}
+  compression_offset_pa: {value: 0.0, min: -2.0e5, max: 2.0e5, source: "ideal by default; calibration offset (diagnosis effect sensor_gain)"}
+  compression_lag_s: {value: 0.0, min: 0.0, max: 0.1, source: "ideal by default; a further first-order lag, time constant (ch. 6 recessed mounting, DAQ filtering; diagnosis effect sensor_lag)"}
+  compression_jump_spark_pa: {value: 0.0, min: -2.0e5, max: 2.0e5, source: "ideal by default; DC offset step at each spark (ch. 7.1 offset jumps from coil currents; diagnosis effect sensor_offset_jump)"}
+  compression_jump_inj_pa: {value: 0.0, min: -2.0e5, max: 2.0e5, source: "ideal by default; DC offset step at each injector opening (ch. 7.1; sensor_offset_jump)"}
+  compression_jump_tau_s: {value: 0.1, min: 1.0e-3, max: 10.0, source: "decay time constant of the offset steps (sensor_offset_jump); no effect while both steps are 0"}
+  compression_recess_v_seal_m3: {value: 1.0e-6, min: 1.0e-7, max: 1.0e-4, source: "chamber volume below which the diaphragm seals the sensor's recess (ch. 6.5 late-stroke spike; diagnosis effect sensor_dead_volume); no effect while the squeeze is 0"}
+  compression_recess_squeeze_per_ml: {value: 0.0, min: 0.0, max: 1.0, source: "ideal by default (no recess); fraction of the sealed pocket displaced per mL of further stroke (ch. 6.5; sensor_dead_volume)"}
+  reservoir_gain: {value: 1.0, min: 0.5, max: 2.0, source: "ideal by default; calibration gain (ch. 6 transducer calibrations; diagnosis effect sensor_gain)"}
+  reservoir_offset_pa: {value: 0.0, min: -2.0e5, max: 2.0e5, source: "ideal by default; calibration offset (diagnosis effect sensor_gain)"}
+  reservoir_lag_s: {value: 0.0, min: 0.0, max: 0.1, source: "ideal by default; a further first-order lag, time constant (ch. 6 recessed mounting, DAQ filtering; diagnosis effect sensor_lag)"}
+  reservoir_jump_spark_pa: {value: 0.0, min: -2.0e5, max: 2.0e5, source: "ideal by default; DC offset step at each spark (ch. 7.1 offset jumps from coil currents; diagnosis effect sensor_offset_jump)"}
+  reservoir_jump_inj_pa: {value: 0.0, min: -2.0e5, max: 2.0e5, source: "ideal by default; DC offset step at each injector opening (ch. 7.1; sensor_offset_jump)"}
+  reservoir_jump_tau_s: {value: 0.1, min: 1.0e-3, max: 10.0, source: "decay time constant of the offset steps (sensor_offset_jump); no effect while both steps are 0"}
+  buffer_gain: {value: 1.0, min: 0.5, max: 2.0, source: "ideal by default; calibration gain (ch. 6 transducer calibrations; diagnosis effect sensor_gain)"}
+  buffer_offset_pa: {value: 0.0, min: -2.0e5, max: 2.0e5, source: "ideal by default; calibration offset (diagnosis effect sensor_gain)"}
+  buffer_lag_s: {value: 0.0, min: 0.0, max: 0.1, source: "ideal by default; a further first-order lag, time constant (ch. 6 recessed mounting, DAQ filtering; diagnosis effect sensor_lag)"}
+  buffer_jump_spark_pa: {value: 0.0, min: -2.0e5, max: 2.0e5, source: "ideal by default; DC offset step at each spark (ch. 7.1 offset jumps from coil currents; diagnosis effect sensor_offset_jump)"}
+  buffer_jump_inj_pa: {value: 0.0, min: -2.0e5, max: 2.0e5, source: "ideal by default; DC offset step at each injector opening (ch. 7.1; sensor_offset_jump)"}
+  buffer_jump_tau_s: {value: 0.1, min: 1.0e-3, max: 10.0, source: "decay time constant of the offset steps (sensor_offset_jump); no effect while both steps are 0"}
 
 numerics:
   rtol:                {value: 3.0e-4, min: 1.0e-9, max: 1.0e-2, source: "decision: step-size control tolerance, every state against rtol x (typical magnitude + size); the 14-cycle figures within 0.15 % of rtol 1e-7 (docs/calibration.md); was 1e-4 with fixed absolute floors"}

@@ -33,7 +33,8 @@ import logging
 import os
 import sys
 import time
-from typing import Any, Callable, Sequence
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator, Sequence
 
 DEFAULT_CONNECT_TIMEOUT_S = 10.0
 
@@ -209,6 +210,21 @@ def _on_dask(fn, tasks, workers, scheduler, setup, update, connect_timeout_s, st
             cluster.close()
 
 
+@contextmanager
+def local_cluster(workers: int | None = None) -> Iterator[str]:
+    """A LocalCluster kept up for several `run_tasks(..., scheduler=address)` calls (a caller
+    that submits work in rounds, e.g. the gap diagnosis' forward selection, pays for the
+    cluster's start-up once): yields its scheduler address; shut down on exit, also on error."""
+    from distributed import LocalCluster
+    n = cores() if workers is None else workers
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                           dashboard_address=None, silence_logs=logging.CRITICAL)
+    try:
+        yield cluster.scheduler_address
+    finally:
+        cluster.close()
+
+
 def _worker_plugin(setup):
     p = _Setup(setup)
     p.name = f"hiflpc-setup-{setup.__module__}.{setup.__qualname__}"
@@ -223,4 +239,4 @@ def _register(client, plugin):
 
 
 __all__ = ["run_tasks", "SchedulerUnreachable", "TaskFailed", "warm_kernel", "cores",
-           "check_address"]
+           "check_address", "local_cluster"]

@@ -16,14 +16,18 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..core.channels import O, SAMPLE_DT_S, SENSOR_INDEX
 from ..core.config import Config, load_config
+from ..core.sensors import static_inverse
 from . import effects as fx
+from . import selection, sets
 from .data import DataError, RunData, describe
 from .fit import fit
 from .gap import GAP_SENSORS, GapModel, compare_figures, cycle_figures
@@ -51,45 +55,86 @@ class Context:
     t_s: np.ndarray
     nominal_cols: np.ndarray     # (n, 3): the model's noise-free sensor readings
     gm: GapModel
+    band: object = None          # the DAQ's band limit applied to every model column (daq.py)
 
     P0_STEP = 500.0   # Pa: node spacing of the initial-reservoir-pressure interpolation
+    SIM_CACHE = 16    # model runs kept (an effect set's fit revisits its plant parameters)
 
-    def _base(self, p_res0: float):
-        """(true, sensor columns) of the nominal plant from another initial reservoir
-        pressure (a reservoir sensor effect reads the recorded one differently): linear
-        interpolation between replays on a 500 Pa grid (0.1 % of the reservoir pressure)."""
+    def _sim(self, overrides: tuple, node: int) -> list:
+        """[true, sensor columns before the band limit, the same after it (or None)] of the
+        plant with config `overrides` (sorted key/value pairs) from the replay's initial
+        reservoir pressure + node x P0_STEP; the last SIM_CACHE runs are kept."""
+        if not overrides and node == 0:
+            return [self.true, self._raw_nominal(), self.nominal_cols]
+        cache = self.__dict__.setdefault("_sims", OrderedDict())
+        key = (overrides, node)
+        hit = cache.get(key)
+        if hit is not None:
+            cache.move_to_end(key)
+            return hit
+        b = self.replay.simulate(dict(overrides) or None,
+                                 p_res0=(self.replay.p_res0 + node * self.P0_STEP) if node else None)
+        raw = np.ascontiguousarray(b.measured[:, _GAP_IDX])
+        hit = cache[key] = [b.true, raw, None if self.band is not None else raw]
+        if len(cache) > self.SIM_CACHE:
+            cache.popitem(last=False)
+        return hit
+
+    def _raw_nominal(self) -> np.ndarray:
+        raw = self.__dict__.get("_raw")
+        return self.nominal_cols if raw is None else raw
+
+    def _base(self, p_res0: float, overrides: tuple = ()) -> list:
+        """[true, sensor columns before the band limit, after it or None] of the plant (with
+        config `overrides`) from another initial reservoir pressure (a reservoir sensor effect
+        reads the recorded one differently): linear interpolation between replays on a 500 Pa
+        grid (0.1 % of the reservoir pressure)."""
         if abs(p_res0 - self.replay.p_res0) < 1.0:
-            return self.true, self.nominal_cols
-        cache = self.__dict__.setdefault("_p0_cache", {})
-        if len(cache) > 48:
-            cache.clear()
+            return self._sim(overrides, 0)
         spec = self.cfg.specs["initial.p_res_pa"]
         p0 = min(max(p_res0, spec.min), spec.max)
         i = math.floor((p0 - self.replay.p_res0) / self.P0_STEP)
         w = (p0 - self.replay.p_res0) / self.P0_STEP - i
-        nodes = []
-        for j in (i, i + 1):
-            if j not in cache:
-                b = self.replay.simulate(p_res0=self.replay.p_res0 + j * self.P0_STEP) if j else None
-                cache[j] = (self.true, self.nominal_cols) if j == 0 else (
-                    b.true, np.ascontiguousarray(b.measured[:, _GAP_IDX]))
-            nodes.append(cache[j])
-        (t0, c0), (t1, c1) = nodes
-        return (1 - w) * t0 + w * t1, (1 - w) * c0 + w * c1
+        (t0, c0, _), (t1, c1, _) = self._sim(overrides, i), self._sim(overrides, i + 1)
+        return [(1 - w) * t0 + w * t1, (1 - w) * c0 + w * c1, None]
+
+    def set_cols(self, members) -> np.ndarray:
+        """The model's sensor columns (n, 3) with a set of effects switched on: `members` is a
+        list of (Candidate, values). Plant effects' config values together in one model run;
+        then each sensor's effects in their order along the sensor chain (Effect.order); a
+        reservoir sensor effect also changes the initial state the replay reads from that
+        sensor; then the DAQ's band limit (if any, daq.py) on every column."""
+        plant = [(c, v) for c, v in members if c.effect.kind == "plant"]
+        sens = sorted(((c, v) for c, v in members if c.effect.kind == "sensor"),
+                      key=lambda m: (m[0].effect.order, m[0].label))
+        ov: dict = {}
+        for c, v in plant:
+            ov.update(c.effect.overrides(v, self.cfg))
+        key = tuple(sorted(ov.items()))
+        on_res = [(c, v) for c, v in sens if c.sensor == "reservoir"]
+        if on_res:
+            x = self.replay.level_res0
+            for c, v in reversed(on_res):
+                x = c.effect.initial_level(v, self.cfg, x)
+            entry = self._base(static_inverse(self.cfg, "reservoir", x), key)
+        else:
+            entry = self._sim(key, 0)
+        true, raw = entry[0], entry[1]
+        if entry[2] is None:
+            entry[2] = raw if self.band is None else self.band(raw)
+        if not sens:
+            return entry[2]
+        out = entry[2].copy()
+        for j in sorted({GAP_SENSORS.index(c.sensor) for c, _ in sens}):
+            x = raw[:, j]
+            for c, v in sens:
+                if GAP_SENSORS.index(c.sensor) == j:
+                    x = c.effect.apply(v, self.cfg, x, true, self.commands, self.t_s)
+            out[:, j] = x if self.band is None else self.band(x[:, None])[:, 0]
+        return out
 
     def cols(self, cand: fx.Candidate, values: dict) -> np.ndarray:
-        eff = cand.effect
-        if eff.kind == "sensor":
-            j = GAP_SENSORS.index(cand.sensor)
-            true, base = self.true, self.nominal_cols
-            if cand.sensor == "reservoir":
-                p0 = eff.initial_level(values, self.cfg, self.replay.p_res0)
-                true, base = self._base(p0)
-            out = base.copy()
-            out[:, j] = eff.apply(values, self.cfg, base[:, j], true, self.commands, self.t_s)
-            return out
-        block = self.replay.simulate(eff.overrides(values, self.cfg))
-        return np.ascontiguousarray(block.measured[:, _GAP_IDX])
+        return self.set_cols([(cand, values)])
 
 
 def _progress(enabled: bool | None):
@@ -109,46 +154,10 @@ def _progress(enabled: bool | None):
 
 
 def _fit_one(ctx: Context, cand: fx.Candidate) -> dict:
-    """Fit a candidate on each fold's fit cycles; its held-out gap map over the folds."""
-    t0 = time.perf_counter()
-    eff, cfg, gm = cand.effect, ctx.cfg, ctx.gm
-    specs = eff.param_specs(cfg, cand.sensor)
-    nominal = eff.nominal(cfg, cand.sensor)
-    cache: dict[tuple, np.ndarray] = {}   # model traces, shared by the folds
-
-    def cols_of(values):
-        if eff.kind == "sensor":      # cheap (or cached in ctx): recomputed
-            cache[None] = None
-            return ctx.cols(cand, values)
-        key = tuple(values[p.name] for p in specs)
-        if key not in cache:
-            cache[key] = ctx.cols(cand, values)
-        return cache[key]
-    # a sensor effect changes one column, except on the reservoir sensor, whose reading also
-    # sets the replay's initial state (Context.cols): then every column is refitted
-    sensors = ([GAP_SENSORS.index(cand.sensor)]
-               if eff.kind == "sensor" and cand.sensor != "reservoir" else None)
-    fits, cols = [], []
-    for fold in range(len(gm.folds)):
-        def residual(values, fold=fold):
-            return gm.fit_matrix(cols_of(values), fold, sensors)
-        if eff.kind == "sensor":
-            res = fit(specs, nominal, residual, grid=9, max_nfev=120, tol=1e-12)
-        else:
-            res = fit(specs, nominal, residual, grid=7, max_nfev=25)
-        fits.append(res)
-        cols.append(cols_of(res.values))
-    after = gm.gap_map(cols)
-    return {"candidate": cand, "fits": fits, "after": after, "cols": cols,
-            "evaluations": sum(f.nfev for f in fits) if eff.kind == "sensor" else len(cache),
-            "wall_s": time.perf_counter() - t0}
-
-
-def _worker_fit(args):
-    ctx, eid, sensor = args
-    cand = fx.Candidate(fx.get_effect(eid), sensor)
-    out = _fit_one(ctx, cand)
-    out["candidate"] = (eid, sensor)
+    """Fit a candidate on each fold's fit cycles; its held-out gap map over the folds (FitResult
+    objects and the model's columns per fold: sets.unit_single)."""
+    out = sets.unit_single(ctx, (cand.effect.id, cand.sensor), keep_cols=True)
+    out["candidate"] = cand
     return out
 
 
@@ -233,8 +242,21 @@ def prepare(run: RunData, cfg: Config | None = None) -> Context:
     odd, even = usable[0::2], usable[1::2]
     gm = GapModel(run.measured, cycles, lab, [(odd, even), (even, odd)])
     cols = np.ascontiguousarray(nominal.measured[:, _GAP_IDX])
-    return Context(replay, replay.cfg, nominal.true, nominal.commands,
-                   np.arange(run.n) * SAMPLE_DT_S, cols, gm)
+    ctx = Context(replay, replay.cfg, nominal.true, nominal.commands,
+                  np.arange(run.n) * SAMPLE_DT_S, cols, gm)
+    return _band_limited(ctx, run)
+
+
+def _band_limited(ctx: Context, run: RunData) -> Context:
+    """A run resampled from a DAQ's own rate (daq.py) compares against the model through
+    the same band limit as the data: every model column is filtered alike."""
+    spec = run.meta.get("band")
+    if spec:
+        from .daq import BandLimit
+        ctx.band = BandLimit(spec)
+        ctx._raw = ctx.nominal_cols
+        ctx.nominal_cols = ctx.band(ctx.nominal_cols)
+    return ctx
 
 
 def _where(before: dict) -> dict:
@@ -249,54 +271,122 @@ def _where(before: dict) -> dict:
             "significant_cells": cells}
 
 
-def _fit_all(ctx: Context, cands: list, workers: int, show) -> list[dict]:
-    """Every candidate fitted on both folds; plant candidates (a model run per evaluation) in
-    worker processes when there are several (built-in effects only: plugins live here)."""
-    results = []
-    show(0, len(cands), "fitting")
-    plant = [c for c in cands if c.effect.kind == "plant"]
-    sensor = [c for c in cands if c.effect.kind == "sensor"]
-    done = 0
-    builtin = set(fx.BUILTIN_IDS)
-    if workers > 1 and len(plant) > 1 and all(c.effect.id in builtin for c in plant):
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futs = [pool.submit(_worker_fit, (ctx, c.effect.id, c.sensor)) for c in plant]
-            for c in sensor:
-                results.append(_fit_one(ctx, c))
-                done += 1
-                show(done, len(cands), c.label)
-            for c, f in zip(plant, futs):
-                r = f.result()
-                r["candidate"] = c
-                results.append(r)
-                done += 1
-                show(done, len(cands), c.label)
-    else:
-        for c in sensor + plant:
-            results.append(_fit_one(ctx, c))
-            done += 1
-            show(done, len(cands), c.label)
-    return results
+# --- where the units of work run (the task engine, parallel.run_tasks) -------------------------
+
+_WORKER_CONTEXTS: OrderedDict = OrderedDict()   # per worker process: the runs it has prepared
+
+
+def _payload(run: RunData, cfg: Config) -> dict:
+    """A run and a config as plain data for a task (arrays, floats, strings)."""
+    data = {"source": run.source, "t_s": run.t_s, "measured": run.measured,
+            "commands": run.commands, "has_buf_valve": run.has_buf_valve,
+            "has_draw": run.has_draw, "meta": run.meta}
+    h = hashlib.sha1()
+    for a in (run.t_s, run.measured, run.commands):
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(repr(sorted(cfg.as_dict().items())).encode())
+    h.update(repr(sorted((k, repr(v)) for k, v in run.meta.items())).encode())
+    return {"run": data, "cfg": cfg.as_dict(), "key": h.hexdigest()}
+
+
+def run_unit_task(task: dict) -> dict:
+    """The task engine's function: one unit of work (sets.run_unit) on the run the task
+    carries; each worker prepares a run once (replay, segmentation) and keeps it."""
+    key = task["key"]
+    ctx = _WORKER_CONTEXTS.get(key)
+    if ctx is None:
+        d = task["run"]
+        run = RunData(d["source"], np.asarray(d["t_s"]), np.asarray(d["measured"]),
+                      np.asarray(d["commands"]), d["has_buf_valve"], d["has_draw"],
+                      dict(d["meta"]))
+        ctx = prepare(run, load_config().with_values(task["cfg"]))
+        _WORKER_CONTEXTS[key] = ctx
+        while len(_WORKER_CONTEXTS) > 2:
+            _WORKER_CONTEXTS.popitem(last=False)
+    unit = {k: v for k, v in task.items() if k not in ("run", "cfg", "key")}
+    return sets.run_unit(ctx, unit)
+
+
+def _members_of(unit: dict) -> list:
+    if unit["op"] == "single":
+        return [unit["member"]]
+    if unit["op"] in ("conditional", "screen"):
+        return list(unit["base"]) + [unit["member"]]
+    return list(unit["members"])
+
+
+class Runner:
+    """Runs units of work: those that need a model run per evaluation (plant effects) on the
+    task engine (a local Dask cluster kept for the whole diagnosis, or an existing one by
+    address), the cheap sensor-only ones here meanwhile; in this process alone for workers
+    <= 1 (or for effects registered by a plugin, which only this process knows). Results
+    come back in the order of the units and do not depend on where they ran."""
+
+    def __init__(self, ctx: Context, run: RunData, cfg: Config, workers: int = 1,
+                 scheduler: str | None = None, show=None):
+        self.ctx = ctx
+        self.remote = scheduler is not None or workers > 1
+        self.workers, self.scheduler = workers, scheduler
+        self.show = show or (lambda *a: None)
+        self._payload = _payload(run, cfg) if self.remote else None
+        self._stack = None
+        self.address = scheduler
+        self.stats = {"units": 0, "remote_units": 0}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self._stack is not None:
+            self._stack.__exit__(*exc)
+            self._stack = None
+        return False
+
+    def _remote_ok(self, unit) -> bool:
+        builtin = set(fx.BUILTIN_IDS)
+        mem = _members_of(unit)
+        return all(m[0] in builtin for m in mem) and sets.needs_model_runs(mem)
+
+    def run(self, units: list[dict]) -> list[dict]:
+        from ..parallel import local_cluster, run_tasks
+        units = list(units)
+        out: list = [None] * len(units)
+        self.stats["units"] += len(units)
+        far = [i for i, u in enumerate(units) if self.remote and self._remote_ok(u)]
+        near = [i for i in range(len(units)) if i not in set(far)]
+        fut = None
+        if far:
+            if self.address is None:
+                self._stack = local_cluster(self.workers)
+                self.address = self._stack.__enter__()
+            tasks = [dict(units[i], **self._payload) for i in far]
+            pool = ThreadPoolExecutor(1)
+            fut = pool.submit(run_tasks, run_unit_task, tasks, scheduler=self.address,
+                              progress=False)
+            self.stats["remote_units"] += len(far)
+        for i in near:
+            out[i] = sets.run_unit(self.ctx, units[i])
+        if fut is not None:
+            for i, r in zip(far, fut.result()):
+                out[i] = r
+            pool.shutdown()
+        return out
 
 
 def _candidate_row(r: dict, before: dict, where: dict) -> dict:
-    """One candidate's line of the JSON contract (private `_after`, `_cols` for the caller)."""
-    c, fits, after = r["candidate"], r["fits"], r["after"]
+    """One candidate's line of the JSON contract (private `_after`, `_unit` for the caller)."""
+    c = sets.candidate(r["members"][0])
+    fits, after = r["fits"], r["after"]
     g0, ga = before["total"], after["total"]
     ws, wp, wv = where["sensor"], where["phase"], where["nrmse"]
-    names = list(fits[0].values)
-    mean = {k: float(np.mean([f.values[k] for f in fits])) for k in names}
-    sig = {}
-    for k in names:
-        ss = [f.sigma[k] for f in fits]
-        sig[k] = None if any(x is None for x in ss) else float(math.sqrt(sum(x * x for x in ss)) / len(ss))
+    mean, sig = sets.mean_params(fits)
     row = {"effect": c.effect.id}
     if c.sensor:
         row["sensor"] = c.sensor
     row.update({
         "kind": c.effect.kind, "label": c.label,
         "params": mean, "uncertainty": sig,
-        "params_by_fold": [{k: float(v) for k, v in f.values.items()} for f in fits],
+        "params_by_fold": [{k: float(v) for k, v in f["values"].items()} for f in fits],
         "gap_before": g0, "gap_after": ga,
         "shrink": (1.0 - ga / g0) if g0 > 0 else 0.0,
         "shrink_where": (1.0 - after["gap"][ws][wp] / wv) if wv > 0 else 0.0,
@@ -307,13 +397,14 @@ def _candidate_row(r: dict, before: dict, where: dict) -> dict:
                                and after["misfit"][s][p] > RESIDUAL_Z * after["floor"][s][p]],
         "gap_after_map": after["gap"],
         "evaluations": r["evaluations"], "wall_s": r["wall_s"],
-        "_after": after, "_cols": r["cols"],
+        "_after": after, "_unit": r,
     })
     return row
 
 
 def _figures(run: RunData, ctx: Context, best: dict | None) -> dict:
-    """Cycle figures of the data, the nominal model and (held-out cycles) the best fit."""
+    """Cycle figures of the data, the nominal model and (held-out cycles) the accepted set
+    (`best["_cols"]`: its model columns per fold)."""
     gm = ctx.gm
     crack = cfg_crack(ctx.cfg)
     figs_meas = cycle_figures(run.measured[:, _GAP_IDX], gm.cycles, crack)
@@ -335,21 +426,36 @@ NORMALISATION = ("gap[s][phase] = sqrt(max(0, <m^2> - <v>/|H|)) / scale_s on the
 
 
 def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=None,
-             workers: int = 1, keep: bool = False) -> dict:
+             workers: int = 1, keep: bool = False, scheduler: str | None = None) -> dict:
     """The diagnosis of `run` as the JSON contract (a dict). keep=True adds '_internal' with
-    the traces the HTML report draws."""
+    the traces the HTML report draws. workers > 1 (or a `scheduler` address) runs the units of
+    work that need model runs on the task engine (Runner); the result does not depend on it."""
     t0 = time.perf_counter()
     ctx = prepare(run, cfg)
     gm = ctx.gm
     before = gm.gap_map(ctx.nominal_cols)
     where = _where(before)
-    results = _fit_all(ctx, fx.candidates(effect_ids), workers, _progress(progress))
-    rows = [_candidate_row(r, before, where) for r in results]
-    # best first: least misfit (the signed mean square, so that candidates which both leave
-    # only noise are still ordered by how far below the noise they get), then least gap_after
-    rows.sort(key=lambda r: (r["_after"]["signed_ms"]["misfit"], r["_after"]["signed_ms"]["gap"],
-                             r["label"]))
-    verdict = decide(before, rows)
+    cands = fx.candidates(effect_ids)
+    members = [(c.effect.id, c.sensor) for c in cands]
+    show = _progress(progress)
+    with Runner(ctx, run, ctx.cfg, workers, scheduler) as runner:
+        show(0, len(cands), "fitting every candidate")
+        results = runner.run([{"op": "single", "member": list(m)} for m in members])
+        show(len(cands), len(cands), "fitted")
+        rows = [_candidate_row(r, before, where) for r in results]
+        # best first: least misfit (the signed mean square, so that candidates which both leave
+        # only noise are still ordered by how far below the noise they get), then least gap_after
+        rows.sort(key=lambda r: (r["_after"]["signed_ms"]["misfit"],
+                                 r["_after"]["signed_ms"]["gap"], r["label"]))
+        sig_cells = where["significant_cells"]
+        sel = {"set": None, "steps": [], "backward": [], "swaps": [], "shares": []}
+        if sig_cells and rows:
+            sel = selection.select([r["_unit"] for r in rows], before["total"], members,
+                                   runner.run, lambda msg: show(len(cands), len(cands), msg))
+        runtime_engine = dict(runner.stats)
+    verdict = selection.verdict(sel, before["total"], sig_cells)
+    S = sel["set"] if verdict["effect"] not in ("none", "unexplained") else None
+    set_cols = sets.set_columns(ctx, S.members, S.values) if S is not None else None
     if verdict["effect"] == "none":
         where = {"sensor": None, "phase": None, "nrmse": where["nrmse"], "floor": where["floor"],
                  "significant": False, "significant_cells": [],
@@ -371,15 +477,38 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
         "gap_raw": before["raw"],
         "gap_total": before["total"],
         "where": where,
-        "cycle_figures": _figures(run, ctx, rows[0] if rows else None),
+        "cycle_figures": _figures(run, ctx, {"_cols": set_cols} if set_cols else None),
         "candidates": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],
         "verdict": verdict,
+        "selection": _selection_record(sel),
         "runtime_s": time.perf_counter() - t0,
+        "engine": {"workers": workers if (workers > 1 or scheduler) else 1,
+                   "scheduler": scheduler or ("local" if workers > 1 else "in-process"),
+                   **runtime_engine},
     }
     out = _round(out)
     if keep:
-        out["_internal"] = {"ctx": ctx, "before": before, "rows": rows}
+        first = None
+        if S is not None:
+            lab = S.labels[0]
+            first = next((r for r in rows if r["label"] == lab), None)
+        out["_internal"] = {"ctx": ctx, "before": before, "rows": rows, "set": S,
+                            "set_cols": set_cols, "first": first,
+                            "first_cols": (sets.set_columns(ctx, first["_unit"]["members"],
+                                                            [[f["values"]] for f in first["_unit"]["fits"]])
+                                           if first is not None else None)}
     return out
+
+
+def _selection_record(sel: dict) -> dict:
+    """The selection's trace for the JSON: each forward step, the backward pass, the stop."""
+    return {"steps": sel.get("steps", []), "backward": sel.get("backward", []),
+            "stop": sel.get("stop"),
+            "thresholds": {"max_effects": selection.MAX_EFFECTS, "shortlist": selection.SHORTLIST,
+                           "add_min_shrink": selection.ADD_MIN, "drop_min_share": selection.DROP_MIN,
+                           "explain_name": selection.EXPLAIN_NAME,
+                           "explain_confident": selection.EXPLAIN_CONFIDENT,
+                           "margin": selection.MARGIN, "residual_z": selection.RESIDUAL_Z}}
 
 
 def cfg_crack(cfg: Config) -> float:

@@ -250,3 +250,53 @@ def _sigma(specs, mp, best_u, mat_of, res_of) -> dict:
     for j, i in enumerate(np.flatnonzero(ok)):
         sigma[specs[i].name] = float(d[j])
     return sigma
+
+
+def refine(specs: tuple[Param, ...], start: dict, residual: Callable[[dict], np.ndarray],
+           max_nfev: int = 12, tol: float = 1e-8, quant_radius: int = 2,
+           bracket: float = 0.08) -> FitResult:
+    """A local joint refinement from `start` (an effect set refitted after a member is added or
+    dropped: every parameter starts near its optimum, so no grid). Quantised parameters are
+    searched within +-quant_radius steps, one at a time; then the continuous ones together:
+    bounded Brent within +-bracket of the unit box for one, `least_squares` (trust-region
+    reflective) for several. `cost_nominal` is the cost at `start`; sigma as for `fit`."""
+    mp = _Map(specs)
+    obj = _Objective(specs, start, residual)
+    quant = [i for i, p in enumerate(specs) if p.step > 0]
+    cont = [i for i, p in enumerate(specs) if p.step <= 0]
+    best_u, best_c = mp.unit(start), obj.cost0
+    for i in quant:
+        p = specs[i]
+        v0 = mp.value(best_u)[p.name]
+        for k in range(-quant_radius, quant_radius + 1):
+            if k == 0:
+                continue
+            u = best_u.copy()
+            u[i] = mp.unit({**start, p.name: p.clip(v0 + k * p.step)})[i]
+            c = obj.cost(mp.value(u))
+            if c < best_c:
+                best_u, best_c = u, c
+    message = "start"
+    if cont:
+        if len(cont) == 1:
+            i = cont[0]
+            lo, hi = max(0.0, best_u[i] - bracket), min(1.0, best_u[i] + bracket)
+            fixed = best_u.copy()
+
+            def c1(x):
+                u = fixed.copy()
+                u[i] = x
+                return obj.cost(mp.value(u))
+            sol = minimize_scalar(c1, bounds=(lo, hi), method="bounded",
+                                  options={"xatol": 1e-5 if tol < 1e-9 else 2e-4,
+                                           "maxiter": max(max_nfev, 20)})
+            if sol.fun <= best_c:
+                best_u[i], best_c = sol.x, float(sol.fun)
+            message = f"bounded Brent: {sol.message}"
+        else:
+            best_u, best_c, message = _refine_continuous(mp, obj, cont, None, best_u, best_c,
+                                                         max_nfev, tol)
+    values = mp.value(best_u)
+    r = obj.res_of(values)
+    sigma = _sigma(specs, mp, best_u, obj.mat_of, obj.res_of)
+    return FitResult(values, sigma, float(r @ r), obj.cost0, obj.nfev, True, str(message))

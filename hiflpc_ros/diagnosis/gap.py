@@ -140,6 +140,14 @@ class GapModel:
             E = E[:, :, sensors]
         return E.transpose(0, 2, 1).reshape(E.shape[0], -1)
 
+    def fit_matrix_on(self, model_cols: np.ndarray, cycle_ids: list[int],
+                      sensors: list[int] | None = None) -> np.ndarray:
+        """fit_matrix on given cycles (the selection's screening fits on every used cycle)."""
+        E = self.stack(model_cols, cycle_ids) * self.fit_weight[None]
+        if sensors is not None:
+            E = E[:, :, sensors]
+        return E.transpose(0, 2, 1).reshape(E.shape[0], -1)
+
     def set_stats(self, model_cols: np.ndarray, cycle_ids: list[int]):
         """(cycle-mean residual m (L, 3), its random variance v/|H| (L, 3), raw MS (L, 3))."""
         R = self.stack(model_cols, cycle_ids)

@@ -24,6 +24,7 @@ from ..core.channels import C, SENSOR_INDEX, SENSOR_NAMES, sample_index
 from ..core.config import Config
 from ..core.controller import BufferRegulator
 from ..core.model import SampleBlock, Simulator
+from ..core.sensors import static_inverse
 from .data import RunData
 
 _BUF = SENSOR_INDEX["buffer"]
@@ -92,8 +93,12 @@ class Replay:
     def __init__(self, run: RunData, cfg: Config):
         self.run = run
         self.n = run.n
-        self.p_res0 = initial_level(run.measured[:, _RES], run.commands[:, C["air_inj"]], 100)
-        p_buf0 = initial_level(run.measured[:, _BUF], run.commands[:, C["fuel_inj"]], 50)
+        # the tanks' readings at the start, and the pressures a configured (calibrated) sensor
+        # reads as them (core.sensors.static_inverse: identity on the default config)
+        self.level_res0 = initial_level(run.measured[:, _RES], run.commands[:, C["air_inj"]], 100)
+        self.p_res0 = static_inverse(cfg, "reservoir", self.level_res0)
+        p_buf0 = static_inverse(cfg, "buffer", initial_level(run.measured[:, _BUF],
+                                                             run.commands[:, C["fuel_inj"]], 50))
         spec = cfg.specs["initial.p_buf_pa"]
         quiet = {f"sensors.{s}_noise_pa": 0.0 for s in SENSOR_NAMES}
         quiet["initial.p_buf_pa"] = min(max(p_buf0, spec.min), spec.max)

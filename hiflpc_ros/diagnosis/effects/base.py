@@ -99,6 +99,11 @@ class PlantEffect(Effect):
     def overrides(self, values: dict, cfg: Config) -> dict[str, float]:
         raise NotImplementedError
 
+    def config_values(self, values: dict, cfg: Config, sensor=None):
+        """(config keys and values that switch this effect on at `values`, a note): what
+        `hiflpc diagnose --emit-config` writes."""
+        return self.overrides(values, cfg), ""
+
 
 class ConfigEffect(PlantEffect):
     """A plant effect whose parameters are config values, one key each (or several keys set
@@ -144,9 +149,17 @@ class SensorEffect(Effect):
     block of samples to what the augmented sensor reports; `state` persists across blocks."""
     kind = "sensor"
     sensors = DIAGNOSED_SENSORS
+    # where along a sensor's chain the effect acts (core.sensors.STAGE_ORDER); several effects
+    # on one sensor are applied in this order; a plugin's effect acts after the built-in ones
+    order = 99
 
     def transform(self, values, cfg, x, true, commands, t_s, state):
         raise NotImplementedError
+
+    def config_values(self, values, cfg, sensor):
+        """(the `sensors.*` config keys and values that reproduce this effect, a note), or None
+        when no config key can (an effect of one's own: it lives in its plugin)."""
+        return None
 
     def initial_level(self, values, cfg, x: float) -> float:
         """The pressure this sensor reads as x on a steady signal before any event (the

@@ -3,51 +3,14 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-from numba import njit
-
-from ...core.channels import C, O, SAMPLE_DT_S
-from ...core.sensors import lowpass
+from ...core.channels import O
+from ...core.sensors import (STAGE_ORDER, calibration_stage, jumps_stage, lag_stage,
+                             recess_stage, sensor_keys)
 from .base import REFERENCE_PA, Param, SensorEffect
 
-# --- compiled helpers for the sensor effects --------------------------------------------------
-
-@njit(cache=True)
-def _decaying_steps(w, a, z):
-    """o[i] = a o[i-1] + w[i]: a sum of steps w[i] that decay by a per sample; z carries o."""
-    o = np.empty_like(w)
-    s = z[0]
-    for i in range(w.shape[0]):
-        s = a * s + w[i]
-        o[i] = s
-    z[0] = s
-    return o
-
-
-@njit(cache=True)
-def _dead_volume(x, v, v_seal, s, gam, st):
-    """The recessed sensor (see SensorDeadVolume). st = [sealed, p_seal]."""
-    out = np.empty_like(x)
-    sealed, p_seal = st[0], st[1]
-    for i in range(x.shape[0]):
-        if v[i] < v_seal:
-            if sealed == 0.0:
-                sealed, p_seal = 1.0, x[i]
-            r = 1.0 - s * (v_seal - v[i])
-            if r < 0.1:
-                r = 0.1
-            out[i] = p_seal * r ** (-gam)
-        else:
-            sealed = 0.0
-            out[i] = x[i]
-    st[0], st[1] = sealed, p_seal
-    return out
-
-
-def _edges(cmd: np.ndarray, prev: float) -> np.ndarray:
-    on = cmd > 0
-    before = np.concatenate([[prev > 0], on[:-1]])
-    return (on & ~before).astype(float)
+# The transforms are core.sensors' stages, so that a fitted effect written back as the
+# `sensors.*` config keys (`hiflpc diagnose --emit-config`) reads exactly the same in the
+# SensorBank of `hiflpc simulate --config` and of the plant node.
 
 
 class SensorOffsetJump(SensorEffect):
@@ -74,17 +37,18 @@ class SensorOffsetJump(SensorEffect):
                 "inj_step_pa": rng.choice([0.0, 1.0]) * rng.uniform(-0.01, 0.01) * r,
                 "tau_s": math.exp(rng.uniform(math.log(0.1), math.log(2.0)))}
 
+    order = STAGE_ORDER.index("jumps")
+
     def transform(self, v, cfg, x, true, commands, t_s, state):
-        if v["spark_step_pa"] == 0.0 and v["inj_step_pa"] == 0.0:
-            return x
-        prev = state.setdefault("prev", np.zeros(3))
-        z = state.setdefault("z", np.zeros(1))
-        w = v["spark_step_pa"] * _edges(commands[:, C["spark"]], prev[0])
-        w += v["inj_step_pa"] * (_edges(commands[:, C["air_inj"]], prev[1])
-                                 + _edges(commands[:, C["fuel_inj"]], prev[2]))
-        prev[:] = commands[-1, [C["spark"], C["air_inj"], C["fuel_inj"]]]
-        a = math.exp(-SAMPLE_DT_S / v["tau_s"])
-        return x + _decaying_steps(np.ascontiguousarray(w), a, z)
+        return jumps_stage(x, v["spark_step_pa"], v["inj_step_pa"], v["tau_s"], commands, state)
+
+    def config_values(self, v, cfg, sensor):
+        k = sensor_keys(sensor)
+        s0, i0 = cfg[k["jump_spark_pa"]], cfg[k["jump_inj_pa"]]
+        note = "" if s0 == 0.0 and i0 == 0.0 else (
+            "added to the configured steps (exact only for the same decay time)")
+        return {k["jump_spark_pa"]: s0 + v["spark_step_pa"], k["jump_inj_pa"]: i0 + v["inj_step_pa"],
+                k["jump_tau_s"]: v["tau_s"]}, note
 
 
 class SensorGain(SensorEffect):
@@ -107,11 +71,19 @@ class SensorGain(SensorEffect):
         return {"gain": 1.0 + rng.choice([-1.0, 1.0]) * rng.uniform(0.04, 0.12),
                 "offset_pa": rng.uniform(-0.01, 0.01) * r}
 
+    order = STAGE_ORDER.index("calibration")
+
     def transform(self, v, cfg, x, true, commands, t_s, state):
-        return v["gain"] * x + v["offset_pa"]
+        return calibration_stage(x, v["gain"], v["offset_pa"])
 
     def initial_level(self, v, cfg, x):
         return (x - v["offset_pa"]) / v["gain"]
+
+    def config_values(self, v, cfg, sensor):
+        # on top of the configured calibration: g (g0 p + o0) + o
+        k = sensor_keys(sensor)
+        g0, o0 = cfg[k["gain"]], cfg[k["offset_pa"]]
+        return {k["gain"]: v["gain"] * g0, k["offset_pa"]: v["gain"] * o0 + v["offset_pa"]}, ""
 
 
 class SensorLag(SensorEffect):
@@ -132,13 +104,17 @@ class SensorLag(SensorEffect):
     def nominal(self, cfg, sensor=None):
         return {"tau_s": 0.0}
 
+    order = STAGE_ORDER.index("lag")
+
     def transform(self, v, cfg, x, true, commands, t_s, state):
-        if v["tau_s"] <= 0.0:
-            return x
-        z = state.get("z")
-        if z is None:
-            z = state["z"] = np.array([x[0]])
-        return lowpass(x, math.exp(-SAMPLE_DT_S / v["tau_s"]), z)
+        return lag_stage(x, v["tau_s"], state)
+
+    def config_values(self, v, cfg, sensor):
+        k = sensor_keys(sensor)
+        t0 = cfg[k["lag_s"]]
+        return {k["lag_s"]: t0 + v["tau_s"]}, ("" if t0 == 0.0 else
+                                                "added to the configured lag (two lags in series "
+                                                "as one: first order in the time constants)")
 
 
 class SensorDeadVolume(SensorEffect):
@@ -183,11 +159,16 @@ class SensorDeadVolume(SensorEffect):
         return {"v_seal_m3": v_seal,
                 "squeeze_per_ml": min(frac / ((v_seal - self.V_MIN_TYPICAL) * 1e6), 0.25)}
 
+    order = STAGE_ORDER.index("recess")
+
     def transform(self, v, cfg, x, true, commands, t_s, state):
-        if v["squeeze_per_ml"] <= 0.0:
-            return x
-        st = state.setdefault("st", np.zeros(2))
         gam = cfg["gas.cp_air_j_kg_k"] / cfg["gas.cv_air_j_kg_k"]
-        return _dead_volume(x, np.ascontiguousarray(true[:, O["v_comp_m3"]]), v["v_seal_m3"],
-                            v["squeeze_per_ml"] * 1e6, gam, st)
+        return recess_stage(x, true[:, O["v_comp_m3"]], v["v_seal_m3"], v["squeeze_per_ml"],
+                            gam, state)
+
+    def config_values(self, v, cfg, sensor):
+        k = sensor_keys(sensor)
+        note = "" if cfg[k["recess_squeeze_per_ml"]] == 0.0 else "replaces the configured recess"
+        return {k["recess_v_seal_m3"]: v["v_seal_m3"],
+                k["recess_squeeze_per_ml"]: v["squeeze_per_ml"]}, note
 

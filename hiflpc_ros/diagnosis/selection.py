@@ -1,0 +1,384 @@
+"""The verdict as a set of effects: forward selection, a backward pass, and each member's share.
+
+Every figure is on held-out cycles (the two folds of engine.prepare); the gap maps come from
+gap.GapModel.gap_map. For a set S with nominal gap g0 (the RMS of the 12 cells):
+
+    shrink(S)     = 1 - gap_after(S) / g0         the headline: how far the held-out gap shrinks
+    explained(S)  = 1 - misfit(S) / g0            the fold-consistent part (gap.py): what the set
+                                                  cannot represent, estimation error removed
+
+Forward selection (the first step is the single-candidate ranking of today's contract):
+1. every candidate alone, ranked by its misfit; the best is the first member;
+2. while the set has fewer than MAX_EFFECTS members and some cell of its misfit is significant
+   (> RESIDUAL_Z floors and > 0.2 % of the swing): every other candidate is fitted on top of
+   the set held at its fold-mean values (screening), the SHORTLIST best by misfit are refitted
+   jointly with the set's members (every parameter, each fold's fit cycles, fit.refine), and the
+   best of those by misfit is added if it raises the held-out shrink by at least ADD_MIN;
+   otherwise the selection stops ("adds less than the threshold").
+Backward pass: each member's *share* is the held-out shrink it adds when added last, i.e.
+shrink(S) - shrink(S without it, refitted); while the smallest share is below DROP_MIN and the set
+has two or more members, that member is dropped (the set refitted without it).
+Runner-ups: for each member, the best other candidate at the step it was chosen; the *swap set*
+(the member replaced by it, refitted) gives the member's margin, misfit(swap) / misfit(S). The
+runner-up set is the swap set of least margin.
+Verdict: `none` when no cell of the nominal gap is significant; the set when it explains at least
+EXPLAIN_NAME of the gap, else `unexplained`. A member is *confident* when the set is complete
+(explains >= EXPLAIN_CONFIDENT, no significant misfit cell left), its margin is >= MARGIN and
+its share >= DROP_MIN; with one member this is the single-effect rule of before.
+"""
+from __future__ import annotations
+
+import math
+
+from . import sets
+from .gap import GAP_SENSORS
+from .phases import PHASES
+
+# --- thresholds (docs/diagnosis.md; set on harness seeds 1 and 2) -----------------------------
+MAX_EFFECTS = 3
+SHORTLIST = 3          # candidates refitted jointly per forward step
+ADD_MIN = 0.02         # a candidate is added if it raises the held-out shrink by >= 2 % of g0
+DROP_MIN = 0.02        # a member whose share is below 2 % of g0 is dropped
+EXPLAIN_NAME = 0.5
+EXPLAIN_CONFIDENT = 0.85
+MARGIN = 2.0
+RESIDUAL_Z = 2.5
+SIGNIFICANT_MIN = 2e-3
+
+
+def metrics(after: dict, g0: float) -> dict:
+    gap, mis = after["total"], after["total_misfit"]
+    return {"gap_after": gap, "misfit": mis,
+            "shrink": (1.0 - gap / g0) if g0 > 0 else 0.0,
+            "explained": (1.0 - mis / g0) if g0 > 0 else 0.0}
+
+
+def remaining(after: dict) -> list[dict]:
+    """Cells whose misfit is still significant, largest first."""
+    out = []
+    for s in GAP_SENSORS:
+        for p in PHASES:
+            m, f = after["misfit"][s][p], after["floor"][s][p]
+            if m > SIGNIFICANT_MIN and m > RESIDUAL_Z * f:
+                out.append({"sensor": s, "phase": p, "nrmse": m, "floor": f,
+                            "z": m / max(f, 1e-12)})
+    return sorted(out, key=lambda c: -c["nrmse"])
+
+
+def _rank_key(ev: dict):
+    a = ev["after"]["signed_ms"]
+    return (a["misfit"], a["gap"], "+".join(sets.label(m) for m in ev["members"]))
+
+
+class SetEval:
+    """A fitted set: members, each fold's values (and sigmas), its held-out gap map."""
+
+    def __init__(self, members, values, sigma, after, g0, origin=""):
+        self.members = [tuple(m) for m in members]
+        self.values = values          # [fold][member] dicts
+        self.sigma = sigma
+        self.after = after
+        self.origin = origin
+        self.m = metrics(after, g0)
+
+    @classmethod
+    def from_unit(cls, res: dict, g0: float) -> "SetEval":
+        fits = res["fits"]
+        if res["op"] == "single":
+            vals = [[f["values"]] for f in fits]
+            sig = [[f["sigma"]] for f in fits]
+        elif res["op"] == "conditional":
+            # the base's values are those it was held at (filled in by the caller)
+            vals = [list(f.get("base_values", [])) + [f["values"]] for f in fits]
+            sig = [[{k: None for k in v} for v in f.get("base_values", [])] + [f["sigma"]]
+                   for f in fits]
+        else:
+            vals = [f["values"] for f in fits]
+            sig = [f["sigma"] for f in fits]
+        return cls(res["members"], vals, sig, res["after"], g0, res["op"])
+
+    @property
+    def labels(self) -> list[str]:
+        return [sets.label(m) for m in self.members]
+
+    def without(self, i: int) -> tuple[list, list]:
+        """(members, [fold][member] values) with member i left out."""
+        mem = [m for j, m in enumerate(self.members) if j != i]
+        vals = [[v for j, v in enumerate(fv) if j != i] for fv in self.values]
+        return mem, vals
+
+    def index_of(self, member) -> int:
+        return self.members.index(tuple(member))
+
+    def rank_key(self):
+        return _rank_key({"after": self.after, "members": self.members})
+
+    def describe(self) -> dict:
+        return {"effects": self.labels, **self.m, "remaining_where": remaining(self.after)}
+
+
+def _fold_mean(values):
+    """Both folds held at the fold-mean values of each member (the screening's base)."""
+    n = len(values)
+    mean = [{k: sum(values[f][j][k] for f in range(n)) / n for k in values[0][j]}
+            for j in range(len(values[0]))]
+    return [mean] * n
+
+
+def _conflicts(member, chosen) -> bool:
+    """The same effect on the same sensor, or a plant effect sharing a config key."""
+    if tuple(member) in [tuple(m) for m in chosen]:
+        return True
+    c = sets.candidate(member)
+    if c.effect.kind != "plant" or not hasattr(c.effect, "keys"):
+        return False
+    keys = {k for ks in c.effect.keys.values() for k in ks}
+    for m in chosen:
+        e = sets.candidate(m).effect
+        if e.kind == "plant" and hasattr(e, "keys") and keys & {k for ks in e.keys.values() for k in ks}:
+            return True
+    return False
+
+
+def select(singles: list[dict], g0: float, members_all: list, run, show=None) -> dict:
+    """Forward selection, backward pass and runner-ups (module docstring).
+
+    `singles`: the single-candidate units' results, best first (the contract's candidate
+    ranking); `members_all`: every (effect, sensor) candidate; `run(units)`: executes units of
+    work (sets.run_unit) in order, here or on the task engine. Returns the selection record."""
+    show = show or (lambda *a: None)
+    ranked = [SetEval.from_unit(r, g0) for r in singles]
+    trace = []
+    if not ranked:
+        return {"set": None, "steps": [], "backward": [], "swaps": []}
+    S = ranked[0]
+    alternatives = {S.labels[0]: [r for r in ranked[1:]]}       # step-1 runner-ups, in order
+    trace.append({"step": 1, "added": S.labels[0], "set": S.describe(),
+                  "shortlist": [dict(r.describe(), effects=r.labels) for r in ranked[:SHORTLIST]]})
+    best_pair_sets = {}
+    stop = "at most %d effects" % MAX_EFFECTS
+    while len(S.members) < MAX_EFFECTS:
+        if not remaining(S.after):
+            stop = "no cell of the remaining gap is above its noise floor"
+            break
+        base_vals = _fold_mean(S.values)[0]
+        screen = [m for m in members_all if not _conflicts(m, S.members)]
+        units = [{"op": "screen", "base": [list(x) for x in S.members],
+                  "base_values": base_vals, "member": list(m)} for m in screen]
+        show(f"step {len(S.members) + 1}: screening {len(units)} candidates")
+        cond = sorted(run(units), key=lambda r: (r["cost"], sets.label(r["members"][-1])))
+        short = cond[:SHORTLIST]
+        units = []
+        for c in short:
+            new = c["members"][-1]
+            start = [S.values[f] + [c["values"]] for f in range(len(S.values))]
+            units.append({"op": "joint", "members": [list(x) for x in S.members] + [list(new)],
+                          "start": start})
+        show(f"step {len(S.members) + 1}: joint refits of "
+             f"{', '.join(sets.label(c['members'][-1]) for c in short)}")
+        joint = sorted((SetEval.from_unit(r, g0) for r in run(units)), key=SetEval.rank_key)
+        best = joint[0]
+        gain = best.m["shrink"] - S.m["shrink"]
+        rec = {"step": len(S.members) + 1, "candidate": best.labels[-1], "set": best.describe(),
+               "adds_shrink": gain,
+               "adds_explained": best.m["explained"] - S.m["explained"],
+               "shortlist": [dict(j.describe(), effects=j.labels) for j in joint],
+               "screened": [{"effect": sets.label(c["members"][-1]),
+                             "in_sample_cost_ratio": c["cost"] / max(c["cost_base"], 1e-300)}
+                            for c in cond[:8]]}
+        if gain < ADD_MIN:
+            rec["added"] = None
+            trace.append(rec)
+            stop = (f"the next effect ({best.labels[-1]}) adds {gain:.3f} of the held-out gap "
+                    f"(< {ADD_MIN})")
+            break
+        rec["added"] = best.labels[-1]
+        trace.append(rec)
+        alternatives[best.labels[-1]] = joint[1:] + [_screened_as_set(c, S, g0)
+                                                     for c in cond[SHORTLIST:SHORTLIST + 3]]
+        if len(best.members) == 2:
+            best_pair_sets[tuple(sorted(best.labels))] = best
+        S = best
+    # --- backward pass -----------------------------------------------------------------
+    backward = []
+    singles_by = {r.labels[0]: r for r in ranked}
+    while True:
+        if len(S.members) < 2:
+            shares = [S.m["shrink"]]      # drop-one of a single member: the nominal model
+            break
+        drops = _drop_one(S, singles_by, best_pair_sets, run, g0, show)
+        shares = [S.m["shrink"] - d.m["shrink"] for d in drops]
+        i = min(range(len(shares)), key=lambda k: shares[k])
+        backward.append({"set": S.labels, "shares": dict(zip(S.labels, shares)),
+                         "dropped": S.labels[i] if shares[i] < DROP_MIN else None})
+        if shares[i] >= DROP_MIN:
+            break
+        S = drops[i]
+    # --- runner-ups: swap each member for the best alternative of its step -----------------
+    swaps = _swaps(S, alternatives, ranked, run, g0, show)
+    return {"set": S, "shares": shares, "steps": trace, "backward": backward, "swaps": swaps,
+            "stop": stop, "ranked": ranked}
+
+
+def _screened_as_set(c: dict, S: SetEval, g0: float) -> SetEval:
+    """A screened candidate as an alternative for the swap test: S's values plus its own."""
+    vals = [fv + [c["values"]] for fv in S.values]
+    sig = [fs + [{k: None for k in c["values"]}] for fs in S.sigma]
+    return SetEval(c["members"], vals, sig, S.after, g0, "screen")
+
+
+def _drop_one(S: SetEval, singles_by, pairs, run, g0, show) -> list[SetEval]:
+    """S refitted without each member in turn (S has two members or more)."""
+    out: list = [None] * len(S.members)
+    units, where = [], []
+    for i in range(len(S.members)):
+        mem, vals = S.without(i)
+        labs = [sets.label(m) for m in mem]
+        if len(mem) == 1 and labs[0] in singles_by:
+            out[i] = singles_by[labs[0]]      # the single fit of step 1 (grid: its optimum)
+        elif tuple(sorted(labs)) in pairs:
+            out[i] = pairs[tuple(sorted(labs))]
+        else:
+            units.append({"op": "joint", "members": [list(m) for m in mem], "start": vals})
+            where.append(i)
+    if units:
+        show(f"backward pass: {len(units)} refits")
+        for i, r in zip(where, run(units)):
+            out[i] = SetEval.from_unit(r, g0)
+    return out
+
+
+def _swaps(S: SetEval, alternatives, ranked, run, g0, show) -> list[dict]:
+    """For each member, the set with it replaced by its step's best alternative."""
+    out, units, where = [], [], []
+    taken = set(S.labels)
+    for i, lab in enumerate(S.labels):
+        alts = alternatives.get(lab)
+        if alts is None:   # a member that came in at another step's place (after a drop)
+            alts = ranked
+        alt = next((a for a in alts if a.labels[-1] not in taken), None)
+        if alt is None:
+            out.append(None)
+            continue
+        new = alt.members[-1]
+        if len(S.members) == 1:
+            out.append(alt)
+            continue
+        mem, vals = S.without(i)
+        j = alt.index_of(new)
+        start = [vals[f] + [alt.values[f][j]] for f in range(len(vals))]
+        units.append({"op": "joint", "members": [list(m) for m in mem] + [list(new)],
+                      "start": start})
+        where.append(i)
+        out.append(None)
+    if units:
+        show(f"runner-ups: {len(units)} refits")
+        for i, r in zip(where, run(units)):
+            out[i] = SetEval.from_unit(r, g0)
+    return out
+
+
+def margin_of(S: SetEval, swap: SetEval | None) -> float:
+    if swap is None:
+        return math.inf
+    return (1.0 - swap.m["explained"]) / max(1.0 - S.m["explained"], 1e-9)
+
+
+# --- the verdict ---------------------------------------------------------------------------
+
+def _member_params(S: SetEval, i: int) -> tuple[dict, dict]:
+    vals = [fv[i] for fv in S.values]
+    sigs = [fs[i] for fs in S.sigma]
+    mean = {k: float(sum(v[k] for v in vals) / len(vals)) for k in vals[0]}
+    sig = {}
+    for k in vals[0]:
+        ss = [x.get(k) for x in sigs]
+        sig[k] = None if any(x is None for x in ss) else float(math.sqrt(sum(x * x for x in ss)) / len(ss))
+    return mean, sig
+
+
+def _pct(x: float) -> str:
+    return f"{100 * max(x, 0.0):.0f} %"
+
+
+def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
+    """The verdict of a selection record (module docstring); `nominal_cells`: the nominal
+    gap's significant cells (none: the verdict is `none`)."""
+    base = {"gap_before": g0, "headline": "shrink: held-out shrink of the accepted set, "
+                                          "1 - gap_after / gap_before"}
+    if not nominal_cells:
+        return {"effect": "none", "shrink": 0.0, "confident": True, "effects": [],
+                "remaining_where": [], "gap_after": g0, **base,
+                "reason": "every cell of the held-out gap is within its noise floor"}
+    S = sel.get("set")
+    if S is None:
+        return {"effect": "unexplained", "shrink": 0.0, "confident": False, "effects": [],
+                "remaining_where": nominal_cells, "gap_after": g0, **base,
+                "reason": "no candidates were evaluated"}
+    e, sh = S.m["explained"], S.m["shrink"]
+    left = remaining(S.after)
+    if e < EXPLAIN_NAME:
+        why = (f"the best set found ({' + '.join(S.labels)}) explains only {_pct(e)} of the "
+               f"held-out gap")
+        if sh >= 0.7:
+            why += (f"; its held-out shrink of {sh:.2f} does not mean it closes the gap: the gap "
+                    f"is so close to the noise (largest cell z = "
+                    f"{max(c['z'] for c in nominal_cells):.1f}) that the noise-corrected gap "
+                    f"after the fit is clipped at zero while the part of it both folds agree "
+                    f"on (the misfit) is still {_pct(1 - e)} of the gap")
+        return {"effect": "unexplained", "shrink": sh, "explained": e, "confident": False,
+                "effects": [], "best_set": S.labels, "best_candidate": S.labels[0],
+                "remaining_where": left or nominal_cells, "gap_after": S.m["gap_after"], **base,
+                "reason": why}
+    complete = e >= EXPLAIN_CONFIDENT and not left
+    members = []
+    for i, m in enumerate(S.members):
+        c = sets.candidate(m)
+        params, sig = _member_params(S, i)
+        swap = sel["swaps"][i] if i < len(sel["swaps"]) else None
+        mg = margin_of(S, swap)
+        share = sel["shares"][i]
+        reasons = []
+        if not complete:
+            reasons.append("the set " + (f"explains {_pct(e)} (< {_pct(EXPLAIN_CONFIDENT)})"
+                                         if e < EXPLAIN_CONFIDENT else
+                                         "leaves a significant gap in " +
+                                         ", ".join(f"{x['sensor']}/{x['phase']}" for x in left)))
+        if mg < MARGIN:
+            alt = swap.labels[-1] if swap is not None else "?"
+            reasons.append(f"swapped for {alt} the set leaves only {mg:.2f}x its misfit")
+        if share < DROP_MIN:
+            reasons.append(f"its share is {share:.3f} (< {DROP_MIN})")
+        row = {"effect": c.effect.id}
+        if c.sensor:
+            row["sensor"] = c.sensor
+        row.update({"label": c.label, "kind": c.effect.kind, "params": params,
+                    "uncertainty": sig, "share": share, "confident": not reasons,
+                    "runner_up": swap.labels[-1] if swap is not None else None,
+                    "margin": min(mg, 1e3), "reason": "; ".join(reasons)})
+        members.append(row)
+    first = members[0]
+    conf = all(m["confident"] for m in members)
+    out = {"effect": first["effect"]}
+    if first.get("sensor"):
+        out["sensor"] = first["sensor"]
+    names = " + ".join(m["label"] for m in members)
+    if conf:
+        reason = (f"{names} closes {sh:.2f} of the held-out gap (explains {_pct(e)}), "
+                  f"and what is left is noise")
+    else:
+        bits = [f"{m['label']}: {m['reason']}" for m in members if m["reason"]]
+        reason = (f"{names} closes {sh:.2f} of the held-out gap (explains {_pct(e)}); "
+                  "not confident: " + "; ".join(bits))
+    swaps = [(margin_of(S, w), w) for w in sel["swaps"] if w is not None]
+    runner_set = None
+    if swaps:
+        mg, w = min(swaps, key=lambda t: t[0])
+        runner_set = {"effects": w.labels, **w.m, "margin": min(mg, 1e3)}
+    out.update({"shrink": sh, "explained": e, "confident": conf,
+                "runner_up": first["runner_up"], "margin": first["margin"],
+                "params": first["params"], "uncertainty": first["uncertainty"],
+                "effects": members, "gap_after": S.m["gap_after"], **base,
+                "remaining_where": left, "runner_up_set": runner_set,
+                "stop": sel.get("stop"), "reason": reason})
+    return out

@@ -1,0 +1,261 @@
+"""Effect sets: several effects switched on together, fitted jointly, and the units of work the
+selection (selection.py) hands to the task engine.
+
+A *member* is an (effect id, sensor or None) pair; a set's parameters are one flat vector
+(`label|name`) so that fit.py fits them jointly. Every unit of work is a plain dict in and a
+plain dict out (floats, lists, dicts: no arrays, no model objects), so the same unit runs in this
+process or on a Dask worker (engine.run_unit) with bit-identical results:
+
+    {"op": "single", "member": [eid, sensor]}
+        one candidate alone, fitted on each fold's fit cycles (grid, then Brent or least squares)
+    {"op": "conditional", "base": [[eid, sensor], ...], "base_values": [fold][member]{...},
+     "member": [eid, sensor]}
+        a candidate on top of a set held at its fitted values (the selection's screening)
+    {"op": "screen", "base": [...], "base_values": [member]{...}, "member": [eid, sensor]}
+        the same fitted on every used cycle at once, judged by its in-sample cost (cheap)
+    {"op": "joint", "members": [...], "start": [fold][member]{...}}
+        every parameter of a set refitted together from a start near its optimum (fit.refine)
+
+Each returns, per fold, the fitted values and their uncertainty, and the held-out gap map of
+the resulting model over both folds (gap.GapModel.gap_map).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from . import effects as fx
+from .fit import FitResult, fit, refine
+from .gap import GAP_SENSORS
+
+SEP = "|"
+
+
+def candidate(member) -> fx.Candidate:
+    eid, sensor = member
+    return fx.Candidate(fx.get_effect(eid), sensor)
+
+
+def label(member) -> str:
+    return member[0] + (f":{member[1]}" if member[1] else "")
+
+
+def needs_model_runs(members) -> bool:
+    """True if evaluating the set needs a model run per evaluation (a plant effect, or a
+    reservoir sensor effect, which changes the replay's initial state): such units go to the
+    task engine's workers."""
+    return any(fx.get_effect(e).kind == "plant" or s == "reservoir" for e, s in members)
+
+
+def fit_columns(members):
+    """The sensor columns the fit vector needs: all of them when the model is rerun, else only
+    the sensors the set's sensor effects touch (the other columns do not move)."""
+    if needs_model_runs(members):
+        return None
+    return sorted({GAP_SENSORS.index(s) for _, s in members})
+
+
+def flat_specs(ctx, cands):
+    out = []
+    for c in cands:
+        for p in c.effect.param_specs(ctx.cfg, c.sensor):
+            out.append(type(p)(c.label + SEP + p.name, p.lo, p.hi, p.unit, p.doc, p.draw_lo,
+                               p.draw_hi, p.log, p.step))
+    return tuple(out)
+
+
+def flatten(cands, values: list[dict]) -> dict:
+    return {c.label + SEP + k: float(v) for c, vals in zip(cands, values) for k, v in vals.items()}
+
+
+def unflatten(cands, flat: dict) -> list[dict]:
+    out = []
+    for c in cands:
+        pre = c.label + SEP
+        out.append({k[len(pre):]: float(v) for k, v in flat.items() if k.startswith(pre)})
+    return out
+
+
+def _fitres(res: FitResult, cands=None) -> dict:
+    vals, sig = dict(res.values), dict(res.sigma)
+    if cands is not None:
+        vals = unflatten(cands, vals)
+        sig = [{k: v for k, v in d.items()} for d in unflatten_sigma(cands, sig)]
+    return {"values": vals, "sigma": sig, "cost": res.cost, "cost_start": res.cost_nominal,
+            "nfev": res.nfev, "message": res.message}
+
+
+def unflatten_sigma(cands, flat: dict) -> list[dict]:
+    out = []
+    for c in cands:
+        pre = c.label + SEP
+        out.append({k[len(pre):]: (None if v is None else float(v)) for k, v in flat.items()
+                    if k.startswith(pre)})
+    return out
+
+
+def _plain(after: dict) -> dict:
+    """A gap map as plain floats (JSON-able, picklable cheaply)."""
+    def conv(x):
+        if isinstance(x, dict):
+            return {k: conv(v) for k, v in x.items()}
+        return float(x)
+    return conv(after)
+
+
+# --- the units of work ---------------------------------------------------------------------
+
+def unit_single(ctx, member, keep_cols: bool = False) -> dict:
+    """One candidate fitted alone on each fold's fit cycles; its held-out gap map."""
+    t0 = time.perf_counter()
+    cand = candidate(member)
+    eff, cfg, gm = cand.effect, ctx.cfg, ctx.gm
+    specs = eff.param_specs(cfg, cand.sensor)
+    nominal = eff.nominal(cfg, cand.sensor)
+    cache: dict[tuple, np.ndarray] = {}   # model traces, shared by the folds
+
+    def cols_of(values):
+        if eff.kind == "sensor":      # cheap (or cached in ctx): recomputed
+            return ctx.cols(cand, values)
+        key = tuple(values[p.name] for p in specs)
+        if key not in cache:
+            cache[key] = ctx.cols(cand, values)
+        return cache[key]
+    sensors = fit_columns([member])
+    fits, cols = [], []
+    for fold in range(len(gm.folds)):
+        def residual(values, fold=fold):
+            return gm.fit_matrix(cols_of(values), fold, sensors)
+        if eff.kind == "sensor":
+            res = fit(specs, nominal, residual, grid=9, max_nfev=120, tol=1e-12)
+        else:
+            res = fit(specs, nominal, residual, grid=7, max_nfev=25)
+        fits.append(res)
+        cols.append(cols_of(res.values))
+    out = {"op": "single", "members": [list(member)], "fits": fits,
+           "after": _plain(gm.gap_map(cols)),
+           "evaluations": sum(f.nfev for f in fits) if eff.kind == "sensor" else len(cache),
+           "wall_s": time.perf_counter() - t0}
+    if keep_cols:
+        out["cols"] = cols
+    return out
+
+
+def unit_conditional(ctx, base, base_values, member) -> dict:
+    """`member` fitted on each fold's fit cycles with the set `base` held at that fold's
+    values; the held-out gap map of base + member."""
+    t0 = time.perf_counter()
+    gm = ctx.gm
+    bc = [candidate(m) for m in base]
+    cand = candidate(member)
+    eff = cand.effect
+    specs = eff.param_specs(ctx.cfg, cand.sensor)
+    nominal = eff.nominal(ctx.cfg, cand.sensor)
+    sensors = fit_columns([member])   # the base's columns do not move with the candidate
+    fits, cols, n_runs = [], [], 0
+    for fold in range(len(gm.folds)):
+        held = list(zip(bc, base_values[fold]))
+
+        def residual(values, held=held, fold=fold):
+            return gm.fit_matrix(ctx.set_cols(held + [(cand, values)]), fold, sensors)
+        if eff.kind == "sensor":
+            res = fit(specs, nominal, residual, grid=9, max_nfev=60, tol=1e-10)
+        else:
+            res = fit(specs, nominal, residual, grid=7, max_nfev=15)
+        n_runs += res.nfev
+        fits.append(_fitres(res))
+        cols.append(ctx.set_cols(held + [(cand, res.values)]))
+    return {"op": "conditional", "members": [list(m) for m in base] + [list(member)],
+            "fits": fits, "after": _plain(gm.gap_map(cols)), "evaluations": n_runs,
+            "wall_s": time.perf_counter() - t0}
+
+
+def unit_screen(ctx, base, base_values, member) -> dict:
+    """The selection's screening: `member` fitted on every used cycle (both folds' fit cycles)
+    with the set `base` held at `base_values` (its fold-mean values); its in-sample cost and
+    that of the base alone (a cheap ranking: the shortlist is then refitted jointly and judged
+    on held-out cycles)."""
+    t0 = time.perf_counter()
+    gm = ctx.gm
+    held = list(zip([candidate(m) for m in base], base_values))
+    cand = candidate(member)
+    eff = cand.effect
+    specs = eff.param_specs(ctx.cfg, cand.sensor)
+    nominal = eff.nominal(ctx.cfg, cand.sensor)
+    sensors = fit_columns([member])
+    cycles = gm.used_cycles
+
+    def residual(values):
+        return gm.fit_matrix_on(ctx.set_cols(held + [(cand, values)]), cycles, sensors)
+    if eff.kind == "sensor":
+        res = fit(specs, nominal, residual, grid=9, max_nfev=60, tol=1e-10)
+    else:
+        res = fit(specs, nominal, residual, grid=7, max_nfev=8, tol=1e-6)
+    return {"op": "screen", "members": [list(m) for m in base] + [list(member)],
+            "values": {k: float(v) for k, v in res.values.items()}, "cost": res.cost,
+            "cost_base": res.cost_nominal, "evaluations": res.nfev,
+            "wall_s": time.perf_counter() - t0}
+
+
+def unit_joint(ctx, members, start) -> dict:
+    """Every parameter of the set refitted together on each fold's fit cycles, from `start`
+    ([fold][member] values); the held-out gap map."""
+    t0 = time.perf_counter()
+    gm = ctx.gm
+    cands = [candidate(m) for m in members]
+    specs = flat_specs(ctx, cands)
+    sensors = fit_columns(members)
+    heavy = needs_model_runs(members)
+    fits, cols, n = [], [], 0
+    for fold in range(len(gm.folds)):
+        def residual(flat, fold=fold):
+            return gm.fit_matrix(ctx.set_cols(list(zip(cands, unflatten(cands, flat)))), fold,
+                                 sensors)
+        s0 = flatten(cands, start[fold])
+        res = refine(specs, s0, residual, max_nfev=10 if heavy else 60,
+                     tol=1e-8 if heavy else 1e-10)
+        n += res.nfev
+        fits.append(_fitres(res, cands))
+        cols.append(ctx.set_cols(list(zip(cands, fits[-1]["values"]))))
+    return {"op": "joint", "members": [list(m) for m in members], "fits": fits,
+            "after": _plain(gm.gap_map(cols)), "evaluations": n,
+            "wall_s": time.perf_counter() - t0}
+
+
+def run_unit(ctx, unit: dict) -> dict:
+    """Execute one unit of work on a context (this process or a worker)."""
+    op = unit["op"]
+    if op == "single":
+        out = unit_single(ctx, tuple(unit["member"]))
+        out["fits"] = [_fitres(f) for f in out["fits"]]
+        return out
+    if op == "conditional":
+        return unit_conditional(ctx, [tuple(m) for m in unit["base"]], unit["base_values"],
+                                tuple(unit["member"]))
+    if op == "screen":
+        return unit_screen(ctx, [tuple(m) for m in unit["base"]], unit["base_values"],
+                           tuple(unit["member"]))
+    if op == "joint":
+        return unit_joint(ctx, [tuple(m) for m in unit["members"]], unit["start"])
+    raise ValueError(f"unknown unit of work {op!r}")
+
+
+def set_columns(ctx, members, values_by_fold) -> list[np.ndarray]:
+    """The model's columns of a set, one array per fold (each fold's own fitted values)."""
+    cands = [candidate(m) for m in members]
+    return [ctx.set_cols(list(zip(cands, vals))) for vals in values_by_fold]
+
+
+def mean_params(fits: list[dict], index: int | None = None) -> tuple[dict, dict]:
+    """Fold-mean parameters and their uncertainty (sqrt(sum sigma^2) / folds, as a single
+    candidate's) of one member (`index` into a set's fits, None for a single fit)."""
+    vals = [f["values"] if index is None else f["values"][index] for f in fits]
+    sigs = [f["sigma"] if index is None else f["sigma"][index] for f in fits]
+    mean = {k: float(np.mean([v[k] for v in vals])) for k in vals[0]}
+    sig = {}
+    for k in vals[0]:
+        ss = [s.get(k) for s in sigs]
+        sig[k] = None if any(x is None for x in ss) else float(math.sqrt(sum(x * x for x in ss)) / len(ss))
+    return mean, sig
