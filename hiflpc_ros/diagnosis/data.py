@@ -22,6 +22,10 @@ class DataError(ValueError):
     """A recorded run cannot be used: unreadable, empty, malformed, or missing a column."""
 
 
+class SpacingError(DataError):
+    """The CSV's samples are not 1e-4 s apart (another rate: `load_run` resamples it)."""
+
+
 SENSOR_COLUMNS = tuple(CSV_COLUMNS[1:5])    # p_comb_pa, p_comp_pa, p_res_pa, p_buf_pa
 COMMAND_COLUMNS = tuple(CSV_COLUMNS[5:])    # spark, air_inj, fuel_inj, exhaust
 OPTIONAL_COLUMNS = ("buf_valve", "draw_kg_s")
@@ -125,8 +129,8 @@ def _check_values(path: str, a: np.ndarray, line_no: np.ndarray, wanted: list[st
     bad = np.flatnonzero(np.abs(np.diff(t) - SAMPLE_DT_S) > 0.25 * SAMPLE_DT_S)
     if bad.size:
         i = int(bad[0]) + 1
-        raise DataError(f"{path}: line {line_no[i]}: t_s = {t[i]:.6g} s follows {t[i - 1]:.6g} s; "
-                        f"samples must be {SAMPLE_DT_S:g} s apart (10 kHz, no gaps)")
+        raise SpacingError(f"{path}: line {line_no[i]}: t_s = {t[i]:.6g} s follows {t[i - 1]:.6g} s; "
+                           f"samples must be {SAMPLE_DT_S:g} s apart (10 kHz, no gaps)")
 
 
 def load_csv(path: str | os.PathLike) -> RunData:
@@ -196,18 +200,22 @@ def load_bag(path: str | os.PathLike) -> RunData:
 
 
 def load_run(path: str | os.PathLike) -> RunData:
-    """A bag (a directory, .mcap or .db3) or a CSV."""
+    """A bag (a directory, .mcap or .db3) or a CSV (a DAQ's own format: daq.load_run)."""
     if not os.path.exists(path):
         raise DataError(f"{path}: no such file or directory")
     return load_bag(path) if is_bag(path) else load_csv(path)
 
 
 def describe(run: RunData) -> dict:
-    return {"source": run.source, "samples": run.n, "duration_s": run.n * SAMPLE_DT_S,
-            "t0_s": float(run.t_s[0]), "format": run.meta.get("format"),
-            "buf_valve": "recorded" if run.has_buf_valve else "reconstructed",
-            "draw": "recorded" if run.has_draw else "assumed zero"}
+    out = {"source": run.source, "samples": run.n, "duration_s": run.n * SAMPLE_DT_S,
+           "t0_s": float(run.t_s[0]), "format": run.meta.get("format"),
+           "buf_valve": "recorded" if run.has_buf_valve else "reconstructed",
+           "draw": "recorded" if run.has_draw else "assumed zero"}
+    for k in ("data_rate_hz", "band", "timing", "trimmed", "buffer", "notes", "map", "topics"):
+        if k in run.meta:
+            out[k] = run.meta[k]
+    return out
 
 
-__all__ = ["DataError", "RunData", "load_csv", "load_bag", "read_bag", "load_run", "from_arrays",
+__all__ = ["DataError", "SpacingError", "RunData", "load_csv", "load_bag", "read_bag", "load_run", "from_arrays",
            "describe"]

@@ -431,6 +431,9 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
     the traces the HTML report draws. workers > 1 (or a `scheduler` address) runs the units of
     work that need model runs on the task engine (Runner); the result does not depend on it."""
     t0 = time.perf_counter()
+    cfg = cfg if cfg is not None else load_config()
+    from .daq import start_at_first_cycle
+    run = start_at_first_cycle(run, cfg["gas.p_atm_pa"])   # mid-operation: at its first cycle
     ctx = prepare(run, cfg)
     gm = ctx.gm
     before = gm.gap_map(ctx.nominal_cols)

@@ -69,3 +69,74 @@ def make_run(path=None, **kw) -> RunData:
         return as_run(block)
     write_csv(block, path)
     return load_csv(path)
+
+
+# --- the same run as another DAQ would have written it --------------------------------------
+
+DAQ_UNITS = {"Pa": 1.0, "kPa": 1e3, "bar": 1e5, "psi": 6894.757293168361, "MPa": 1e6}
+
+
+def write_daq_csv(block: SampleBlock, path, rate_hz: float = 5000.0, units=None,
+                  gauge=(), time_unit: str = "ms", commands: bool = True,
+                  start_s: float = 0.0, p_atm_pa: float = 101353.0, volts: bool = False) -> dict:
+    """Write `block` as a rig's DAQ would have logged it and return the map (a dict for
+    daq.parse_map): renamed columns ("Time [ms]", "P1 [kPa]", ...), pressures in `units`
+    (sensor -> unit; kPa by default), `gauge` sensors relative to p_atm_pa, at `rate_hz`
+    (below 10 kHz: every k-th sample, as a DAQ without an anti-alias filter samples the signal;
+    above: band-limited interpolation of the 10 kHz record), commands as 0/5 V levels (volts)
+    or 0/1, or none, from `start_s` on (a run picked up mid-operation), plus a spare column."""
+    from scipy.signal import resample_poly
+    from fractions import Fraction
+    units = dict(units or {})
+    t = block.t_s
+    x = block.measured
+    cmd = block.commands
+    ratio = Fraction(rate_hz / 10_000.0).limit_denominator(100)
+    if ratio < 1:
+        step = int(round(1 / ratio))
+        if abs(1 / step - float(ratio)) > 1e-9:
+            raise ValueError("below 10 kHz the rate must be 10 kHz / an integer")
+        idx = np.arange(0, t.shape[0], step)
+        tt, xx, cc = t[idx], x[idx], cmd[idx]
+    elif ratio > 1:
+        up = int(ratio)
+        xx = resample_poly(x, up, 1, axis=0)
+        n = (t.shape[0] - 1) * up + 1
+        xx = xx[:n]
+        tt = t[0] + np.arange(n) / rate_hz
+        cc = np.repeat(cmd, up, axis=0)[:n]
+    else:
+        tt, xx, cc = t, x, cmd
+    keep = tt >= start_s - 1e-12
+    tt, xx, cc = tt[keep], xx[keep], cc[keep]
+    names = {"combustion": "P1", "compression": "P2", "reservoir": "P3", "buffer": "P4"}
+    cols, header, m = [], [], {"sensors": {}, "commands": {}}
+    tscale = {"s": 1.0, "ms": 1e3}[time_unit]
+    header.append(f"Time [{time_unit}]")
+    cols.append(tt * tscale)
+    m["time"] = {"column": header[0], "unit": time_unit}
+    if gauge:
+        m["ambient_pa"] = p_atm_pa
+    for i, s in enumerate(("combustion", "compression", "reservoir", "buffer")):
+        u = units.get(s, "kPa")
+        g = s in gauge
+        h = f"{names[s]} [{u}{'g' if g else ''}]"
+        header.append(h)
+        cols.append(((xx[:, i] - (p_atm_pa if g else 0.0)) / DAQ_UNITS[u]))
+        m["sensors"][s] = {"column": h, "unit": u, "gauge": g}
+    if commands:
+        for j, c in enumerate(("spark", "air_inj", "fuel_inj", "exhaust")):
+            h = f"DO{j}"
+            header.append(h)
+            lv = cc[:, j] * (5.0 if volts else 1.0)
+            cols.append(lv)
+            m["commands"][c] = {"column": h, **({"threshold": 2.5} if volts else {})}
+    header.append("Spare [V]")
+    cols.append(np.zeros_like(tt))
+    a = np.column_stack(cols)
+    fmt = ["%.6f" if time_unit == "ms" else "%.9f"] + ["%.6f"] * 4 + \
+          (["%g"] * 4 if commands else []) + ["%g"]
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write(",".join(header) + "\n")
+        np.savetxt(fh, a, delimiter=",", fmt=fmt)
+    return m

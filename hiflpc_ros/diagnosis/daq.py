@@ -1,0 +1,920 @@
+"""Any DAQ's recording as a diagnosis run: a map of its columns (or topics), units, gauge
+readings, its own sample rate, missing command channels, a start in mid-operation.
+
+    hiflpc diagnose DATA --map MAP.yaml
+
+MAP.yaml (every key but `sensors` optional; docs/diagnosis.md has the full list):
+
+    time: {column: "Time [ms]", unit: ms}         # s, ms or us; or {sample_rate_hz: 5000}
+    ambient_pa: 101353                             # gauge readings + this (default gas.p_atm_pa)
+    delimiter: ","                                 # or ";", "\\t", " "
+    header_line: 1                                 # the line holding the column names
+    sensors:
+      combustion:  {column: "P1 [kPa]", unit: kPa, gauge: true}   # Pa, kPa, MPa, bar, mbar, psi
+      compression: {column: "P2 [psig]", unit: psi, gauge: true}
+      reservoir:   {column: "P3 [bar]", unit: bar}
+      buffer:      {column: "P4 [kPa]", unit: kPa}                 # optional
+    commands:                                      # optional, any subset; on = level > threshold
+      spark:    {column: "DO0"}                    # 0/1 (threshold 0.5)
+      air_inj:  {column: "AI5", threshold: 2.5}    # volts
+      fuel_inj: {column: "DO2", invert: true}      # active low
+      exhaust:  {column: "DO3"}
+    topics: {pressures: /rig/pressures, state: /rig/state}     # a bag: our batch topics renamed
+
+For a bag, a sensor is a `topic:` instead of a `column:` (sensor_msgs/FluidPressure, one message
+per sample, stamped; Pa unless `unit:` says otherwise).
+
+Decisions (docs/diagnosis.md, "Any DAQ's format"):
+- The comparison stays on the model's 10 kHz grid (its phases, commands and cycle alignment are
+  defined there). A run at another constant rate (1-100 kHz) is resampled onto it: above 10 kHz
+  a zero-phase anti-alias low pass (Kaiser FIR at 4.5 kHz) at the DAQ's rate first, then a cubic
+  spline at the grid times; below, the cubic spline. Either way the resampled data and every model
+  trace are then filtered alike by the same zero-phase FIR at 40 % of the lower of the two rates
+  (BandLimit), so model and data are compared in the band both can hold. No decimation by
+  dropping samples anywhere. A 10 kHz run is used as it is.
+- Command edges: the first sample at the new level (at 10 kHz and above); below 10 kHz the
+  midpoint between the last sample before and the first after (the edge is somewhere between).
+- Missing command channels: the timing comes from `controller.*` (core.controller.CycleTiming);
+  the cycles are found in the combustion pressure (infer_cycle_starts). Missing channels of a
+  partial set are filled in from the recorded ones and the configured timing.
+- Mid-operation: the run is cut at its first cycle start (the first injector opening after an
+  off sample, or the first inferred start); the replay starts there from rest with the tanks at
+  their recorded pressures, and that first cycle is the warm-up used only to settle the state.
+- No buffer sensor: its reading is taken as the model's own (the nominal model driven by the
+  commands with the controller's regulator), from `initial.p_buf_pa`.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..core.channels import C, N_COMMANDS, SAMPLE_DT_S, SAMPLE_RATE_HZ, SENSOR_INDEX, SENSOR_NAMES
+from ..core.config import Config, load_config
+from .data import DataError, RunData
+
+PRESSURE_UNITS = {"pa": 1.0, "kpa": 1e3, "mpa": 1e6, "bar": 1e5, "mbar": 1e2, "hpa": 1e2,
+                  "psi": 6894.757293168361, "psia": 6894.757293168361, "psig": 6894.757293168361}
+TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6}
+RATE_MIN_HZ, RATE_MAX_HZ = 1e3, 1e5
+LOGGED_COMMANDS = ("spark", "air_inj", "fuel_inj", "exhaust")
+REQUIRED_SENSORS = ("combustion", "compression", "reservoir")
+BAND_FRACTION = 0.4        # the common band: 40 % of the lower of the two rates
+ANTI_ALIAS_HZ = 4500.0     # above 10 kHz: the anti-alias low pass before interpolation
+
+
+class MapError(DataError):
+    """A map file cannot be used: unreadable, not YAML, an unknown or missing key."""
+
+
+# --- the map --------------------------------------------------------------------------------
+
+@dataclass
+class Channel:
+    name: str
+    column: str | None = None
+    topic: str | None = None
+    scale: float = 1.0          # sensors: Pa per unit; commands: unused
+    gauge: bool = False
+    threshold: float = 0.5
+    invert: bool = False
+
+
+@dataclass
+class DaqMap:
+    source: str
+    time_column: str | None = None
+    time_scale: float = 1.0
+    rate_hz: float | None = None
+    ambient_pa: float | None = None
+    delimiter: str = ","
+    header_line: int | None = None
+    sensors: dict = field(default_factory=dict)
+    commands: dict = field(default_factory=dict)
+    topics: dict = field(default_factory=dict)
+
+    @property
+    def is_bag_map(self) -> bool:
+        return any(ch.topic for ch in self.sensors.values())
+
+
+def _err(path, key, what):
+    return MapError(f"{path}: {key}: {what}")
+
+
+def _mapping(path, key, x):
+    if not isinstance(x, dict):
+        raise _err(path, key, f"expected a mapping, found {type(x).__name__} {x!r}")
+    return x
+
+
+def _unknown(path, key, d, allowed):
+    bad = sorted(set(d) - set(allowed))
+    if bad:
+        raise _err(path, f"{key}.{bad[0]}" if key else bad[0],
+                   f"unknown key (known: {', '.join(sorted(allowed))})")
+
+
+def parse_map(data, path: str = "<map>") -> DaqMap:
+    """A DaqMap from the parsed YAML (MapError naming the file and the key)."""
+    d = _mapping(path, "the map", data)
+    _unknown(path, "", d, ("time", "ambient_pa", "delimiter", "header_line", "sensors",
+                           "commands", "topics"))
+    m = DaqMap(path)
+    if "time" in d:
+        t = _mapping(path, "time", d["time"])
+        _unknown(path, "time", t, ("column", "unit", "sample_rate_hz"))
+        if ("column" in t) == ("sample_rate_hz" in t):
+            raise _err(path, "time", "give either column (with unit) or sample_rate_hz")
+        if "column" in t:
+            m.time_column = str(t["column"])
+            unit = str(t.get("unit", "s")).lower()
+            if unit not in TIME_UNITS:
+                raise _err(path, "time.unit", f"{t.get('unit')!r} is not one of s, ms, us")
+            m.time_scale = TIME_UNITS[unit]
+        else:
+            m.rate_hz = _number(path, "time.sample_rate_hz", t["sample_rate_hz"])
+            if not RATE_MIN_HZ <= m.rate_hz <= RATE_MAX_HZ:
+                raise _err(path, "time.sample_rate_hz", f"{m.rate_hz:g} Hz is outside "
+                           f"{RATE_MIN_HZ:g}-{RATE_MAX_HZ:g} Hz")
+    if "ambient_pa" in d:
+        m.ambient_pa = _number(path, "ambient_pa", d["ambient_pa"])
+        if not 2e4 <= m.ambient_pa <= 1.2e5:
+            raise _err(path, "ambient_pa", f"{m.ambient_pa:g} Pa is not an ambient pressure")
+    if "delimiter" in d:
+        m.delimiter = {"\\t": "\t", "tab": "\t", "space": " "}.get(str(d["delimiter"]),
+                                                                   str(d["delimiter"]))
+        if len(m.delimiter) != 1:
+            raise _err(path, "delimiter", f"{d['delimiter']!r} is not one character")
+    if "header_line" in d:
+        m.header_line = int(_number(path, "header_line", d["header_line"]))
+        if m.header_line < 1:
+            raise _err(path, "header_line", "lines count from 1")
+    sensors = _mapping(path, "sensors", d.get("sensors", {}))
+    _unknown(path, "sensors", sensors, SENSOR_NAMES)
+    for name, spec in sensors.items():
+        key = f"sensors.{name}"
+        spec = _mapping(path, key, spec)
+        _unknown(path, key, spec, ("column", "topic", "unit", "gauge"))
+        if ("column" in spec) == ("topic" in spec):
+            raise _err(path, key, "give a column (CSV) or a topic (bag)")
+        unit = str(spec.get("unit", "Pa"))
+        if unit.lower() not in PRESSURE_UNITS:
+            raise _err(path, f"{key}.unit", f"{unit!r} is not one of Pa, kPa, MPa, bar, mbar, psi")
+        gauge = spec.get("gauge", unit.lower() == "psig")
+        if not isinstance(gauge, bool):
+            raise _err(path, f"{key}.gauge", f"{gauge!r} is not true or false")
+        m.sensors[name] = Channel(name, spec.get("column"), spec.get("topic"),
+                                  PRESSURE_UNITS[unit.lower()], gauge)
+    missing = [s for s in REQUIRED_SENSORS if s not in m.sensors]
+    if m.sensors and missing:
+        raise _err(path, "sensors", f"missing {', '.join(missing)} (combustion, compression "
+                   f"and reservoir are needed; buffer is optional)")
+    cmds = _mapping(path, "commands", d.get("commands", {}) or {})
+    _unknown(path, "commands", cmds, LOGGED_COMMANDS)
+    for name, spec in cmds.items():
+        key = f"commands.{name}"
+        spec = _mapping(path, key, spec)
+        _unknown(path, key, spec, ("column", "threshold", "invert"))
+        if "column" not in spec:
+            raise _err(path, key, "needs a column")
+        thr = _number(path, f"{key}.threshold", spec.get("threshold", 0.5))
+        inv = spec.get("invert", False)
+        if not isinstance(inv, bool):
+            raise _err(path, f"{key}.invert", f"{inv!r} is not true or false")
+        m.commands[name] = Channel(name, str(spec["column"]), threshold=thr, invert=inv)
+    topics = _mapping(path, "topics", d.get("topics", {}) or {})
+    _unknown(path, "topics", topics, ("pressures", "state"))
+    m.topics = {k: str(v) for k, v in topics.items()}
+    return m
+
+
+def _number(path, key, x) -> float:
+    if isinstance(x, bool):
+        raise _err(path, key, f"{x!r} is not a number")
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        raise _err(path, key, f"{x!r} is not a number") from None
+    if not math.isfinite(v):
+        raise _err(path, key, f"{x!r} is not finite")
+    return v
+
+
+def load_map(path: str | os.PathLike) -> DaqMap:
+    import yaml
+    path = str(path)
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = yaml.safe_load(fh)
+    except OSError as exc:
+        raise MapError(f"{path}: cannot read the map: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        raise MapError(f"{path}: not valid YAML: {exc}") from None
+    return parse_map(data, path)
+
+
+def native_map() -> DaqMap:
+    """The `hiflpc simulate --out` CSV's own columns (a run of ours at another rate)."""
+    m = DaqMap("<hiflpc CSV columns>", time_column="t_s")
+    for s, col in zip(SENSOR_NAMES, ("p_comb_pa", "p_comp_pa", "p_res_pa", "p_buf_pa")):
+        m.sensors[s] = Channel(s, col)
+    for c in LOGGED_COMMANDS:
+        m.commands[c] = Channel(c, c)
+    return m
+
+
+# --- a DAQ's CSV ------------------------------------------------------------------------------
+
+@dataclass
+class Recording:
+    """What a DAQ logged, in SI, at its own sample times."""
+    source: str
+    t_s: np.ndarray                      # (n,) uniform
+    rate_hz: float
+    pressures: dict                      # sensor -> (n,) Pa absolute
+    commands: dict                       # command -> (n,) 0/1 levels
+    lines: np.ndarray | None = None      # CSV line of each sample (messages)
+    notes: list = field(default_factory=list)
+
+
+def read_csv(path: str | os.PathLike, m: DaqMap, cfg: Config) -> Recording:
+    path = str(path)
+    try:
+        with open(path, encoding="utf-8", newline="") as fh:
+            lines = fh.read().splitlines()
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise DataError(f"{path}: not a text CSV file (undecodable bytes)") from None
+    if m.header_line is not None:
+        first = m.header_line - 1
+        if first >= len(lines):
+            raise DataError(f"{path}: the map's header_line {m.header_line} is past the end "
+                            f"of the file ({len(lines)} lines)")
+    else:
+        first = next((i for i, ln in enumerate(lines) if ln.strip()), None)
+        if first is None:
+            raise DataError(f"{path}: empty file")
+    header = [h.strip().strip('"') for h in lines[first].split(m.delimiter)]
+    wanted = []
+    if m.time_column is not None:
+        wanted.append(("time", m.time_column))
+    wanted += [(f"sensor:{s}", ch.column) for s, ch in m.sensors.items()]
+    wanted += [(f"command:{c}", ch.column) for c, ch in m.commands.items()]
+    idx = []
+    for what, col in wanted:
+        if col not in header:
+            near = [h for h in header if h.lower() == col.lower()]
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise DataError(f"{path}: line {first + 1}: no column {col!r} (the map's "
+                            f"{what.replace(':', ' ')}){hint}; the header has: "
+                            f"{', '.join(repr(h) for h in header[:12])}"
+                            f"{', ...' if len(header) > 12 else ''}")
+        idx.append(header.index(col))
+    nf = len(header)
+    rows, line_no = [], []
+    for i in range(first + 1, len(lines)):
+        ln = lines[i]
+        if not ln.strip():
+            continue
+        parts = ln.split(m.delimiter)
+        if len(parts) != nf:
+            raise DataError(f"{path}: line {i + 1}: expected {nf} fields, found {len(parts)}"
+                            + (" (truncated file?)" if i == len(lines) - 1 else ""))
+        try:
+            rows.append([float(parts[j]) for j in idx])
+        except ValueError:
+            for (what, col), j in zip(wanted, idx):
+                try:
+                    float(parts[j])
+                except ValueError:
+                    raise DataError(f"{path}: line {i + 1}: column {col!r}: "
+                                    f"{parts[j].strip()!r} is not a number") from None
+        line_no.append(i + 1)
+    if len(rows) < 2:
+        raise DataError(f"{path}: {'no' if not rows else 'only one'} sample after the header")
+    a = np.array(rows, dtype=float)
+    line_no = np.asarray(line_no)
+    bad = ~np.isfinite(a)
+    if bad.any():
+        r, c = np.argwhere(bad)[0]
+        raise DataError(f"{path}: line {line_no[r]}: column {wanted[c][1]!r}: {a[r, c]} is not finite")
+    cols = {what: a[:, k] for k, (what, _) in enumerate(wanted)}
+    if m.time_column is not None:
+        t, rate = uniform_time(cols["time"] * m.time_scale, path,
+                               lambda i: f"line {line_no[i]}", m.time_column)
+    else:
+        rate = m.rate_hz or float(SAMPLE_RATE_HZ)
+        t = np.arange(a.shape[0]) / rate
+    p_amb = cfg["gas.p_atm_pa"] if m.ambient_pa is None else m.ambient_pa
+    pres = {}
+    for s, ch in m.sensors.items():
+        x = cols[f"sensor:{s}"] * ch.scale
+        pres[s] = x + p_amb if ch.gauge else x
+    cmds = {c: levels(cols[f"command:{c}"], ch) for c, ch in m.commands.items()}
+    rec = Recording(path, t, rate, pres, cmds, line_no)
+    if m.ambient_pa is not None and abs(m.ambient_pa - cfg["gas.p_atm_pa"]) > 1000.0:
+        rec.notes.append(f"the map's ambient_pa ({m.ambient_pa:.0f} Pa) converts the gauge "
+                         f"readings; the model runs at gas.p_atm_pa = {cfg['gas.p_atm_pa']:.0f} "
+                         f"Pa (set it with --set gas.p_atm_pa=... if the rig's ambient differs)")
+    return rec
+
+
+def levels(x: np.ndarray, ch: Channel) -> np.ndarray:
+    on = x > ch.threshold
+    return (~on if ch.invert else on).astype(float)
+
+
+def uniform_time(t: np.ndarray, source: str, where, column: str) -> tuple[np.ndarray, float]:
+    """Check that sample times are evenly spaced at 1-100 kHz; (the times as a uniform grid
+    from a least-squares line, the rate). DataError naming the sample otherwise."""
+    dt = np.diff(t)
+    if dt.size == 0:
+        raise DataError(f"{source}: one sample only")
+    step = float(np.median(dt))
+    if not step > 0:
+        i = int(np.flatnonzero(dt <= 0)[0]) + 1
+        raise DataError(f"{source}: {where(i)}: {column} does not increase")
+    bad = np.flatnonzero(np.abs(dt - step) > 0.25 * step)
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise DataError(f"{source}: {where(i)}: {column} = {t[i]:.9g} s follows {t[i - 1]:.9g} s; "
+                        f"the samples must be evenly spaced ({step * 1e3:.4g} ms apart, "
+                        f"{1 / step:.6g} Hz) with no gaps")
+    n = t.size
+    k = np.arange(n, dtype=float)
+    slope, icept = np.polyfit(k, t, 1)
+    rate = 1.0 / slope
+    if not RATE_MIN_HZ * 0.999 <= rate <= RATE_MAX_HZ * 1.001:
+        raise DataError(f"{source}: the sample rate is {rate:.6g} Hz; 1-100 kHz is supported")
+    if abs(rate - SAMPLE_RATE_HZ) < 1e-6 * SAMPLE_RATE_HZ:
+        rate = float(SAMPLE_RATE_HZ)
+    return icept + k * slope, rate
+
+
+# --- resampling onto the model's 10 kHz grid ------------------------------------------------
+
+def _fir(cutoff_hz: float, fs: float, transition_hz: float):
+    from scipy.signal import firwin, kaiserord
+    numtaps, beta = kaiserord(80.0, transition_hz / (0.5 * fs))
+    numtaps = max(numtaps | 1, 11)
+    return firwin(numtaps, cutoff_hz, window=("kaiser", beta), fs=fs)
+
+
+def _zero_phase(x: np.ndarray, taps: np.ndarray) -> np.ndarray:
+    """A symmetric FIR applied centred (zero phase), the ends mirrored about their values."""
+    from scipy.signal import fftconvolve
+    h = len(taps) // 2
+    x2 = x if x.ndim == 2 else x[:, None]
+    n = x2.shape[0]
+    if n <= h + 1:
+        return x.copy()
+    head = 2 * x2[:1] - x2[h:0:-1]
+    tail = 2 * x2[-1:] - x2[-2:-h - 2:-1]
+    y = fftconvolve(np.concatenate([head, x2, tail]), taps[:, None], mode="valid", axes=0)
+    return y if x.ndim == 2 else y[:, 0]
+
+
+class BandLimit:
+    """The common band of a resampled run: a zero-phase FIR at 10 kHz (daq docstring), applied
+    to the data once and to every model trace the diagnosis compares with it."""
+
+    def __init__(self, spec: dict):
+        self.spec = dict(spec)
+        self.taps = _fir(spec["cutoff_hz"], SAMPLE_RATE_HZ, spec["transition_hz"])
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return _zero_phase(np.asarray(x, float), self.taps)
+
+
+def band_spec(rate_hz: float) -> dict:
+    fc = BAND_FRACTION * min(rate_hz, SAMPLE_RATE_HZ)
+    return {"cutoff_hz": fc, "transition_hz": 0.25 * fc, "data_rate_hz": rate_hz}
+
+
+def to_grid(rec: Recording) -> tuple[np.ndarray, dict, dict, dict | None]:
+    """(grid times, pressures on the grid, command levels on the grid, band spec or None)."""
+    t0, fs = float(rec.t_s[0]), rec.rate_hz
+    if fs == SAMPLE_RATE_HZ:
+        return (rec.t_s.copy(), {k: v.copy() for k, v in rec.pressures.items()},
+                {k: v.copy() for k, v in rec.commands.items()}, None)
+    from scipy.interpolate import CubicSpline
+    n_grid = int(math.floor((rec.t_s[-1] - t0) * SAMPLE_RATE_HZ + 1e-9)) + 1
+    tg = t0 + np.arange(n_grid) * SAMPLE_DT_S
+    spec = band_spec(fs)
+    band = BandLimit(spec)
+    pres = {}
+    aa = _fir(ANTI_ALIAS_HZ, fs, 0.1 * ANTI_ALIAS_HZ) if fs > SAMPLE_RATE_HZ else None
+    for s, x in rec.pressures.items():
+        if aa is not None:
+            x = _zero_phase(x, aa)
+        y = CubicSpline(rec.t_s, x)(tg)
+        pres[s] = band(y)
+    cmds = {}
+    for c, lv in rec.commands.items():
+        g = np.zeros(n_grid)
+        level = lv[0]
+        ch = np.flatnonzero(np.diff(lv) != 0) + 1
+        edges = []
+        for i in ch:
+            te = rec.t_s[i] if fs >= SAMPLE_RATE_HZ else 0.5 * (rec.t_s[i - 1] + rec.t_s[i])
+            edges.append((int(round((te - t0) * SAMPLE_RATE_HZ)), lv[i]))
+        g[:] = level
+        for k, v in edges:
+            if k < n_grid:
+                g[max(k, 0):] = v
+        cmds[c] = g
+    return tg, pres, cmds, spec
+
+
+# --- cycles when the commands are missing ------------------------------------------------------
+
+def _template(cfg: Config):
+    """The nominal model's combustion and reservoir traces over its third cycle (the state of
+    a run in progress), and the cycle timing."""
+    from ..core.controller import CycleTiming
+    from ..core.model import SampleBlock
+    from ..core.runner import run_open_loop
+    timing = CycleTiming.from_config(cfg)
+    quiet = cfg.with_values({f"sensors.{s}_noise_pa": 0.0 for s in SENSOR_NAMES})
+    blocks = []
+    run_open_loop(quiet, 3, on_block=lambda b, _e: blocks.append(b))
+    b = SampleBlock.concat(blocks)
+    a = 2 * timing.period
+    return (b.measured[a:a + timing.period, SENSOR_INDEX["combustion"]],
+            b.measured[a:a + timing.period, SENSOR_INDEX["reservoir"]], timing)
+
+
+def _smooth(x, w):
+    k = np.ones(w) / w
+    return np.convolve(x, k, mode="same")
+
+
+def _rises(comb: np.ndarray, p_atm: float, period: int) -> np.ndarray:
+    """Sub-sample times (in samples) where the smoothed combustion pressure crosses half-way
+    from ambient to its high level upwards, at most one per half period."""
+    x = _smooth(comb, 11)
+    hi = float(np.percentile(x, 99.5))
+    lvl = p_atm + 0.5 * (hi - p_atm)
+    up = np.flatnonzero((x[:-1] < lvl) & (x[1:] >= lvl))
+    out = []
+    for i in up:
+        if out and i - out[-1] < period // 2:
+            continue
+        f = (lvl - x[i]) / (x[i + 1] - x[i])
+        out.append(i + f)
+    return np.array(out)
+
+
+def _align(d: np.ndarray, tpl: np.ndarray, a: int, b: int, reach: int) -> float:
+    """The shift (samples, sub-sample) that best aligns the data trace d with the template over
+    the template's samples [a, b): min over s of |d(a+s : b+s) - (alpha tpl + beta)|^2."""
+    seg = tpl[a:b]
+    A = np.column_stack([seg, np.ones_like(seg)])
+    costs = []
+    shifts = range(-reach, reach + 1)
+    for s in shifts:
+        lo, hi = a + s, b + s
+        if lo < 0 or hi > d.shape[0]:
+            costs.append(np.inf)
+            continue
+        y = d[lo:hi]
+        coef, res, *_ = np.linalg.lstsq(A, y, rcond=None)
+        r = y - A @ coef
+        costs.append(float(r @ r))
+    costs = np.array(costs)
+    j = int(np.argmin(costs))
+    s = float(j - reach)
+    if 0 < j < len(costs) - 1 and np.all(np.isfinite(costs[j - 1:j + 2])):
+        c0, c1, c2 = costs[j - 1:j + 2]
+        den = c0 - 2 * c1 + c2
+        if den > 0:
+            s += 0.5 * (c0 - c2) / den
+    return s
+
+
+def infer_cycle_starts(comb: np.ndarray, res: np.ndarray, cfg: Config) -> tuple[list[int], dict]:
+    """Cycle starts (samples of the 10 kHz grid) of a run without command channels, and a report.
+
+    1. The nominal model's cycle (template) gives where its combustion pressure crosses
+       half-way to its peak after the cycle start; every such rise of the data is a cycle.
+    2. The period: the configured one (controller.freq_hz) unless the rises' spacing differs
+       by more than 0.5 % (then the data's own, from a straight line through them).
+    3. The phase: the template is aligned with the mean data cycle on three features of the
+       combustion pressure (the injection rise, the spark's pressure rise, the exhaust's
+       blow-down); the median of the three shifts is taken, so one feature an unmodelled effect
+       moves (an ignition delay moves the rise alone) does not move the timing.
+    The report gives how well the inferred sparks line up with the pressure rises: the mean
+    offset of the spark feature from the inferred timing and the cycle-to-cycle spread of the
+    rises about it, plus the reservoir's air-injection dip as an independent check."""
+    c_tpl, r_tpl, tm = _template(cfg)
+    P = tm.period
+    p_atm = cfg["gas.p_atm_pa"]
+    t_tpl = _rises(np.concatenate([c_tpl, c_tpl]), p_atm, P)
+    if t_tpl.size == 0:
+        raise DataError("the nominal model's combustion pressure shows no rise to infer the "
+                        "timing from")
+    tau = float(t_tpl[0])
+    rises = _rises(comb, p_atm, P)
+    if rises.size < 3:
+        raise DataError(f"{rises.size} combustion pressure rise(s) found: too few cycles to "
+                        f"infer the timing from (give the command channels in the map)")
+    k = np.round((rises - rises[0]) / P)
+    if np.any(np.diff(k) <= 0):
+        raise DataError("the combustion pressure rises are not one per controller period "
+                        f"({1 / cfg['controller.freq_hz'] * 1e3:.0f} ms): check "
+                        "controller.freq_hz or give the command channels in the map")
+    slope, icept = np.polyfit(k, rises, 1)
+    period = float(P)
+    notes = []
+    if abs(slope - P) > 0.005 * P:
+        period = float(slope)
+        notes.append(f"the rises are {slope * SAMPLE_DT_S * 1e3:.2f} ms apart, not the "
+                     f"configured {P * SAMPLE_DT_S * 1e3:.2f} ms: the data's period is used")
+    start0 = icept - tau
+    kk = np.arange(int(k[-1]) + 2)
+    starts = start0 + kk * period
+    # mean data cycle on the provisional starts
+    n = comb.shape[0]
+    full = [int(round(s)) for s in starts if s >= 0 and s + P <= n]
+    reach = 30
+    stack_c = np.mean([comb[s:s + P] for s in full], axis=0) if full else None
+    if stack_c is None:
+        raise DataError("no complete cycle in the run to infer the timing from")
+    pad = lambda tr, a: np.concatenate([np.full(reach, tr[0]), tr, np.full(reach, tr[-1])])
+    dc = pad(stack_c, 0)
+    feats = {
+        "injection": (max(0, tm.fuel_on), max(tm.fuel_on + 20, tm.spark_on - 10)),
+        "spark": (tm.spark_on - 10, tm.spark_on + 60),
+        "exhaust": (tm.exh_on - 20, min(P, tm.exh_on + 100)),
+    }
+    ct = pad(c_tpl, 0)
+    shifts = {f: _align(dc, ct, a + reach, b + reach, reach) for f, (a, b) in feats.items()}
+    delta = float(np.median(list(shifts.values())))
+    rs = np.mean([res[s:s + P] for s in full], axis=0)
+    air = (max(0, tm.air_on - 30), min(P, tm.air_off + 50))
+    res_shift = _align(pad(rs, 0), pad(r_tpl, 0), air[0] + reach, air[1] + reach, reach)
+    starts = starts + delta
+    out = [int(round(s)) for s in starts if s >= -0.5]
+    spark_t = np.array([s + tau for s in starts])
+    jitter = []
+    for r in rises:
+        j = int(np.argmin(np.abs(spark_t - r)))
+        jitter.append((r - spark_t[j]) * SAMPLE_DT_S)
+    jitter = np.array(jitter)
+    report = {
+        "timing": "inferred",
+        "period_ms": period * SAMPLE_DT_S * 1e3,
+        "cycles_found": int(rises.size),
+        "features_shift_ms": {f: v * SAMPLE_DT_S * 1e3 for f, v in shifts.items()},
+        "phase_from": "median of the combustion features",
+        "spark_rise_offset_ms": (shifts["spark"] - delta) * SAMPLE_DT_S * 1e3,
+        "spark_rise_spread_ms": float(np.std(jitter)) * 1e3,
+        "spark_rise_max_ms": float(np.max(np.abs(jitter - np.mean(jitter)))) * 1e3,
+        "reservoir_dip_offset_ms": (res_shift - delta) * SAMPLE_DT_S * 1e3,
+        "notes": notes,
+    }
+    return out, report
+
+
+def commands_from(starts: list[int], n: int, cfg: Config, have: dict) -> np.ndarray:
+    """The four logged command channels (n, N_COMMANDS): the recorded ones as they are, the
+    others from the configured timing of each cycle start."""
+    from ..core.controller import CycleTiming
+    tm = CycleTiming.from_config(cfg)
+    cmds = np.zeros((n, N_COMMANDS))
+    for c in LOGGED_COMMANDS:
+        if c in have:
+            cmds[:, C[c]] = have[c]
+            continue
+        for s in starts:
+            for k, ch, v in tm.events(s):
+                if ch == c and 0 <= k < n:
+                    cmds[k:, C[c]] = v
+    return cmds
+
+
+def cycle_starts_from(have: dict, n: int, cfg: Config) -> list[int] | None:
+    """Cycle starts from the recorded channels: the injector openings (the earlier of the
+    recorded injectors), else the sparks, else the exhaust openings, less their configured time
+    from the cycle start (None: no channel to take them from)."""
+    from ..core.controller import CycleTiming
+    tm = CycleTiming.from_config(cfg)
+    offsets = {"fuel_inj": tm.fuel_on, "air_inj": tm.air_on, "spark": tm.spark_on,
+               "exhaust": tm.exh_on}
+    for group in (("fuel_inj", "air_inj"), ("spark",), ("exhaust",)):
+        chans = [c for c in group if c in have]
+        if not chans:
+            continue
+        on = np.zeros(n, bool)
+        for c in chans:
+            on |= have[c] > 0
+        up = np.flatnonzero(on[1:] & ~on[:-1]) + 1
+        if on[0]:
+            up = np.concatenate([[0], up])
+        if up.size:
+            off = min(offsets[c] for c in chans)
+            return [int(u) - off for u in up]
+    return None
+
+
+# --- the whole conversion -----------------------------------------------------------------------
+
+def to_run(rec: Recording, cfg: Config, fmt: str, extra_meta: dict | None = None) -> RunData:
+    """A Recording as a diagnosis run: on the 10 kHz grid, with the four logged command channels
+    (recorded, filled in or inferred), cut at its first cycle start."""
+    tg, pres, have, spec = to_grid(rec)
+    n = tg.shape[0]
+    meta = {"format": fmt, "data_rate_hz": rec.rate_hz, "notes": list(rec.notes)}
+    if spec:
+        meta["band"] = spec
+    if extra_meta:
+        meta.update(extra_meta)
+    starts = cycle_starts_from(have, n, cfg)
+    if starts is None:
+        starts, report = infer_cycle_starts(pres["combustion"], pres["reservoir"], cfg)
+        meta["timing"] = report
+    else:
+        meta["timing"] = {"timing": "recorded" if len(have) == len(LOGGED_COMMANDS) else
+                          f"recorded ({', '.join(sorted(have))}), the rest from controller.*"}
+    cmds = commands_from(starts, n, cfg, have)
+    measured = np.zeros((n, len(SENSOR_NAMES)))
+    for s in SENSOR_NAMES:
+        if s in pres:
+            measured[:, SENSOR_INDEX[s]] = pres[s]
+    run = RunData(rec.source, tg, measured, cmds, has_buf_valve=False, has_draw=False, meta=meta)
+    run = start_at_first_cycle(run, cfg["gas.p_atm_pa"])
+    if "buffer" not in pres:
+        run = _model_buffer(run, cfg)
+    return run
+
+
+def start_at_first_cycle(run: RunData, p_atm_pa: float | None = None) -> RunData:
+    """A run that starts before its first cycle (mid-operation, or quiet samples first) cut at
+    its first cycle start: the first injector opening that follows an off sample. A run whose
+    injector is on at sample 0 starts its first cycle there (as `hiflpc simulate` writes it),
+    unless a spark or the exhaust is on too, or the combustion chamber is already more than
+    20 kPa above ambient (the run starts inside an injection)."""
+    inj = (run.commands[:, C["air_inj"]] > 0) | (run.commands[:, C["fuel_inj"]] > 0)
+    if not inj.any():
+        return run
+    busy = bool(run.commands[0, C["spark"]] > 0 or run.commands[0, C["exhaust"]] > 0)
+    if inj[0] and p_atm_pa is not None:
+        busy |= bool(run.measured[0, SENSOR_INDEX["combustion"]] > p_atm_pa + 2e4)
+    if inj[0] and not busy:
+        return run
+    up = np.flatnonzero(inj[1:] & ~inj[:-1]) + 1
+    if up.size == 0:
+        return run
+    k = int(up[0])
+    meta = dict(run.meta)
+    meta["trimmed"] = {"samples": k, "seconds": k * SAMPLE_DT_S,
+                       "why": ("the run starts mid-operation" if (busy or inj[0] or
+                                                                   run.commands[:k].any())
+                               else "the samples before the first cycle start (a run picked "
+                                    "up mid-operation, or quiet samples first)")}
+    return RunData(run.source, run.t_s[k:], np.ascontiguousarray(run.measured[k:]),
+                   np.ascontiguousarray(run.commands[k:]), run.has_buf_valve, run.has_draw, meta)
+
+
+def _model_buffer(run: RunData, cfg: Config) -> RunData:
+    """No buffer sensor: the model's own buffer pressure (the commands, the controller's
+    regulator on the model's buffer sensor, from initial.p_buf_pa) stands in for it."""
+    from ..core.controller import BufferRegulator
+    from ..core.channels import sample_index
+    from ..core.model import Simulator
+    from .replay import command_events, initial_level
+    res0 = initial_level(run.measured[:, SENSOR_INDEX["reservoir"]], run.commands[:, C["air_inj"]], 100)
+    spec = cfg.specs["initial.p_res_pa"]
+    quiet = cfg.with_values({f"sensors.{s}_noise_pa": 0.0 for s in SENSOR_NAMES})
+    sim = Simulator(quiet, p_res0=min(max(res0, spec.min), spec.max))
+    for e in command_events(run.commands, LOGGED_COMMANDS):
+        sim.push(*e)
+    reg = BufferRegulator(cfg["controller.buf_on_pa"], cfg["controller.buf_off_pa"])
+    period = max(1, sample_index(cfg["controller.period_s"]))
+    out = np.empty(run.n)
+    k, last = 0, None
+    while k < run.n:
+        end = min(k + period, run.n)
+        if last is not None:
+            v = reg.decide(last)
+            if v is not None:
+                sim.push(k, "buf_valve", v)
+        b = sim.advance(end - k)
+        out[k:end] = b.measured[:, SENSOR_INDEX["buffer"]]
+        last = float(out[end - 1])
+        k = end
+    measured = run.measured.copy()
+    measured[:, SENSOR_INDEX["buffer"]] = out
+    meta = dict(run.meta)
+    meta["buffer"] = "no buffer sensor: the model's own buffer pressure from initial.p_buf_pa"
+    return RunData(run.source, run.t_s, measured, run.commands, run.has_buf_valve, run.has_draw,
+                   meta)
+
+
+def load_csv_with_map(path, m: DaqMap, cfg: Config | None = None) -> RunData:
+    cfg = cfg if cfg is not None else load_config()
+    if m.is_bag_map:
+        raise MapError(f"{m.source}: sensors name topics; {path} is a CSV (use column:)")
+    if not m.sensors:
+        raise MapError(f"{m.source}: sensors: the map names no sensor columns")
+    rec = read_csv(path, m, cfg)
+    return to_run(rec, cfg, "csv (map)" if m.source != native_map().source else "csv",
+                  {"map": m.source})
+
+
+# --- bags -----------------------------------------------------------------------------------
+
+def _bag_topics(path: Path) -> dict:
+    from ..io.bag import BagError, bag_topics
+    try:
+        return bag_topics(path)
+    except BagError as exc:
+        raise DataError(str(exc)) from None
+
+
+def _messages(path: Path, topics):
+    from ..io.bag import BagError, read_messages
+    try:
+        yield from read_messages(path, topics)
+    except BagError as exc:
+        raise DataError(str(exc)) from None
+
+
+def _find_topic(topics: dict, want: str, msgtype: str, path, what: str) -> str:
+    name = want if want.startswith("/") else "/" + want
+    if name in topics:
+        if topics[name][0] != msgtype:
+            raise DataError(f"{path}: topic {name} ({what}) is a {topics[name][0]}, "
+                            f"expected {msgtype}")
+        return name
+    cands = [t for t, (mt, _) in topics.items() if t.endswith("/" + want.strip("/")) and mt == msgtype]
+    if len(cands) == 1:
+        return cands[0]
+    raise DataError(f"{path}: no topic {name} ({what}, {msgtype}); the bag holds: "
+                    f"{', '.join(sorted(topics)) or 'nothing'}")
+
+
+def _stitch(blocks, what, path, topic) -> np.ndarray:
+    """Batches (k0, rows) into one contiguous run; DataError on a gap or overlap."""
+    if not blocks:
+        raise DataError(f"{path}: topic {topic}: no {what} messages")
+    blocks.sort(key=lambda b: b[0])
+    out, k = [], blocks[0][0]
+    for kb, rows in blocks:
+        if kb < k:
+            if kb + rows.shape[0] <= k:
+                continue
+            raise DataError(f"{path}: topic {topic}: samples overlap at t = {kb * SAMPLE_DT_S:.4f} s")
+        if kb > k:
+            raise DataError(f"{path}: topic {topic}: samples missing from t = "
+                            f"{k * SAMPLE_DT_S:.4f} s to {kb * SAMPLE_DT_S:.4f} s")
+        out.append(rows)
+        k = kb + rows.shape[0]
+    return np.concatenate(out)
+
+
+def _batches(path: Path, topic: str, decode, what: str):
+    from ..io import codec
+    blocks = []
+    names = None
+    for _, _, msg in _messages(path, [topic]):
+        try:
+            got = decode(msg)
+        except codec.MessageError as exc:
+            raise DataError(f"{path}: topic {topic}: {exc}") from None
+        if isinstance(got, tuple):
+            nm, rows = got
+            if names is None:
+                names = nm
+            elif nm != names:
+                raise DataError(f"{path}: topic {topic}: the channels change within the bag")
+        else:
+            rows = got
+        if rows.shape[0]:
+            blocks.append((int(round(rows[0, 0] / SAMPLE_DT_S)), rows))
+    return names, _stitch(blocks, what, path, topic)
+
+
+def read_bag(path, m: DaqMap, cfg: Config) -> RunData:
+    """A bag through a map: our `pressures` / `state` batches under other topic names, or one
+    sensor_msgs/FluidPressure message per sample and sensor (a rig's driver)."""
+    from ..io import codec
+    path = Path(path)
+    if path.is_file() and path.suffix in (".mcap", ".db3"):
+        path = path.parent
+    topics = _bag_topics(path)
+    if not m.is_bag_map:
+        tp = _find_topic(topics, m.topics.get("pressures", "pressures"), codec.FLOAT64_MULTI_ARRAY,
+                         path, "pressure batches")
+        ts = _find_topic(topics, m.topics.get("state", "state"), codec.FLOAT64_MULTI_ARRAY, path,
+                         "state batches")
+        _, P = _batches(path, tp, codec.decode_pressures, "pressures")
+        names, S = _batches(path, ts, codec.decode_state, "state")
+        kp, ks = int(round(P[0, 0] / SAMPLE_DT_S)), int(round(S[0, 0] / SAMPLE_DT_S))
+        a, b = max(kp, ks), min(kp + P.shape[0], ks + S.shape[0])
+        if b <= a:
+            raise DataError(f"{path}: topics {tp} and {ts} cover no common samples")
+        P, S = P[a - kp:b - kp], S[a - ks:b - ks]
+        idx = {n: i for i, n in enumerate(names)}
+        need = ("p_buf_measured_pa",) + tuple(c for c in LOGGED_COMMANDS)
+        miss = [c for c in need if c not in idx]
+        if miss:
+            raise DataError(f"{path}: topic {ts}: no channel {', '.join(miss)}")
+        t = P[:, 0]
+        measured = np.column_stack([P[:, 1], P[:, 2], P[:, 3], S[:, idx["p_buf_measured_pa"]]])
+        cmds = np.zeros((t.size, N_COMMANDS))
+        for c in ("spark", "air_inj", "fuel_inj", "exhaust", "buf_valve", "draw_kg_s"):
+            if c in idx:
+                cmds[:, C[c]] = S[:, idx[c]]
+        run = RunData(str(path), t, measured, cmds, has_buf_valve="buf_valve" in idx,
+                      has_draw="draw_kg_s" in idx,
+                      meta={"format": "rosbag2 (map)", "map": m.source,
+                            "topics": {"pressures": tp, "state": ts}})
+        return start_at_first_cycle(run, cfg["gas.p_atm_pa"])
+    # one FluidPressure per sample
+    series = {}
+    for s, ch in m.sensors.items():
+        if not ch.topic:
+            raise MapError(f"{m.source}: sensors.{s}: a bag's sensor needs a topic")
+        tname = _find_topic(topics, ch.topic, codec.FLUID_PRESSURE, path, f"{s} sensor")
+        ts_, ps_ = [], []
+        for _, _, msg in _messages(path, [tname]):
+            st = msg.header.stamp
+            ts_.append(st.sec + st.nanosec * 1e-9)
+            ps_.append(float(msg.fluid_pressure))
+        if len(ts_) < 2:
+            raise DataError(f"{path}: topic {tname}: {len(ts_)} message(s); one per sample expected")
+        order = np.argsort(ts_, kind="stable")
+        t = np.asarray(ts_)[order]
+        x = np.asarray(ps_)[order] * ch.scale
+        bad = np.flatnonzero(~np.isfinite(x))
+        if bad.size:
+            raise DataError(f"{path}: topic {tname}: message {int(order[bad[0]]) + 1}: "
+                            f"fluid_pressure is not finite")
+        t, rate = uniform_time(t, f"{path}: topic {tname}",
+                               lambda i, o=order: f"message {int(o[i]) + 1}", "header.stamp")
+        p_amb = cfg["gas.p_atm_pa"] if m.ambient_pa is None else m.ambient_pa
+        series[s] = (t, x + p_amb if ch.gauge else x, rate, tname)
+    ref = series["combustion"]
+    t0 = max(v[0][0] for v in series.values())
+    t1 = min(v[0][-1] for v in series.values())
+    keep = (ref[0] >= t0 - 1e-9) & (ref[0] <= t1 + 1e-9)
+    t = ref[0][keep]
+    pres = {}
+    for s, (ts_, x, rate, tname) in series.items():
+        if abs(rate - ref[2]) > 1e-4 * ref[2]:
+            raise DataError(f"{path}: topic {tname} runs at {rate:.6g} Hz, the combustion "
+                            f"sensor's at {ref[2]:.6g} Hz")
+        pres[s] = x[keep] if ts_.shape == ref[0].shape and np.allclose(ts_, ref[0]) else \
+            np.interp(t, ts_, x)
+    have = {}
+    try:
+        st_topic = _find_topic(topics, m.topics.get("state", "state"), codec.FLOAT64_MULTI_ARRAY,
+                               path, "state batches")
+    except DataError:
+        st_topic = None
+    if st_topic is not None:
+        names, S = _batches(path, st_topic, codec.decode_state, "state")
+        idx = {n: i for i, n in enumerate(names)}
+        for c in LOGGED_COMMANDS:
+            if c in idx:
+                have[c] = np.interp(t, S[:, 0], S[:, idx[c]]) > 0.5
+    rec = Recording(str(path), t, ref[2], pres, {c: v.astype(float) for c, v in have.items()})
+    return to_run(rec, cfg, "rosbag2 (FluidPressure per sample)",
+                  {"map": m.source, "topics": {s: v[3] for s, v in series.items()}})
+
+
+def load_run(path, map_path=None, cfg: Config | None = None) -> RunData:
+    """A recorded run of any supported form: with `map_path`, a DAQ's CSV or a bag through the
+    map; without, a bag of the graph or a CSV in the `hiflpc simulate` columns (at 10 kHz as
+    data.load_csv reads it, or at another constant rate, resampled)."""
+    from .data import SpacingError, is_bag, load_run as load_plain
+    cfg = cfg if cfg is not None else load_config()
+    if not os.path.exists(path):
+        raise DataError(f"{path}: no such file or directory")
+    if map_path is not None:
+        m = load_map(map_path)
+        return read_bag(path, m, cfg) if is_bag(path) else load_csv_with_map(path, m, cfg)
+    try:
+        return load_plain(path)
+    except SpacingError as first:
+        try:
+            return load_csv_with_map(path, native_map(), cfg)
+        except DataError:
+            raise first from None
+
+
+def describe_input(run: RunData) -> dict:
+    """What the conversion did, for the JSON's `data` section."""
+    keys = ("data_rate_hz", "band", "timing", "trimmed", "buffer", "notes", "map")
+    return {k: run.meta[k] for k in keys if k in run.meta}
+
+
+__all__ = ["DaqMap", "MapError", "load_map", "parse_map", "native_map", "read_csv", "to_run",
+           "to_grid", "BandLimit", "infer_cycle_starts", "start_at_first_cycle",
+           "load_csv_with_map", "describe_input", "Recording", "PRESSURE_UNITS"]
