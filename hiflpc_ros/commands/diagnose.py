@@ -26,12 +26,24 @@ def add_arguments(p) -> None:
     p.add_argument("--workers", type=int, default=None,
                    help="processes for the plant candidates (default: 2 on a 2-core machine)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--map", default=None, metavar="MAP.yaml",
+                   help="read DATA as a rig's DAQ wrote it: column or topic names, units, gauge "
+                        "readings, time column or sample rate, command channels (any subset, "
+                        "or none); see hiflpc_ros.diagnosis.daq")
+    p.add_argument("--emit-config", default=None, metavar="FILE.yaml",
+                   help="write the accepted set as config overrides (plant effects as their "
+                        "keys, sensor effects as sensors.* keys, each with its fitted value and "
+                        "source) for `hiflpc simulate --config` and the plant node")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the model-run work on an existing Dask cluster (tcp://HOST:PORT) "
+                        "instead of a local one")
 
 
 def run(args) -> int:
     from ..core.config import ConfigError, load_config, parse_set_args
     from ..diagnosis import effects as fx
-    from ..diagnosis.data import DataError, load_run
+    from ..diagnosis.data import DataError
+    from ..diagnosis.daq import load_run
     from ..diagnosis.engine import default_workers, diagnose
     from ..io.files import AtomicFile
     try:
@@ -45,7 +57,7 @@ def run(args) -> int:
                 fx.get_effect(i)
         if args.workers is not None and args.workers < 1:
             raise ConfigError("--workers must be at least 1")
-        run_data = load_run(args.data)
+        run_data = load_run(args.data, args.map, cfg)
     except (ConfigError, DataError) as exc:
         print(f"hiflpc diagnose: {exc}", file=sys.stderr)
         return 2
@@ -54,8 +66,10 @@ def run(args) -> int:
         workers = 1  # plugin effects live in this process only
     try:
         result = diagnose(run_data, cfg, ids, progress=None if not args.quiet else False,
-                          workers=workers, keep=args.report is not None)
-    except DataError as exc:
+                          workers=workers, keep=args.report is not None,
+                          scheduler=args.scheduler)
+        emitted = _emit(args, result, cfg)
+    except (DataError, ConfigError) as exc:
         print(f"hiflpc diagnose: {exc}", file=sys.stderr)
         return 2
     html = None
@@ -68,8 +82,20 @@ def run(args) -> int:
     if html is not None:
         with AtomicFile(args.report) as rep:
             rep.fh.write(html)
+    if emitted is not None:
+        with AtomicFile(args.emit_config) as em:
+            em.fh.write(emitted)
     print(summary_text(result))
     return 0
+
+
+def _emit(args, result: dict, cfg):
+    """The --emit-config file's text (None without the option); ConfigError if a fitted value
+    is outside its key's range."""
+    if not args.emit_config:
+        return None
+    from ..diagnosis.emit import render
+    return render(result, cfg, args.data)
 
 
 def summary_text(result: dict) -> str:
@@ -80,12 +106,29 @@ def summary_text(result: dict) -> str:
                      f"{w['nrmse']:.3g}, noise floor {w['floor']:.2g})")
     else:
         lines.append("where: nowhere beyond the noise")
-    name = v["effect"] + (f":{v['sensor']}" if v.get("sensor") else "")
-    extra = ""
-    if v["effect"] not in ("none", "unexplained"):
-        extra = (f", shrink {v['shrink']:.2f}, explains {100 * v['explained']:.0f} %"
-                 f"{'' if v.get('confident') else ' (not confident)'}")
-    lines.append(f"verdict: {name}{extra} - {v.get('reason', '')}")
+    effects = v.get("effects") or []
+    if effects:
+        names = " + ".join(m["label"] for m in effects)
+        lines.append(f"verdict: {names}, held-out shrink {v['shrink']:.2f} "
+                     f"({'confident' if v.get('confident') else 'not confident'}) - {v['reason']}")
+        for m in effects:
+            ps = ", ".join(f"{k}={val:.4g}" + (f" +- {m['uncertainty'][k]:.2g}"
+                                                if m["uncertainty"].get(k) else "")
+                           for k, val in m["params"].items())
+            lines.append(f"  {m['label']:<34} share {m['share']:6.3f}  "
+                         f"{'confident' if m['confident'] else 'not confident':<13} ({ps})")
+        if v.get("runner_up_set"):
+            r = v["runner_up_set"]
+            lines.append(f"  runner-up set: {' + '.join(r['effects'])} (held-out shrink "
+                         f"{r['shrink']:.2f}, misfit {r['margin']:.1f}x the set's)")
+        left = v.get("remaining_where") or []
+        lines.append("  remaining gap: " + (", ".join(f"{c['sensor']}/{c['phase']} (z = "
+                                                      f"{c['z']:.1f})" for c in left[:4])
+                                            if left else "within the noise"))
+    else:
+        lines.append(f"verdict: {v['effect']} - {v.get('reason', '')}")
+    lines.append("single candidates, best first (explained: the part of the gap both folds "
+                 "agree they close, the ranking):")
     for c in result["candidates"][:3]:
         ps = ", ".join(f"{k}={val:.4g}" for k, val in c["params"].items())
         lines.append(f"  {c['label']:<34} shrink {c['shrink']:6.3f}  explained "

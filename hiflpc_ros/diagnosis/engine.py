@@ -495,11 +495,12 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
         if S is not None:
             lab = S.labels[0]
             first = next((r for r in rows if r["label"] == lab), None)
+        best_cols = None
+        if S is None and rows:
+            u = rows[0]["_unit"]
+            best_cols = sets.set_columns(ctx, u["members"], [[f["values"]] for f in u["fits"]])[0]
         out["_internal"] = {"ctx": ctx, "before": before, "rows": rows, "set": S,
-                            "set_cols": set_cols, "first": first,
-                            "first_cols": (sets.set_columns(ctx, first["_unit"]["members"],
-                                                            [[f["values"]] for f in first["_unit"]["fits"]])
-                                           if first is not None else None)}
+                            "set_cols": set_cols, "first": first, "best_cols": best_cols}
     return out
 
 

@@ -28,11 +28,13 @@ def _png(fig) -> str:
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
-def gap_map_png(before: dict, after: dict | None, where: dict, title_after: str) -> str:
+def gap_map_png(before: dict, after: dict | None, where: dict, title_after: str,
+                more: list | None = None) -> str:
+    """The gap maps side by side: the nominal model's, then each (title, map) given."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    maps = [("nominal model", before)] + ([(title_after, after)] if after else [])
+    maps = [("nominal model", before)] + ([(title_after, after)] if after else []) + list(more or [])
     vmax = max(max(v for row in m.values() for v in row.values()) for _, m in maps) or 1.0
     fig, axes = plt.subplots(1, len(maps), figsize=(5.4 * len(maps), 3.0), squeeze=False,
                              constrained_layout=True)
@@ -87,6 +89,35 @@ def _fmt(v, unit=""):
     return html.escape(str(v))
 
 
+def _members_table(v: dict) -> str:
+    members = v.get("effects") or []
+    if not members:
+        return ""
+    h = ["<h2>The accepted set</h2><table><tr><th>effect</th><th>sensor</th>"
+         "<th>parameters (&plusmn; 1 sigma)</th><th>share</th><th>confident</th>"
+         "<th>runner-up (margin)</th></tr>"]
+    for m in members:
+        ps = ", ".join(f"{k} = {_fmt(val)}" + (f" &plusmn; {m['uncertainty'][k]:.2g}"
+                                               if m["uncertainty"].get(k) else "")
+                       for k, val in m["params"].items())
+        h.append(f"<tr><td>{html.escape(m['effect'])}</td><td>{_fmt(m.get('sensor'))}</td>"
+                 f"<td>{ps}</td><td>{m['share']:.3f}</td>"
+                 f"<td>{'yes' if m['confident'] else 'no: ' + html.escape(m['reason'])}</td>"
+                 f"<td>{_fmt(m.get('runner_up'))} ({m['margin']:.3g}x)</td></tr>")
+    h.append("</table>")
+    left = v.get("remaining_where") or []
+    h.append("<p>Remaining gap: " + (", ".join(f"{c['sensor']}/{c['phase']} (z = {c['z']:.1f})"
+                                               for c in left) if left else
+                                     "within the noise in every cell") + ". "
+             f"Gap {v['gap_before']:.4g} before, {v['gap_after']:.4g} after "
+             "(the headline shrink is 1 - after / before, on held-out cycles).</p>")
+    if v.get("runner_up_set"):
+        r = v["runner_up_set"]
+        h.append(f"<p>Runner-up set: {html.escape(' + '.join(r['effects']))} (held-out shrink "
+                 f"{r['shrink']:.2f}, misfit {r['margin']:.3g}x the accepted set's).</p>")
+    return "\n".join(h)
+
+
 def render(result: dict) -> str:
     """The report of a diagnose(..., keep=True) result."""
     internal = result["_internal"]
@@ -94,18 +125,29 @@ def render(result: dict) -> str:
     gm = ctx.gm
     v = result["verdict"]
     where = result["where"]
-    best = rows[0] if rows else None
+    S, first = internal.get("set"), internal.get("first")
     named = v["effect"] not in ("none", "unexplained")
-    show = best if best is not None else None
-    label = show["label"] if show else ""
-    imgs = [gap_map_png(before["gap"], show["_after"]["gap"] if show else None, where,
-                        f"with {label}")]
+    members = v.get("effects") or []
+    set_label = " + ".join(m["label"] for m in members)
+    if S is not None and first is not None:
+        maps = [(f"after {first['label']}", first["_after"]["gap"])]
+        if len(S.members) > 1:
+            maps.append((f"after the set ({set_label})", S.after["gap"]))
+        label = set_label
+        cols = internal["set_cols"][0]
+    else:
+        best = rows[0] if rows else None
+        maps = [(f"with {best['label']}", best["_after"]["gap"])] if best else []
+        label = best["label"] if best else ""
+        cols = internal.get("best_cols")
+    imgs = [gap_map_png(before["gap"], None, where, "", maps)]
     held = gm.folds[0][1]
     cyc = {c.index: c for c in gm.cycles}[held[len(held) // 2]]
     meas = ctx.replay.run.measured[:, :3]
-    imgs.append(traces_png(meas, ctx.nominal_cols, show["_cols"][0] if show else None, cyc,
-                           label, where))
-    vtxt = v["effect"] + (f" ({v['sensor']} sensor)" if v.get("sensor") else "")
+    imgs.append(traces_png(meas, ctx.nominal_cols, cols, cyc, label, where))
+    vtxt = (" + ".join(m["effect"] + (f" ({m['sensor']} sensor)" if m.get("sensor") else "")
+                       for m in members) + f", held-out shrink {v['shrink']:.2f}"
+            if members else v["effect"])
     conf = "" if not named else (" &mdash; confident" if v.get("confident") else " &mdash; not confident")
     wtxt = (f"{where['sensor']} sensor, {where['phase']} phase (gap {where['nrmse']:.3g}, noise floor "
             f"{where['floor']:.2g})" if where.get("sensor") else "nowhere beyond the noise")
@@ -119,7 +161,8 @@ def render(result: dict) -> str:
          f"{html.escape(result['data']['buf_valve'])}.</p>",
          f"<p class='v'><b>Verdict: {html.escape(vtxt)}</b>{conf}<br>Where: {html.escape(wtxt)}<br>"
          f"<small>{html.escape(v.get('reason', ''))}</small></p>",
-         "<h2>Gap map (held-out cycles)</h2>",
+         _members_table(v),
+         "<h2>Gap map (held-out cycles): nominal, after the first member, after the set</h2>",
          f"<img alt='gap map' src='data:image/png;base64,{imgs[0]}'>",
          f"<p><small>{html.escape(result['normalisation']['definition'])}</small></p>",
          f"<h2>Held-out cycle {cyc.index}: measured, nominal and augmented</h2>",
