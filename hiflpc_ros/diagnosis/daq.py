@@ -434,8 +434,8 @@ def to_grid(rec: Recording) -> tuple[np.ndarray, dict, dict, dict | None]:
 # --- cycles when the commands are missing ------------------------------------------------------
 
 def _template(cfg: Config):
-    """The nominal model's combustion and reservoir traces over its third cycle (the state of
-    a run in progress), and the cycle timing."""
+    """The nominal model's combustion, compression and reservoir traces over its third cycle
+    (the state of a run in progress), and the cycle timing."""
     from ..core.controller import CycleTiming
     from ..core.model import SampleBlock
     from ..core.runner import run_open_loop
@@ -445,8 +445,8 @@ def _template(cfg: Config):
     run_open_loop(quiet, 3, on_block=lambda b, _e: blocks.append(b))
     b = SampleBlock.concat(blocks)
     a = 2 * timing.period
-    return (b.measured[a:a + timing.period, SENSOR_INDEX["combustion"]],
-            b.measured[a:a + timing.period, SENSOR_INDEX["reservoir"]], timing)
+    cut = lambda s: b.measured[a:a + timing.period, SENSOR_INDEX[s]]
+    return cut("combustion"), cut("compression"), cut("reservoir"), timing
 
 
 def _smooth(x, w):
@@ -494,26 +494,37 @@ def _align(d: np.ndarray, tpl: np.ndarray, a: int, b: int, reach: int) -> float:
         den = c0 - 2 * c1 + c2
         if den > 0:
             s += 0.5 * (c0 - c2) / den
-    return s
+    return s, float(costs[j])
 
 
-def infer_cycle_starts(comb: np.ndarray, res: np.ndarray, cfg: Config) -> tuple[list[int], dict]:
+def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg: Config,
+                       buf: np.ndarray | None = None) -> tuple[list[int], dict]:
     """Cycle starts (samples of the 10 kHz grid) of a run without command channels, and a report.
 
-    1. The nominal model's cycle (template) gives where its combustion pressure crosses
-       half-way to its peak after the cycle start; every such rise of the data is a cycle.
+    1. The nominal model's cycle (a template) gives where its combustion pressure crosses
+       half-way to its peak after the cycle start; every such rise of the data is a cycle, and
+       the provisional starts are the rises less the template's.
     2. The period: the configured one (controller.freq_hz) unless the rises' spacing differs
        by more than 0.5 % (then the data's own, from a straight line through them).
-    3. The phase: the template is aligned with the mean data cycle on three features of the
-       combustion pressure (the injection rise, the spark's pressure rise, the exhaust's
-       blow-down); the median of the three shifts is taken, so one feature an unmodelled effect
-       moves (an ignition delay moves the rise alone) does not move the timing.
-    The report gives how well the inferred sparks line up with the pressure rises: the mean
-    offset of the spark feature from the inferred timing and the cycle-to-cycle spread of the
-    rises about it, plus the reservoir's air-injection dip as an independent check."""
-    c_tpl, r_tpl, tm = _template(cfg)
+    3. The phase: the nominal model is replayed with the configured timing from these starts,
+       and its mean cycle is aligned (least squares over a shift, with a free scale and offset)
+       with the data's on features the commands fix rather than the combustion: the
+       combustion pressure's injection rise and the exhaust's blow-down, and the reservoir's
+       dip while the air injector draws on it. The feature the model reproduces best (the least misfit after the
+       shift, relative to the mean cycle's own noise) fixes the phase; twice, the second time
+       from the corrected starts. An unmodelled effect changes the shape of the features it
+       moves (a lag smooths them, offset steps jump, residual motion reshapes the injection), so
+       the timing comes from a feature it leaves alone; an ignition delay moves only the
+       features tied to the combustion (the spark's rise, the compression pressure's pump and
+       return strokes: reported, not used).
+    The report gives how well the inferred sparks line up with the combustion pressure rises
+    (their mean offset from the model's rise at the inferred timing, and the spread), and every
+    feature's shift and misfit."""
+    from .replay import Replay
+    c_tpl, _, _, tm = _template(cfg)
     P = tm.period
     p_atm = cfg["gas.p_atm_pa"]
+    n = comb.shape[0]
     t_tpl = _rises(np.concatenate([c_tpl, c_tpl]), p_atm, P)
     if t_tpl.size == 0:
         raise DataError("the nominal model's combustion pressure shows no rise to infer the "
@@ -536,46 +547,74 @@ def infer_cycle_starts(comb: np.ndarray, res: np.ndarray, cfg: Config) -> tuple[
         notes.append(f"the rises are {slope * SAMPLE_DT_S * 1e3:.2f} ms apart, not the "
                      f"configured {P * SAMPLE_DT_S * 1e3:.2f} ms: the data's period is used")
     start0 = icept - tau
-    kk = np.arange(int(k[-1]) + 2)
-    starts = start0 + kk * period
-    # mean data cycle on the provisional starts
-    n = comb.shape[0]
-    full = [int(round(s)) for s in starts if s >= 0 and s + P <= n]
-    reach = 30
-    stack_c = np.mean([comb[s:s + P] for s in full], axis=0) if full else None
-    if stack_c is None:
-        raise DataError("no complete cycle in the run to infer the timing from")
-    pad = lambda tr, a: np.concatenate([np.full(reach, tr[0]), tr, np.full(reach, tr[-1])])
-    dc = pad(stack_c, 0)
-    feats = {
-        "injection": (max(0, tm.fuel_on), max(tm.fuel_on + 20, tm.spark_on - 10)),
-        "spark": (tm.spark_on - 10, tm.spark_on + 60),
-        "exhaust": (tm.exh_on - 20, min(P, tm.exh_on + 100)),
+    # cycles before the first clear rise (a weaker first cycle from rest): kept if the
+    # combustion pressure still rises a quarter of the way where their spark would be
+    xs = _smooth(comb, 11)
+    hi = float(np.percentile(xs, 99.5))
+    j = 0
+    while True:
+        s0 = start0 - (j + 1) * period
+        a, b = int(round(s0 + tau - 20)), int(round(s0 + tau + 100))
+        if s0 < -5 or b <= 0 or xs[max(a, 0):b].max(initial=-np.inf) < p_atm + 0.25 * (hi - p_atm):
+            break
+        j += 1
+    starts = start0 + np.arange(-j, int(k[-1]) + 2) * period
+    measured = np.column_stack([comb, comp, res, buf if buf is not None else
+                                np.full(n, cfg["initial.p_buf_pa"])])
+    reach = 40
+    pad = lambda tr: np.concatenate([np.full(reach, tr[0]), tr, np.full(reach, tr[-1])])
+    w = lambda a, b: (max(0, a) + reach, min(P, b) + reach)
+    windows = {
+        "combustion: injection": (0, w(tm.fuel_on, max(tm.fuel_on + 20, tm.spark_on - 10))),
+        "combustion: exhaust blow-down": (0, w(tm.exh_on - 20, tm.exh_on + 100)),
+        "reservoir: air injection dip": (2, w(tm.air_on - 30, tm.air_off + 50)),
+        "combustion: spark rise": (0, w(tm.spark_on - 10, tm.spark_on + 60)),
+        "compression: pump stroke": (1, w(tm.spark_on, tm.spark_on + 200)),
+        "compression: return stroke": (1, w(tm.exh_on - 50, tm.exh_on + 400)),
     }
-    ct = pad(c_tpl, 0)
-    shifts = {f: _align(dc, ct, a + reach, b + reach, reach) for f, (a, b) in feats.items()}
-    delta = float(np.median(list(shifts.values())))
-    rs = np.mean([res[s:s + P] for s in full], axis=0)
-    air = (max(0, tm.air_on - 30), min(P, tm.air_off + 50))
-    res_shift = _align(pad(rs, 0), pad(r_tpl, 0), air[0] + reach, air[1] + reach, reach)
-    starts = starts + delta
-    out = [int(round(s)) for s in starts if s >= -0.5]
-    spark_t = np.array([s + tau for s in starts])
-    jitter = []
-    for r in rises:
-        j = int(np.argmin(np.abs(spark_t - r)))
-        jitter.append((r - spark_t[j]) * SAMPLE_DT_S)
-    jitter = np.array(jitter)
+    tied = tuple(list(windows)[:3])
+    total = 0.0
+    for _ in range(2):
+        ks = sorted({max(0, int(round(s))) for s in starts if s >= -5})
+        full = [s for s in ks if s >= 0 and s + P <= n]
+        if len(full) < 2:
+            raise DataError("fewer than two complete cycles in the run to infer the timing from")
+        cmds = commands_from(ks, n, cfg, {})
+        model = Replay(RunData("<timing>", np.arange(n) * SAMPLE_DT_S, measured, cmds), cfg).simulate()
+        shifts, chi = {}, {}
+        for f, (col, (a, b)) in windows.items():
+            d = np.array([measured[s:s + P, col] for s in full])
+            mcyc = pad(np.mean([model.measured[s:s + P, col] for s in full], axis=0))
+            # the mean cycle's random part in the window, each cycle's own level removed (the
+            # reservoir climbs from cycle to cycle)
+            dw = d[:, a - reach:b - reach]
+            dw = dw - dw.mean(axis=1, keepdims=True)
+            noise = float(np.sum(np.var(dw, axis=0, ddof=1))) / len(full)
+            shifts[f], ssr = _align(pad(d.mean(axis=0)), mcyc, a, b, reach)
+            chi[f] = ssr / max(noise, 1e-300)
+        best = min(tied, key=lambda f: (chi[f], f))
+        delta = shifts[best]
+        starts = starts + delta
+        total += delta
+        if abs(delta) < 0.3:
+            break
+    out = sorted({max(0, int(round(s))) for s in starts if s >= -5})
+    # the data's combustion pressure rises against the model's at the inferred timing
+    m_rises = _rises(model.measured[:, 0], p_atm, P)
+    jitter = np.array([r - m_rises[int(np.argmin(np.abs(m_rises - r)))] for r in rises]) \
+        if m_rises.size else np.zeros(1)
+    jitter = jitter[np.abs(jitter) < 0.25 * P] * SAMPLE_DT_S
+    ms = lambda x: float(x) * SAMPLE_DT_S * 1e3
     report = {
         "timing": "inferred",
-        "period_ms": period * SAMPLE_DT_S * 1e3,
+        "period_ms": ms(period),
         "cycles_found": int(rises.size),
-        "features_shift_ms": {f: v * SAMPLE_DT_S * 1e3 for f, v in shifts.items()},
-        "phase_from": "median of the combustion features",
-        "spark_rise_offset_ms": (shifts["spark"] - delta) * SAMPLE_DT_S * 1e3,
+        "phase_from": best,
+        "features_shift_ms": {f: ms(v - delta) for f, v in shifts.items()},
+        "features_misfit": chi,
+        "spark_rise_offset_ms": float(np.mean(jitter)) * 1e3,
         "spark_rise_spread_ms": float(np.std(jitter)) * 1e3,
         "spark_rise_max_ms": float(np.max(np.abs(jitter - np.mean(jitter)))) * 1e3,
-        "reservoir_dip_offset_ms": (res_shift - delta) * SAMPLE_DT_S * 1e3,
         "notes": notes,
     }
     return out, report
@@ -636,7 +675,8 @@ def to_run(rec: Recording, cfg: Config, fmt: str, extra_meta: dict | None = None
         meta.update(extra_meta)
     starts = cycle_starts_from(have, n, cfg)
     if starts is None:
-        starts, report = infer_cycle_starts(pres["combustion"], pres["reservoir"], cfg)
+        starts, report = infer_cycle_starts(pres["combustion"], pres["compression"],
+                                            pres["reservoir"], cfg, pres.get("buffer"))
         meta["timing"] = report
     else:
         meta["timing"] = {"timing": "recorded" if len(have) == len(LOGGED_COMMANDS) else

@@ -236,7 +236,11 @@ def _sigma(specs, mp, best_u, mat_of, res_of) -> dict:
         ok[i] = bool(np.any(J[:, i]))
     if not ok.any():
         return sigma
-    Jk = J[:, ok]
+    # columns scaled to unit norm first: parameters of very different units (an orifice area
+    # of 1e-7 m^2 beside an offset of 1e3 Pa) would otherwise leave B so ill-conditioned that
+    # the pseudo-inverse drops the small directions
+    scale = np.linalg.norm(J[:, ok], axis=0)
+    Jk = J[:, ok] / scale
     N = E.shape[0]
     D = E - E.mean(axis=0)
     G = D @ Jk                                       # (N, k') rows g_c^T
@@ -246,7 +250,7 @@ def _sigma(specs, mp, best_u, mat_of, res_of) -> dict:
     except np.linalg.LinAlgError:
         return sigma
     cov = Binv @ meat @ Binv
-    d = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    d = np.sqrt(np.maximum(np.diag(cov), 0.0)) / scale
     for j, i in enumerate(np.flatnonzero(ok)):
         sigma[specs[i].name] = float(d[j])
     return sigma

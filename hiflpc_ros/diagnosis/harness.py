@@ -27,7 +27,6 @@ import os
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +34,7 @@ import numpy as np
 from ..core.config import load_config
 from . import effects as fx
 from . import synth
+from .data import load_csv
 from .engine import diagnose, prepare
 from .gap import argmax_cell
 
@@ -87,11 +87,55 @@ OUT_OF_LIBRARY = {
 }
 
 
-# --- one run ---------------------------------------------------------------------------------
+# --- the plan -----------------------------------------------------------------------------------
+
+# The DAQ formats the study writes runs through (synth.write_daq_csv): each is a form of a run
+# that is also in the study as the rig's 10 kHz Pa CSV, so the two verdicts can be compared.
+DAQ_FORMS = (
+    {"name": "5 kHz, kPa gauge, time in ms, commands 0/1", "rate_hz": 5000.0,
+     "gauge": ["combustion", "compression"], "time_unit": "ms", "commands": True},
+    {"name": "20 kHz, psi and bar, time in s, commands in volts", "rate_hz": 20000.0,
+     "units": {"compression": "psi", "reservoir": "bar"}, "gauge": ["compression"],
+     "time_unit": "s", "commands": True, "volts": True},
+    {"name": "5 kHz, psi gauge, no command channels", "rate_hz": 5000.0,
+     "units": {"combustion": "psi", "compression": "psi"}, "gauge": ["combustion", "compression"],
+     "time_unit": "ms", "commands": False},
+    {"name": "10 kHz, kPa, no command channels, mid-operation", "rate_hz": 10000.0,
+     "time_unit": "ms", "commands": False, "start_s": 0.37},
+    {"name": "20 kHz, kPa gauge, commands, mid-operation", "rate_hz": 20000.0,
+     "gauge": ["combustion"], "time_unit": "ms", "commands": True, "start_s": 0.61},
+    {"name": "5 kHz, kPa, no command channels, mid-operation", "rate_hz": 5000.0,
+     "time_unit": "s", "commands": False, "start_s": 0.13},
+)
+
+PAIR_TYPES = ("plant x plant", "plant x sensor", "sensor x sensor")
+SEED_PAIR = (("residual_piston_motion", None), ("sensor_dead_volume", "compression"))
+
+
+def _member(eff, sensor, params):
+    return {"effect": eff.id, "sensor": sensor, "params": params}
+
+
+def _draw_pair(rng, cfg, kind: str) -> list[dict]:
+    plant = [e for e in fx.BUILTIN_IDS if fx.get_effect(e).kind == "plant"]
+    sensor = [e for e in fx.BUILTIN_IDS if fx.get_effect(e).kind == "sensor"]
+    pools = {"plant x plant": (plant, plant), "plant x sensor": (plant, sensor),
+             "sensor x sensor": (sensor, sensor)}[kind]
+    while True:
+        a = fx.get_effect(str(rng.choice(pools[0])))
+        b = fx.get_effect(str(rng.choice(pools[1])))
+        sa = str(rng.choice(a.sensors)) if a.kind == "sensor" else None
+        sb = str(rng.choice(b.sensors)) if b.kind == "sensor" else None
+        if (a.id, sa) != (b.id, sb):
+            return [{"effect": a.id, "sensor": sa}, {"effect": b.id, "sensor": sb}]
+
 
 def plan(runs_per_effect: int, null_runs: int, ool_runs: int, seed: int = 0,
-         effect_ids=None) -> list[dict]:
-    """The list of runs: truth label, parameters and seed of each."""
+         effect_ids=None, pairs_per_type: int = 0, seed_pairs: int = 0,
+         daq_forms: int = 0) -> list[dict]:
+    """The list of runs: truth, parameters and seed of each (module docstring). DAQ forms are
+    spread over the other runs: a single-effect run, a pair, a null and an out-of-library run
+    in turn, each format of DAQ_FORMS in turn."""
     cfg = load_config()
     rng = np.random.default_rng(seed)
     out = []
@@ -102,25 +146,61 @@ def plan(runs_per_effect: int, null_runs: int, ool_runs: int, seed: int = 0,
         for i in range(runs_per_effect):
             sensor = e.sensors[(i + len(out)) % len(e.sensors)] if e.kind == "sensor" else None
             vals = e.draw(rng, cfg, sensor)
-            out.append({"kind": "library", "effect": eid, "sensor": sensor, "params": vals})
+            out.append({"kind": "library", "effect": eid, "sensor": sensor, "params": vals,
+                        "members": [_member(e, sensor, vals)]})
     for i in range(null_runs):
-        out.append({"kind": "null", "effect": "none", "sensor": None, "params": {}})
+        out.append({"kind": "null", "effect": "none", "sensor": None, "params": {}, "members": []})
     for name in OUT_OF_LIBRARY:
         for i in range(ool_runs):
             out.append({"kind": "out_of_library", "effect": name, "sensor": None,
-                        "params": {"draw_seed": int(rng.integers(1 << 30))}})
+                        "params": {"draw_seed": int(rng.integers(1 << 30))}, "members": []})
+    for kind in PAIR_TYPES:
+        for i in range(pairs_per_type):
+            mem = _draw_pair(rng, cfg, kind)
+            out.append({"kind": "pair", "pair_type": kind, "sensor": None, "params": {},
+                        "effect": "+".join(_lab(m) for m in mem), "members": mem,
+                        "draw_seed": int(rng.integers(1 << 30))})
+    for i in range(seed_pairs):
+        mem = [{"effect": e, "sensor": s} for e, s in SEED_PAIR]
+        out.append({"kind": "pair", "pair_type": "seed pair", "sensor": None, "params": {},
+                    "effect": "+".join(_lab(m) for m in mem), "members": mem,
+                    "draw_seed": int(rng.integers(1 << 30)),
+                    "seed_case": "residual piston motion + sensor recess (ch. 6.5)"})
     for j, r in enumerate(out):
         r["seed"] = seed * 100003 + j + 1
+        r["id"] = j
+        r["form"] = None
+    bases = {k: [r for r in out if r["kind"] == k] for k in ("library", "pair", "null",
+                                                              "out_of_library")}
+    order = ("library", "pair", "null", "out_of_library")
+    picks = {k: list(rng.permutation(len(bases[k]))) for k in order}
+    n0 = len(out)
+    for i in range(daq_forms):
+        k = order[i % len(order)]
+        if not bases[k]:
+            continue
+        base = bases[k][int(picks[k][(i // len(order)) % len(bases[k])])]
+        form = dict(DAQ_FORMS[i % len(DAQ_FORMS)])
+        r = {**base, "form": form, "base": base["id"], "id": n0 + i}
+        out.append(r)
     return out
+
+
+def _lab(m: dict) -> str:
+    return m["effect"] + (f":{m['sensor']}" if m.get("sensor") else "")
 
 
 def small_plan() -> list[dict]:
     """The CI-sized study: one plant effect, one sensor effect, a null run, an out-of-library
-    run, and the two seed cases (residual piston motion; the compression sensor's recess)."""
+    run, the two seed cases (residual piston motion; the compression sensor's recess), the
+    seed's pair together, and one run through a DAQ's format (5 kHz, psi, no command channels,
+    mid-operation) beside its 10 kHz Pa CSV."""
     L = "library"
-    return [
+    lag = {"kind": L, "effect": "sensor_lag", "sensor": "combustion", "params": {"tau_s": 1e-3},
+           "seed": 9002}
+    runs = [
         {"kind": L, "effect": "reservoir_leak", "sensor": None, "params": {"area_m2": 8e-8}, "seed": 9001},
-        {"kind": L, "effect": "sensor_lag", "sensor": "combustion", "params": {"tau_s": 1e-3}, "seed": 9002},
+        lag,
         {"kind": "null", "effect": "none", "sensor": None, "params": {}, "seed": 9003},
         {"kind": "out_of_library", "effect": "intake_restriction", "sensor": None,
          "params": {"draw_seed": 5}, "seed": 9004},
@@ -129,14 +209,40 @@ def small_plan() -> list[dict]:
         {"kind": L, "effect": "sensor_dead_volume", "sensor": "compression",
          "params": {"v_seal_m3": 9e-6, "squeeze_per_ml": 0.08}, "seed": 9006,
          "seed_case": "late-stroke compression spike"},
+        {"kind": "pair", "pair_type": "seed pair", "effect": "residual_piston_motion+"
+         "sensor_dead_volume:compression", "sensor": None, "params": {},
+         "members": [{"effect": "residual_piston_motion", "sensor": None,
+                      "params": {"flow_m3_s": 1.5e-4}},
+                     {"effect": "sensor_dead_volume", "sensor": "compression",
+                      "params": {"v_seal_m3": 9e-6, "squeeze_per_ml": 0.1}}],
+         "seed": 9007, "seed_case": "residual piston motion + sensor recess (ch. 6.5)"},
     ]
+    for j, r in enumerate(runs):
+        r.setdefault("members", [{"effect": r["effect"], "sensor": r["sensor"],
+                                  "params": r["params"]}] if r["kind"] == L else [])
+        r["id"], r["form"] = j, None
+    runs.append({**lag, "id": len(runs), "base": 1,
+                 "form": {"name": "5 kHz, psi gauge, no command channels, mid-operation",
+                          "rate_hz": 5000.0, "units": {"combustion": "psi", "compression": "psi"},
+                          "gauge": ["combustion", "compression"], "time_unit": "ms",
+                          "commands": False, "start_s": 0.37}})
+    return runs
 
 
-def _build(spec: dict, cfg, noise, c2c):
-    """(effects, overrides, transforms, reported params) of a planned run."""
-    if spec["kind"] == "library":
-        eff = fx.get_effect(spec["effect"])
-        return [fx.ActiveEffect(eff, eff.check(spec["params"], cfg, spec["sensor"]), spec["sensor"])], {}, [], spec["params"]
+# --- one run -----------------------------------------------------------------------------------
+
+def _active(members, cfg) -> list:
+    out = []
+    for m in members:
+        eff = fx.get_effect(m["effect"])
+        out.append(fx.ActiveEffect(eff, eff.check(m["params"], cfg, m["sensor"]), m["sensor"]))
+    return out
+
+
+def _build(spec: dict, cfg):
+    """(effects, overrides, transforms, reported params) of a planned run (pairs: drawn)."""
+    if spec["kind"] in ("library", "pair"):
+        return _active(spec["members"], cfg), {}, [], spec["params"]
     if spec["kind"] == "null":
         return [], {}, [], {}
     rng = np.random.default_rng(spec["params"]["draw_seed"])
@@ -144,10 +250,48 @@ def _build(spec: dict, cfg, noise, c2c):
     return [], d.get("overrides", {}), d.get("transforms", []), d["params"]
 
 
+def _null_floor(cycles: int, cfg, seed: int) -> dict:
+    """The noise floor map of a null run like the study's (for 'alone significant')."""
+    block = synth.simulate_run(cycles, [], cfg, seed=seed)
+    ctx = prepare(synth.as_run(block), cfg)
+    return ctx.gm.gap_map(ctx.nominal_cols)["floor"]
+
+
+def _alone_significant(member: dict, cycles: int, cfg, seed: int, floor: dict) -> tuple[bool, float]:
+    """Whether one effect alone, noise-free (the study's cycle-to-cycle spread), leaves a cell
+    above 2.5 x the study's noise floor (and 0.2 % of the swing): (yes, largest z)."""
+    block = synth.simulate_run(cycles, _active([member], cfg), cfg, seed=seed, noise={})
+    ctx = prepare(synth.as_run(block), cfg)
+    g = ctx.gm.gap_map(ctx.nominal_cols)["gap"]
+    z = max(g[s][p] / max(floor[s][p], 1e-12) for s in g for p in g[s] if g[s][p] > 2e-3) \
+        if any(v > 2e-3 for row in g.values() for v in row.values()) else 0.0
+    return z > 2.5, z
+
+
+def draw_pair_magnitudes(spec: dict, cycles: int, cfg) -> list[dict]:
+    """Magnitudes for a pair (Effect.draw), redrawn (up to 6 times) until each effect alone
+    is significant at the study's noise; the members with params and their z."""
+    rng = np.random.default_rng(spec["draw_seed"])
+    floor = _null_floor(cycles, cfg, spec["seed"])
+    out = []
+    for m in spec["members"]:
+        eff = fx.get_effect(m["effect"])
+        best = None
+        for _ in range(6):
+            vals = eff.draw(rng, cfg, m["sensor"])
+            ok, z = _alone_significant({**m, "params": vals}, cycles, cfg, spec["seed"], floor)
+            if best is None or z > best[1]:
+                best = (vals, z)
+            if ok:
+                break
+        out.append({**m, "params": best[0], "alone_z": best[1]})
+    return out
+
+
 def signature_where(spec: dict, cycles: int, cfg) -> tuple[str, str, dict]:
-    """The largest cell of the run's gap without sensor noise: the same run (effect, magnitude,
+    """The largest cell of the run's gap without sensor noise: the same run (effects, magnitude,
     cycle-to-cycle spread) with ideal sensors, against the nominal replay."""
-    effs, ov, tr, _ = _build(spec, cfg, {}, 0.0)
+    effs, ov, tr, _ = _build(spec, cfg)
     block = synth.simulate_run(cycles, effs, cfg, seed=spec["seed"], noise={},
                                c2c=synth.DEFAULT_C2C, overrides=ov, transforms=tr)
     ctx = prepare(synth.as_run(block), cfg)
@@ -156,38 +300,72 @@ def signature_where(spec: dict, cycles: int, cfg) -> tuple[str, str, dict]:
     return s, p, gm["gap"]
 
 
+def _load_form(block, form: dict, d: str, cfg):
+    import yaml
+    from . import daq
+    kw = {k: form[k] for k in ("rate_hz", "units", "gauge", "time_unit", "commands", "start_s",
+                               "volts") if k in form}
+    path, mpath = os.path.join(d, "daq.csv"), os.path.join(d, "map.yaml")
+    m = synth.write_daq_csv(block, path, p_atm_pa=cfg["gas.p_atm_pa"], **kw)
+    with open(mpath, "w", encoding="utf-8") as fh:
+        yaml.safe_dump(m, fh)
+    return daq.load_run(path, mpath, cfg)
+
+
 def run_one(spec: dict, cycles: int = 16, workdir: str | None = None) -> dict:
     cfg = load_config()
     t0 = time.perf_counter()
-    effs, ov, tr, params = _build(spec, cfg, synth.DEFAULT_NOISE_PA, synth.DEFAULT_C2C)
+    spec = dict(spec)
+    if spec["kind"] == "pair" and any("params" not in m for m in spec["members"]):
+        spec["members"] = draw_pair_magnitudes(spec, cycles, cfg)
+    effs, ov, tr, params = _build(spec, cfg)
     with tempfile.TemporaryDirectory(dir=workdir) as d:
-        path = os.path.join(d, "run.csv")
-        run = synth.make_run(path, cycles=cycles, effects=effs, cfg=cfg, seed=spec["seed"],
-                             overrides=ov, transforms=tr)
+        block = synth.simulate_run(cycles, effs, cfg, seed=spec["seed"], overrides=ov,
+                                   transforms=tr)
+        if spec.get("form"):
+            run = _load_form(block, spec["form"], d, cfg)
+        else:
+            path = os.path.join(d, "run.csv")
+            synth.write_csv(block, path)
+            run = load_csv(path)
         t1 = time.perf_counter()
         res = diagnose(run, cfg, progress=False, keep=True)
     t2 = time.perf_counter()
     v = res["verdict"]
-    rec = {k: spec[k] for k in ("kind", "effect", "sensor", "seed")}
-    rec["params_true"] = params
+    rec = {k: spec.get(k) for k in ("id", "kind", "effect", "sensor", "seed", "pair_type",
+                                    "seed_case", "base")}
+    rec["form"] = spec["form"]["name"] if spec.get("form") else None
+    rec["params_true"] = params if spec["kind"] != "pair" else \
+        [{"effect": _lab(m), "params": m["params"], "alone_z": m.get("alone_z")}
+         for m in spec["members"]]
+    rec["truth_set"] = sorted(_lab(m) for m in spec.get("members", []))
     rec["verdict"] = v["effect"]
     rec["verdict_sensor"] = v.get("sensor")
     rec["confident"] = bool(v.get("confident"))
+    rec["verdict_set"] = [m["label"] for m in v.get("effects", [])]
+    rec["members_confident"] = [bool(m["confident"]) for m in v.get("effects", [])]
+    rec["shares"] = [m["share"] for m in v.get("effects", [])]
     rec["shrink"] = v.get("shrink")
     rec["where"] = [res["where"]["sensor"], res["where"]["phase"]]
     rec["significant_cells"] = [(c["sensor"], c["phase"], c["z"]) for c in res["where"]["significant_cells"]]
     rec["gap_total"] = res["gap_total"]
     rec["diagnose_s"] = t2 - t1
     rec["generate_s"] = t1 - t0
+    rec["timing"] = res["data"].get("timing")
     rec["top"] = [(c["label"], c["shrink"], c["explained"]) for c in res["candidates"][:3]]
     rec["candidates"] = [{k: c.get(k) for k in ("label", "effect", "sensor", "shrink", "explained",
                                                  "gap_after", "misfit", "misfit_significant")}
                          for c in res["candidates"]]
+    rec["selection"] = {"stop": res["selection"]["stop"],
+                        "steps": [{"added": st.get("added"), "candidate": st.get("candidate"),
+                                   "adds_shrink": st.get("adds_shrink")}
+                                  for st in res["selection"]["steps"]],
+                        "backward": res["selection"]["backward"]}
     rec["gap_map"] = res["gap"]
     rec["floor_map"] = res["noise_floor"]
-    # references from the withheld truth
-    if spec["kind"] == "null":
-        rec["where_true"] = [None, None]
+    form = bool(spec.get("form"))
+    if spec["kind"] == "null" or form:
+        rec["where_true"] = [None, None] if spec["kind"] == "null" else None
     else:
         s, p, sig = signature_where(spec, cycles, cfg)
         rec["where_true"] = [s, p]
@@ -196,32 +374,51 @@ def run_one(spec: dict, cycles: int = 16, workdir: str | None = None) -> dict:
         rec["where_tolerant"] = bool(ws is not None and sig[ws][wp] >= WHERE_TOLERANCE * sig[s][p])
     rec["shrink_oracle"] = None
     rec["params_fit"] = rec["sigma_fit"] = None
-    if spec["kind"] == "library":
+    if spec["kind"] in ("library", "pair") and not form:
         internal = res["_internal"]
         ctx = internal["ctx"]
-        eff = fx.get_effect(spec["effect"])
-        cand = fx.Candidate(eff, spec["sensor"])
-        vals = eff.check(spec["params"], cfg, spec["sensor"])
-        after = ctx.gm.gap_map(ctx.cols(cand, vals))
+        mem = [(fx.Candidate(fx.get_effect(m["effect"]), m["sensor"]),
+                fx.get_effect(m["effect"]).check(m["params"], cfg, m["sensor"]))
+               for m in spec["members"]]
+        after = ctx.gm.gap_map(ctx.set_cols(mem))
         g0 = internal["before"]["total"]
         rec["shrink_oracle"] = 1.0 - after["total"] / g0 if g0 > 0 else 0.0
+    if spec["kind"] == "library":
         row = next(r for r in res["candidates"] if r["effect"] == spec["effect"]
                    and r.get("sensor") == spec["sensor"])
         rec["params_fit"] = row["params"]
         rec["sigma_fit"] = row["uncertainty"]
         rec["shrink_true_candidate"] = row["shrink"]
     rec["correct"] = _correct(rec)
-    rec["where_ok"] = rec["where"] == rec["where_true"]
-    rec.setdefault("where_tolerant", rec["where_ok"])
+    if rec["where_true"] is not None:
+        rec["where_ok"] = rec["where"] == rec["where_true"]
+        rec.setdefault("where_tolerant", rec["where_ok"])
     return rec
+
+
+def run_one_task(task: dict) -> dict:
+    """The task engine's function (parallel.run_tasks): one planned run."""
+    return run_one({k: v for k, v in task.items() if k != "cycles"}, task.get("cycles", 16))
 
 
 def _correct(rec: dict) -> bool:
     if rec["kind"] == "library":
         return rec["verdict"] == rec["effect"] and rec["verdict_sensor"] == rec["sensor"]
+    if rec["kind"] == "pair":
+        return set(rec["truth_set"]) <= set(rec["verdict_set"])
     if rec["kind"] == "null":
         return rec["verdict"] == "none"
     return not (rec["confident"] and rec["verdict"] not in ("none", "unexplained"))
+
+
+def confident_wrong_member(rec: dict) -> bool:
+    truth = set(rec["truth_set"])
+    return any(c and lab not in truth for lab, c in zip(rec["verdict_set"], rec["members_confident"]))
+
+
+def verdict_key(rec: dict) -> tuple:
+    """What `same verdict` compares: the set's labels, or none / unexplained."""
+    return tuple(sorted(rec["verdict_set"])) if rec["verdict_set"] else (rec["verdict"],)
 
 
 def truth_label(rec: dict) -> str:
@@ -229,39 +426,48 @@ def truth_label(rec: dict) -> str:
 
 
 def verdict_label(rec: dict) -> str:
-    lab = rec["verdict"] + (f":{rec['verdict_sensor']}" if rec.get("verdict_sensor") else "")
-    if rec["verdict"] not in ("none", "unexplained") and not rec["confident"]:
-        lab += " (?)"
-    return lab
+    if rec["verdict_set"]:
+        return " + ".join(lab + ("" if c else " (?)")
+                          for lab, c in zip(rec["verdict_set"], rec["members_confident"]))
+    return rec["verdict"]
 
 
 # --- the study ---------------------------------------------------------------------------------
 
-def study(specs: list[dict], cycles: int = 16, workers: int = 1, progress: bool = True) -> list[dict]:
-    out = []
+def study(specs: list[dict], cycles: int = 16, workers: int = 1, progress: bool = True,
+          scheduler: str | None = None) -> list[dict]:
+    """Every planned run on the task engine (parallel.run_tasks: `workers` local processes, 0 or
+    1 for this process alone, or an existing cluster); the records in plan order, the same
+    whatever the number of workers."""
+    from ..parallel import run_tasks
     t0 = time.perf_counter()
+    done = []
 
-    def note(rec):
-        out.append(rec)
+    def note(i, n):
         if progress:
-            print(f"[{len(out)}/{len(specs)} {time.perf_counter() - t0:6.0f} s] {truth_label(rec):<34} -> "
-                  f"{verdict_label(rec):<34} shrink {rec['shrink'] or 0:5.2f} where "
-                  f"{'ok' if rec['where_tolerant'] else 'WRONG ' + str(rec['where']) + ' vs ' + str(rec['where_true'])}",
-                  file=sys.stderr, flush=True)
-    if workers > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for rec in pool.map(run_one, specs, [cycles] * len(specs)):
-                note(rec)
+            print(f"[{i}/{n} {time.perf_counter() - t0:6.0f} s]", file=sys.stderr, flush=True)
+    tasks = [dict(s, cycles=cycles) for s in specs]
+    if scheduler is None and workers <= 1:
+        out = []
+        for i, t in enumerate(tasks):
+            out.append(run_one_task(t))
+            note(i + 1, len(tasks))
+        done = out
     else:
-        for s in specs:
-            note(run_one(s, cycles))
-    return out
+        done = run_tasks(run_one_task, tasks, workers=None if scheduler else workers,
+                         scheduler=scheduler, progress=note if progress else False)
+    return done
 
 
 def summarise(recs: list[dict]) -> dict:
-    lib = [r for r in recs if r["kind"] == "library"]
+    plain = [r for r in recs if not r["form"]]
+    lib = [r for r in plain if r["kind"] == "library"]
+    pairs = [r for r in plain if r["kind"] == "pair" and r.get("pair_type") != "seed pair"]
+    seedp = [r for r in plain if r.get("pair_type") == "seed pair"]
     null = [r for r in recs if r["kind"] == "null"]
     ool = [r for r in recs if r["kind"] == "out_of_library"]
+    forms = [r for r in recs if r["form"]]
+    by_id = {r["id"]: r for r in recs}
     shr = [r["shrink"] for r in lib if r["correct"]]
     err = [abs(r["shrink"] - r["shrink_oracle"]) for r in lib if r["correct"] and r["shrink_oracle"] is not None]
     within = []
@@ -273,38 +479,63 @@ def summarise(recs: list[dict]) -> dict:
             if sg:
                 within.append(abs(r["params_fit"][k] - vt) <= 2 * sg)
     frac = lambda xs: (sum(xs) / len(xs)) if xs else None
-    return {
+    same = [verdict_key(r) == verdict_key(by_id[r["base"]]) for r in forms if r["base"] in by_id]
+    wt = [r for r in recs if r.get("where_true") is not None]
+    out = {
         "runs": len(recs),
         "library_correct": frac([r["correct"] for r in lib]),
         "library_confident_correct": frac([r["correct"] and r["confident"] for r in lib]),
+        "library_set_exact": frac([r["verdict_set"] == [truth_label(r)] for r in lib]),
+        "library_confident_wrong_member": frac([confident_wrong_member(r) for r in lib]),
         "null_none": frac([r["correct"] for r in null]),
+        "null_none_plain": frac([r["correct"] for r in null if not r["form"]]),
+        "null_none_daq": frac([r["correct"] for r in null if r["form"]]),
         "ool_no_confident_wrong": frac([r["correct"] for r in ool]),
+        "ool_no_confident_member": frac([not any(r["members_confident"]) for r in ool]),
         "ool_unexplained": frac([r["verdict"] == "unexplained" for r in ool]),
-        "where_ok": frac([r["where_ok"] for r in recs]),
-        "where_ok_tolerant": frac([r["where_tolerant"] for r in recs]),
+        "where_ok": frac([r["where_ok"] for r in wt]),
+        "where_ok_tolerant": frac([r["where_tolerant"] for r in wt]),
         "shrink_min": min(shr) if shr else None,
         "shrink_median": float(np.median(shr)) if shr else None,
         "shrink_ge_0.7": frac([s >= 0.7 for s in shr]),
         "shrink_abs_error_vs_oracle_median": float(np.median(err)) if err else None,
         "shrink_abs_error_vs_oracle_max": max(err) if err else None,
         "params_within_2sigma": frac(within),
+        "pairs": len(pairs),
+        "pair_both_in_set": frac([r["correct"] for r in pairs]),
+        "pair_no_confident_wrong_member": frac([not confident_wrong_member(r) for r in pairs]),
+        "pair_shrink_ge_0.7": frac([(r["shrink"] or 0) >= 0.7 for r in pairs]),
+        "pair_both_confident": frac([r["correct"] and all(
+            c for lab, c in zip(r["verdict_set"], r["members_confident"]) if lab in r["truth_set"])
+            for r in pairs]),
+        "seed_pair_both_named": frac([r["correct"] for r in seedp]),
+        "seed_pairs": len(seedp),
+        "daq_runs": len(forms),
+        "daq_same_verdict": frac(same),
+        "daq_same_confidence": frac([verdict_key(r) == verdict_key(by_id[r["base"]]) and
+                                     r["members_confident"] == by_id[r["base"]]["members_confident"]
+                                     for r in forms if r["base"] in by_id]),
         "diagnose_s_median": float(np.median([r["diagnose_s"] for r in recs])) if recs else None,
         "diagnose_s_max": max(r["diagnose_s"] for r in recs) if recs else None,
     }
+    return out
 
 
 def confusion(recs: list[dict]) -> tuple[list[str], list[str], dict]:
+    """Single-effect, null and out-of-library runs (every form): truth x verdict."""
     rows = []
-    for r in recs:
+    use = [r for r in recs if r["kind"] != "pair"]
+    for r in use:
         t = truth_label(r) if r["kind"] != "library" else r["effect"]
         if t not in rows:
             rows.append(t)
-    cols = ["correct", "other effect (confident)", "other effect (?)", "none", "unexplained"]
+    cols = ["correct", "correct + extra member", "other effect (confident)", "other effect (?)",
+            "none", "unexplained"]
     m = {t: {c: 0 for c in cols} for t in rows}
-    for r in recs:
+    for r in use:
         t = truth_label(r) if r["kind"] != "library" else r["effect"]
         if r["kind"] == "library" and r["correct"]:
-            c = "correct"
+            c = "correct" if len(r["verdict_set"]) == 1 else "correct + extra member"
         elif r["verdict"] in ("none", "unexplained"):
             c = r["verdict"]
             if r["kind"] == "null" and c == "none":
@@ -315,79 +546,160 @@ def confusion(recs: list[dict]) -> tuple[list[str], list[str], dict]:
     return rows, cols, m
 
 
+def pair_confusion(recs: list[dict]) -> tuple[list[str], list[str], dict]:
+    """Two-effect runs by type: how many of the two are in the set, confident wrong members."""
+    cols = ["both (confident)", "both (not all confident)", "one", "neither", "confident wrong member"]
+    rows = []
+    m = {}
+    for r in recs:
+        if r["kind"] != "pair":
+            continue
+        t = r["pair_type"] + (" (DAQ form)" if r["form"] else "")
+        if t not in m:
+            rows.append(t)
+            m[t] = {c: 0 for c in cols}
+        found = [lab in r["verdict_set"] for lab in r["truth_set"]]
+        conf = all(c for lab, c in zip(r["verdict_set"], r["members_confident"]) if lab in r["truth_set"])
+        k = ("both (confident)" if conf else "both (not all confident)") if all(found) else \
+            "one" if any(found) else "neither"
+        m[t][k] += 1
+        if confident_wrong_member(r):
+            m[t]["confident wrong member"] += 1
+    return rows, cols, m
+
+
+def _pct(x):
+    return "-" if x is None else f"{100 * x:.0f} %"
+
+
+def targets_table(s: dict) -> list[str]:
+    pct = _pct
+    return [
+        "| target | result |", "| --- | --- |",
+        f"| single effect: right effect (and sensor) first in >= 90 % of in-library runs | "
+        f"{pct(s['library_correct'])} (confident and right: {pct(s['library_confident_correct'])}; "
+        f"the set is exactly the truth: {pct(s['library_set_exact'])}) |",
+        f"| single effect: in-library effects close >= 70 % of the held-out gap | "
+        f"{pct(s['shrink_ge_0.7'])} of correctly named runs (min {s['shrink_min'] or 0:.2f}, "
+        f"median {s['shrink_median'] or 0:.2f}) |",
+        f"| `where` right in every run | {pct(s['where_ok_tolerant'])} (strictly the largest "
+        f"noise-free cell: {pct(s['where_ok'])}) |",
+        f"| two effects: both in the set in >= 80 % | {pct(s['pair_both_in_set'])} of "
+        f"{s['pairs']} runs (both confident: {pct(s['pair_both_confident'])}) |",
+        f"| two effects: no confident wrong member in >= 95 % | "
+        f"{pct(s['pair_no_confident_wrong_member'])} |",
+        f"| two effects: held-out shrink of the set >= 0.7 in >= 90 % | {pct(s['pair_shrink_ge_0.7'])} |",
+        f"| the seed's pair (residual piston motion + recess): both named in every run | "
+        f"{pct(s['seed_pair_both_named'])} of {s['seed_pairs']} runs |",
+        f"| DAQ formats: the same verdict as the 10 kHz Pa CSV of the same run in >= 95 % | "
+        f"{pct(s['daq_same_verdict'])} of {s['daq_runs']} runs (same confidence too: "
+        f"{pct(s['daq_same_confidence'])}) |",
+        f"| null runs: `none` in every form | {pct(s['null_none'])} (10 kHz CSV "
+        f"{pct(s['null_none_plain'])}, DAQ forms {pct(s['null_none_daq'])}) |",
+        f"| out-of-library runs: never a confident wrong set, in every form | "
+        f"{pct(s['ool_no_confident_wrong'])} (no confident member at all: "
+        f"{pct(s['ool_no_confident_member'])}; `unexplained`: {pct(s['ool_unexplained'])}) |",
+    ]
+
+
 def markdown(recs: list[dict], summary: dict, command: str, wall_s: float) -> str:
     rows, cols, m = confusion(recs)
+    prow, pcols, pm = pair_confusion(recs)
     L = ["# Diagnosis validation: the withheld-effect study", "",
          f"Produced by `{command}` ({len(recs)} runs of 16 cycles, {wall_s / 60:.1f} min on this "
-         f"2-core machine). Each run: one effect switched on at a random magnitude within its "
-         f"bounds, sensor noise ~0.5 % of each sensor's swing, 2 % cycle-to-cycle variation of "
-         f"the combustion energy, written as the rig's CSV and diagnosed without the effect's "
-         f"name (`hiflpc_ros/diagnosis/harness.py`).", "",
-         "## Targets", "",
-         "| target | result |", "| --- | --- |"]
-    pct = lambda x: "-" if x is None else f"{100 * x:.0f} %"
-    L += [f"| right effect (and sensor) in >= 90 % of in-library runs | {pct(summary['library_correct'])} "
-          f"(confident and right: {pct(summary['library_confident_correct'])}) |",
-          f"| `none` for null runs | {pct(summary['null_none'])} |",
-          f"| never a confident wrong name for out-of-library runs | {pct(summary['ool_no_confident_wrong'])} "
-          f"without one (`unexplained`: {pct(summary['ool_unexplained'])}) |",
-          f"| `where` right in every run | {pct(summary['where_ok_tolerant'])} (strictly the largest "
-          f"noise-free cell: {pct(summary['where_ok'])}) |",
-          f"| in-library effects close >= 70 % of the held-out gap | {pct(summary['shrink_ge_0.7'])} of "
-          f"correctly named runs (min {summary['shrink_min'] or 0:.2f}, median "
-          f"{summary['shrink_median'] or 0:.2f}) |", ""]
-    L += ["## Confusion matrix", "",
-          "Rows: the withheld truth (in-library effects pooled over sensors). `correct`: the right "
-          "effect and sensor (for null runs: `none`). `(?)`: named without confidence.", "",
+         f"2-core machine). Each run: one or two effects switched on at a random magnitude within "
+         f"their bounds (pairs: redrawn until each alone is significant), sensor noise ~0.5 % of "
+         f"each sensor's swing, 2 % cycle-to-cycle variation of the combustion energy, written as "
+         f"the rig's CSV (or through a DAQ's format) and diagnosed without the effects' names "
+         f"(`hiflpc_ros/diagnosis/harness.py`).", "", "## Targets", ""]
+    L += targets_table(summary)
+    L += ["", "## Confusion matrix: one effect, null and out-of-library runs", "",
+          "Rows: the withheld truth (in-library effects pooled over sensors; every form). "
+          "`correct`: the right effect (and sensor) first in the set (for null runs: `none`); "
+          "`+ extra member`: right, with a further member. `(?)`: named without confidence.", "",
           "| truth | " + " | ".join(cols) + " |", "| --- |" + " --- |" * len(cols)]
     for t in rows:
         L.append(f"| {t} | " + " | ".join(str(m[t][c]) if m[t][c] else "." for c in cols) + " |")
-    seed = [r for r in recs if r["effect"] in ("residual_piston_motion", "sensor_dead_volume")]
+    if prow:
+        L += ["", "## Two-effect runs", "",
+              "| pair type | " + " | ".join(pcols) + " |", "| --- |" + " --- |" * len(pcols)]
+        for t in prow:
+            L.append(f"| {t} | " + " | ".join(str(pm[t][c]) if pm[t][c] else "." for c in pcols) + " |")
+    forms = [r for r in recs if r["form"]]
+    by_id = {r["id"]: r for r in recs}
+    if forms:
+        L += ["", "## DAQ formats against the 10 kHz Pa CSV of the same run", "",
+              "| truth | format | verdict (DAQ) | verdict (10 kHz CSV) | same | timing |",
+              "| --- | --- | --- | --- | --- | --- |"]
+        for r in forms:
+            b = by_id.get(r["base"])
+            tm = r.get("timing") or {}
+            tdesc = tm.get("timing", "")
+            if tdesc == "inferred":
+                tdesc = (f"inferred: spark rise {tm['spark_rise_offset_ms']:+.2f} ms from the "
+                         f"inferred spark (spread {tm['spark_rise_spread_ms']:.2f} ms)")
+            L.append(f"| {truth_label(r)} | {r['form']} | {verdict_label(r)} | "
+                     f"{verdict_label(b) if b else '-'} | "
+                     f"{'yes' if b and verdict_key(r) == verdict_key(b) else 'no'} | {tdesc} |")
+    seed = [r for r in recs if r["effect"] in ("residual_piston_motion", "sensor_dead_volume")
+            or r.get("pair_type") == "seed pair"]
+    seed = [r for r in seed if not r["form"]]
     if seed:
         L += ["", "## Against the seed (ch. 6.5)", "",
               "The seed's model missed the injection-phase combustion pressure (it suspected residual "
               "piston motion) and showed no late-stroke compression spike (it suspected the sensor's "
-              "recess). Runs made with those two effects:", "",
+              "recess). Runs made with those two effects, alone and together:", "",
               "| truth | magnitude | combustion/injection gap (z = gap / floor) | where | verdict |",
               "| --- | --- | --- | --- | --- |"]
         for r in seed:
             z = {(a, b): c for a, b, c in r.get("significant_cells", [])}
             zi = z.get(("combustion", "injection"))
-            mag = ", ".join(f"{k}={v:.3g}" for k, v in r["params_true"].items())
-            gi = r["gap_map"]["combustion"]["injection"]
-            cell = f"{gi:.3f} (z = {zi:.0f})" if zi else "not significant"
-            where = "/".join(map(str, r["where"]))
-            L.append(f"| {truth_label(r)} | {mag} | {cell} | {where} | {verdict_label(r)} |")
+            L.append(f"| {truth_label(r)} | {_magnitude(r)} | "
+                     f"{(str(round(r['gap_map']['combustion']['injection'], 3)) + f' (z = {zi:.0f})') if zi else 'not significant'} | "
+                     f"{'/'.join(map(str, r['where']))} | {verdict_label(r)} |")
+    s = summary
     L += ["", "## How well the shrink is estimated", "",
-          "shrink = 1 - gap_after / gap_before on the held-out cycles; the oracle is the shrink of "
-          "the true effect at its true magnitude on the same data (the best any fit could do).", "",
-          f"- median |shrink - oracle|: {summary['shrink_abs_error_vs_oracle_median'] or 0:.3f}, "
-          f"max {summary['shrink_abs_error_vs_oracle_max'] or 0:.3f}",
-          f"- fitted parameters within 2 sigma of the truth: {pct(summary['params_within_2sigma'])}",
-          f"- diagnose time per 16-cycle run: median {summary['diagnose_s_median']:.1f} s, max "
-          f"{summary['diagnose_s_max']:.1f} s", "",
+          "shrink = 1 - gap_after / gap_before on the held-out cycles (the set's); the oracle is "
+          "the shrink of the true effect(s) at the true magnitude on the same data.", "",
+          f"- single effects: median |shrink - oracle| {s['shrink_abs_error_vs_oracle_median'] or 0:.3f}, "
+          f"max {s['shrink_abs_error_vs_oracle_max'] or 0:.3f}",
+          f"- fitted parameters (single-candidate fits) within 2 sigma of the truth: "
+          f"{_pct(s['params_within_2sigma'])}",
+          f"- diagnose time per 16-cycle run (one core, the whole selection): median "
+          f"{s['diagnose_s_median']:.1f} s, max {s['diagnose_s_max']:.1f} s", "",
           "## Every run", "",
-          "| truth | magnitude | verdict | shrink | oracle | where | where (truth) |",
-          "| --- | --- | --- | --- | --- | --- | --- |"]
+          "| # | truth | magnitude | form | verdict | shrink | oracle | where | where (truth) |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in recs:
-        mag = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
-                        for k, v in r["params_true"].items())
         so = "-" if r["shrink_oracle"] is None else f"{r['shrink_oracle']:.2f}"
         w = "/".join(str(x) for x in r["where"]) if r["where"][0] else "-"
-        wt = "/".join(str(x) for x in r["where_true"]) if r["where_true"][0] else "-"
-        L.append(f"| {truth_label(r)} | {mag} | {verdict_label(r)} | {r['shrink'] or 0:.2f} | {so} | "
-                 f"{w} | {wt}{'' if r['where_ok'] else ' (x)'} |")
+        wt = r.get("where_true")
+        wts = "-" if not wt or not wt[0] else "/".join(wt) + ("" if r.get("where_tolerant", True) else " (x)")
+        L.append(f"| {r['id']} | {truth_label(r)} | {_magnitude(r)} | {r['form'] or ''} | "
+                 f"{verdict_label(r)} | {r['shrink'] or 0:.2f} | {so} | {w} | {wts} |")
     return "\n".join(L) + "\n"
+
+
+def _magnitude(r: dict) -> str:
+    p = r["params_true"]
+    if isinstance(p, list):
+        return "; ".join(f"{m['effect']}: " + ", ".join(f"{k}={v:.3g}" for k, v in m["params"].items())
+                         for m in p)
+    return ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in p.items())
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m hiflpc_ros.diagnosis.harness",
                                  description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=int, default=3, help="runs per in-library effect")
+    ap.add_argument("--runs", type=int, default=2, help="runs per in-library effect")
     ap.add_argument("--null", type=int, default=None, help="null runs (default: 2 x --runs)")
     ap.add_argument("--ool", type=int, default=None, help="runs per out-of-library effect (default --runs)")
+    ap.add_argument("--pairs", type=int, default=4, help="two-effect runs per pair type")
+    ap.add_argument("--seed-pairs", type=int, default=3, help="runs of the seed's pair")
+    ap.add_argument("--daq", type=int, default=12, help="runs through a DAQ's format")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--scheduler", default=None, help="an existing Dask cluster (tcp://HOST:PORT)")
     ap.add_argument("--cycles", type=int, default=16)
     ap.add_argument("--small", action="store_true", help="the CI-sized study (small_plan)")
     ap.add_argument("--out", default="docs/diagnosis_validation", help="output stem (.md, .json)")
@@ -396,9 +708,10 @@ def main(argv=None) -> int:
         specs = small_plan()
     else:
         specs = plan(args.runs, 2 * args.runs if args.null is None else args.null,
-                     args.runs if args.ool is None else args.ool, args.seed)
+                     args.runs if args.ool is None else args.ool, args.seed,
+                     pairs_per_type=args.pairs, seed_pairs=args.seed_pairs, daq_forms=args.daq)
     t0 = time.perf_counter()
-    recs = study(specs, args.cycles, args.workers)
+    recs = study(specs, args.cycles, args.workers, scheduler=args.scheduler)
     wall = time.perf_counter() - t0
     summary = summarise(recs)
     cmd = "python -m hiflpc_ros.diagnosis.harness " + " ".join(argv if argv is not None else sys.argv[1:])
@@ -415,6 +728,8 @@ def main(argv=None) -> int:
 def _json_default(o):
     if isinstance(o, (np.floating, np.integer)):
         return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
     if isinstance(o, float) and not math.isfinite(o):
         return None
     raise TypeError(type(o).__name__)

@@ -11,7 +11,8 @@ Forward selection (the first step is the single-candidate ranking of today's con
 1. every candidate alone, ranked by its misfit; the best is the first member;
 2. while the set has fewer than MAX_EFFECTS members and some cell of its misfit is significant
    (> RESIDUAL_Z floors and > 0.2 % of the swing): every other candidate is fitted on top of
-   the set held at its fold-mean values (screening), the SHORTLIST best by misfit are refitted
+   the set held at its fold-mean values on every used cycle (screening: ranked by how much of
+   the set's in-sample cost it removes), the SHORTLIST best are refitted
    jointly with the set's members (every parameter, each fold's fit cycles, fit.refine), and the
    best of those by misfit is added if it raises the held-out shrink by at least ADD_MIN;
    otherwise the selection stops ("adds less than the threshold").
@@ -166,7 +167,7 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None) ->
         units = [{"op": "screen", "base": [list(x) for x in S.members],
                   "base_values": base_vals, "member": list(m)} for m in screen]
         show(f"step {len(S.members) + 1}: screening {len(units)} candidates")
-        cond = sorted(run(units), key=lambda r: (r["cost"], sets.label(r["members"][-1])))
+        cond = sorted(run(units), key=lambda r: (-r["reduction"], sets.label(r["members"][-1])))
         short = cond[:SHORTLIST]
         units = []
         for c in short:
@@ -184,7 +185,7 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None) ->
                "adds_explained": best.m["explained"] - S.m["explained"],
                "shortlist": [dict(j.describe(), effects=j.labels) for j in joint],
                "screened": [{"effect": sets.label(c["members"][-1]),
-                             "in_sample_cost_ratio": c["cost"] / max(c["cost_base"], 1e-300)}
+                             "in_sample_reduction": c["reduction"]}
                             for c in cond[:8]]}
         if gain < ADD_MIN:
             rec["added"] = None

@@ -193,10 +193,14 @@ def unit_screen(ctx, base, base_values, member) -> dict:
         res = fit(specs, nominal, residual, grid=9, max_nfev=60, tol=1e-10)
     else:
         res = fit(specs, nominal, residual, grid=7, max_nfev=8, tol=1e-6)
+    E = gm.fit_matrix_on(ctx.set_cols(held), cycles, None).mean(axis=0)
+    full = float(E @ E)               # the base's cost over every column
+    # a sensor effect's fit sees its own column only: its cost *reduction* is the same on
+    # every column, so candidates are ranked by the reduction (relative to `full`)
     return {"op": "screen", "members": [list(m) for m in base] + [list(member)],
-            "values": {k: float(v) for k, v in res.values.items()}, "cost": res.cost,
-            "cost_base": res.cost_nominal, "evaluations": res.nfev,
-            "wall_s": time.perf_counter() - t0}
+            "values": {k: float(v) for k, v in res.values.items()},
+            "reduction": (res.cost_nominal - res.cost) / max(full, 1e-300),
+            "cost_base": full, "evaluations": res.nfev, "wall_s": time.perf_counter() - t0}
 
 
 def unit_joint(ctx, members, start) -> dict:

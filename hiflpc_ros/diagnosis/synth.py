@@ -100,7 +100,9 @@ def write_daq_csv(block: SampleBlock, path, rate_hz: float = 5000.0, units=None,
         tt, xx, cc = t[idx], x[idx], cmd[idx]
     elif ratio > 1:
         up = int(ratio)
-        xx = resample_poly(x, up, 1, axis=0)
+        pad = 200   # the ends mirrored about their values (resample_poly pads with zeros)
+        xp = np.concatenate([2 * x[:1] - x[pad:0:-1], x, 2 * x[-1:] - x[-2:-pad - 2:-1]])
+        xx = resample_poly(xp, up, 1, axis=0)[pad * up:]
         n = (t.shape[0] - 1) * up + 1
         xx = xx[:n]
         tt = t[0] + np.arange(n) / rate_hz
