@@ -1,0 +1,179 @@
+"""Any DAQ's format: a map's units, gauge readings, renamed columns and time in ms give the
+same run as the Pa CSV; other rates are resampled without aliasing; missing command channels
+are inferred from the pressures (an ignition delay is reported, not absorbed); a run picked up
+mid-operation starts at its first cycle; bags through a map (renamed batch topics, one
+FluidPressure per sample); unreadable input names file, line or topic, exits 2, writes nothing."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+
+from hiflpc_ros.core.channels import C, SENSOR_NAMES
+from hiflpc_ros.core.config import load_config
+from hiflpc_ros.diagnosis import daq, synth
+from hiflpc_ros.diagnosis import effects as fx
+from hiflpc_ros.diagnosis.data import DataError
+
+CFG = load_config()
+
+
+@pytest.fixture(scope="module")
+def clean():
+    """6 noise-free cycles with a 2 ms ignition delay (the timing inference must not absorb it)."""
+    e = fx.get_effect("ignition_delay")
+    return synth.simulate_run(6, [fx.ActiveEffect(e, {"delay_s": 2e-3})], CFG, seed=3, noise={})
+
+
+def _through(block, tmp_path, **kw):
+    m = synth.write_daq_csv(block, tmp_path / "daq.csv", p_atm_pa=CFG["gas.p_atm_pa"], **kw)
+    (tmp_path / "map.yaml").write_text(yaml.safe_dump(m))
+    return daq.load_run(tmp_path / "daq.csv", tmp_path / "map.yaml", CFG), m
+
+
+def test_units_gauge_renamed_columns_and_ms_give_the_pa_run(clean, tmp_path):
+    run, m = _through(clean, tmp_path, rate_hz=10000.0, time_unit="ms", volts=True,
+                      units={"combustion": "kPa", "compression": "psi", "reservoir": "bar",
+                             "buffer": "MPa"}, gauge=["combustion", "compression"])
+    assert m["sensors"]["compression"]["column"] == "P2 [psig]"
+    assert run.n == clean.n and "band" not in run.meta
+    err = np.abs(run.measured - clean.measured).max(axis=0)
+    assert np.all(err <= [1e-3, 4e-3, 0.05, 0.5]), err     # the printed digits of kPa, psi, bar, MPa
+    np.testing.assert_array_equal(run.commands[:, :4], clean.commands[:, :4])
+
+
+def test_other_rates_are_resampled_without_aliasing(clean, tmp_path):
+    for rate in (5000.0, 20000.0):
+        run, _ = _through(clean, tmp_path, rate_hz=rate)
+        band = daq.BandLimit(run.meta["band"])
+        ref = band(clean.measured[:run.n, :3])
+        err = np.sqrt(np.mean((run.measured[200:-200, :3] - ref[200:-200]) ** 2, axis=0))
+        assert np.all(err < [400.0, 60.0, 2.0]), (rate, err)        # Pa; measured 130 / 2 / 0.03
+        d = np.abs(run.commands[:, :4] - clean.commands[:run.n, :4]).sum(axis=0)
+        assert np.all(d <= 2 * 6), (rate, d)     # every edge within one 10 kHz sample
+    # a 7 kHz tone in a 20 kHz record must not fold into the 10 kHz grid's band (naive
+    # decimation would alias it to 3 kHz at full amplitude)
+    t = np.arange(40001) / 20000.0
+    x = 5e5 + 1e4 * np.sin(2 * np.pi * 7000.0 * t)
+    rec = daq.Recording("<tone>", t, 20000.0, {s: x.copy() for s in ("combustion", "compression",
+                                                                     "reservoir")}, {})
+    _, pres, _, _ = daq.to_grid(rec)
+    y = pres["combustion"][500:-500] - 5e5
+    assert np.abs(y).max() < 100.0, np.abs(y).max()
+
+
+def test_missing_commands_are_inferred_and_an_ignition_delay_reported(clean, tmp_path):
+    noisy = synth.simulate_run(6, [fx.ActiveEffect(fx.get_effect("ignition_delay"),
+                                                   {"delay_s": 2e-3})], CFG, seed=3)
+    run, _ = _through(noisy, tmp_path, rate_hz=5000.0, commands=False)
+    tm = run.meta["timing"]
+    assert tm["timing"] == "inferred" and tm["phase_from"] != "combustion: spark rise"
+    d = np.abs(run.commands[:, :4] - noisy.commands[:run.n, :4]).sum(axis=0)
+    assert np.all(d <= 2 * 6), d            # within a sample of the true schedule
+    assert tm["spark_rise_offset_ms"] == pytest.approx(2.0, abs=0.15)
+    assert tm["spark_rise_spread_ms"] < 0.2
+
+
+def test_a_run_picked_up_mid_operation_starts_at_its_first_cycle(clean, tmp_path):
+    run, _ = _through(clean, tmp_path, rate_hz=10000.0, start_s=0.37)
+    assert run.meta["trimmed"]["seconds"] == pytest.approx(0.13, abs=1e-4)
+    assert run.t_s[0] == pytest.approx(0.5, abs=1e-6)
+    assert run.commands[0, C["fuel_inj"]] == 1.0
+    np.testing.assert_allclose(run.measured, clean.measured[5000:5000 + run.n], atol=0.02)
+    run2, _ = _through(clean, tmp_path, rate_hz=10000.0, start_s=0.37, commands=False)
+    assert run2.t_s[0] == pytest.approx(0.5, abs=2e-4)
+
+
+@pytest.mark.parametrize("edit, pattern", [
+    ({"sensors": {"combustion": {"column": "P1", "unit": "torr"}}}, r"map\.yaml: sensors\.combustion\.unit: 'torr'"),
+    ({"time": {"column": "T", "unit": "min"}}, r"map\.yaml: time\.unit"),
+    ({"sensors": {"combustion": {"column": "P1"}}}, r"map\.yaml: sensors: missing compression, reservoir"),
+    ({"sensors": {"combustion": {"column": "P1", "gain": 2}}}, r"map\.yaml: sensors\.combustion\.gain: unknown key"),
+    ({"commands": {"spark": {"column": "DO0", "threshold": "high"}}}, r"commands\.spark\.threshold: 'high' is not a number"),
+    ({"time": {"sample_rate_hz": 500000}}, r"time\.sample_rate_hz: 500000 Hz is outside"),
+])
+def test_map_errors_name_the_file_and_key(tmp_path, edit, pattern):
+    base = {"sensors": {s: {"column": f"P{i}"} for i, s in enumerate(("combustion", "compression", "reservoir"))}}
+    base.update(edit)
+    p = tmp_path / "map.yaml"
+    p.write_text(yaml.safe_dump(base))
+    with pytest.raises(daq.MapError, match=pattern):
+        daq.load_map(p)
+
+
+def test_csv_errors_name_the_line_and_column(clean, tmp_path):
+    m = synth.write_daq_csv(clean, tmp_path / "d.csv", rate_hz=5000.0)
+    lines = (tmp_path / "d.csv").read_text().splitlines()
+    mp = tmp_path / "m.yaml"
+    mp.write_text(yaml.safe_dump(m))
+    bad = lines[:10] + [lines[10].replace(lines[10].split(",")[2], "x1", 1)] + lines[11:20]
+    (tmp_path / "b.csv").write_text("\n".join(bad) + "\n")
+    with pytest.raises(DataError, match=r"b\.csv: line 11: column 'P2 \[kPa\]': 'x1' is not a number"):
+        daq.load_run(tmp_path / "b.csv", mp, CFG)
+    gap = lines[:50] + lines[52:200]
+    (tmp_path / "g.csv").write_text("\n".join(gap) + "\n")
+    with pytest.raises(DataError, match=r"g\.csv: line 51: Time \[ms\] = .* evenly spaced \(0\.2 ms apart"):
+        daq.load_run(tmp_path / "g.csv", mp, CFG)
+    m2 = dict(m, sensors=dict(m["sensors"], reservoir={"column": "P9 [kPa]", "unit": "kPa"}))
+    mp.write_text(yaml.safe_dump(m2))
+    with pytest.raises(DataError, match=r"d\.csv: line 1: no column 'P9 \[kPa\]' \(the map's sensor reservoir\)"):
+        daq.load_run(tmp_path / "d.csv", mp, CFG)
+
+
+def test_bags_through_a_map(clean, tmp_path):
+    pytest.importorskip("rosbags")
+    from hiflpc_ros.io import codec
+    from hiflpc_ros.io.bag import BagWriter
+    B = codec.rosbags_backend()
+    n = 5000
+    t, meas, true, cmds = clean.t_s[:n], clean.measured[:n], clean.true[:n], clean.commands[:n]
+    def state(bag, topic):
+        c = bag.add_topic(topic, codec.FLOAT64_MULTI_ARRAY)
+        for a in range(0, n, 100):
+            sl = slice(a, a + 100)
+            rows = codec.state_rows(t[sl], true[sl], cmds[sl], meas[sl],
+                                    np.zeros(len(codec.FLOW_CHANNELS)))
+            bag.write(c, a * 100000, codec.encode_state(B, rows))
+    with BagWriter(tmp_path / "rig") as bag:      # a rig's driver: one message per sample
+        conns = {s: bag.add_topic(f"/rig/{s}_p", codec.FLUID_PRESSURE) for s in SENSOR_NAMES}
+        for k in range(n):
+            for i, s in enumerate(SENSOR_NAMES):
+                msg = codec.encode_fluid_pressure(B, "combustion", k, meas[k, i] - 101353.0, 0.0)
+                bag.write(conns[s], k * 100000, msg)
+        state(bag, "/rig/commands_state")
+    m = {"sensors": {s: {"topic": f"/rig/{s}_p", "gauge": True} for s in SENSOR_NAMES},
+         "ambient_pa": 101353.0, "topics": {"state": "/rig/commands_state"}}
+    (tmp_path / "m.yaml").write_text(yaml.safe_dump(m))
+    run = daq.load_run(tmp_path / "rig", tmp_path / "m.yaml", CFG)
+    assert run.meta["format"].startswith("rosbag2 (FluidPressure")
+    np.testing.assert_allclose(run.measured, meas, atol=1e-6)
+    np.testing.assert_array_equal(run.commands[:, :4], cmds[:, :4])
+    with BagWriter(tmp_path / "renamed") as bag:  # our batches under other names
+        cp = bag.add_topic("/hiflpc2/p_batch", codec.FLOAT64_MULTI_ARRAY)
+        for a in range(0, n, 100):
+            sl = slice(a, a + 100)
+            bag.write(cp, a * 100000, codec.encode_pressures(B, t[sl], meas[sl]))
+        state(bag, "/hiflpc2/s_batch")
+    m = {"topics": {"pressures": "/hiflpc2/p_batch", "state": "/hiflpc2/s_batch"}}
+    (tmp_path / "m2.yaml").write_text(yaml.safe_dump(m))
+    run = daq.load_run(tmp_path / "renamed", tmp_path / "m2.yaml", CFG)
+    np.testing.assert_array_equal(run.measured, meas)
+    np.testing.assert_array_equal(run.commands[:, :4], cmds[:, :4])
+    m = {"topics": {"pressures": "/nope", "state": "/hiflpc2/s_batch"}}
+    (tmp_path / "m3.yaml").write_text(yaml.safe_dump(m))
+    with pytest.raises(DataError, match=r"renamed: no topic /nope \(pressure batches"):
+        daq.load_run(tmp_path / "renamed", tmp_path / "m3.yaml", CFG)
+
+
+def test_cli_refuses_bad_input_with_exit_2_and_writes_nothing(clean, tmp_path):
+    synth.write_daq_csv(clean, tmp_path / "d.csv", rate_hz=5000.0)
+    (tmp_path / "m.yaml").write_text("sensors: [1, 2\n")
+    out = tmp_path / "o.json"
+    r = subprocess.run([sys.executable, "-m", "hiflpc_ros.cli", "diagnose", str(tmp_path / "d.csv"),
+                        "--map", str(tmp_path / "m.yaml"), "--json", str(out), "--emit-config",
+                        str(tmp_path / "o.yaml"), "--quiet"], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 2, r.stderr
+    assert "m.yaml: not valid YAML" in r.stderr
+    assert not out.exists() and not (tmp_path / "o.yaml").exists()
