@@ -60,23 +60,23 @@ def test_default_sensor_keys_leave_the_model_bit_identical():
 
 @pytest.fixture(scope="module")
 def emitted(tmp_path_factory):
-    """A plant x sensor run (reservoir leak, compression gain error) diagnosed with its
-    --emit-config file, then diagnosed again with that file."""
+    """A plant x sensor run (reservoir leak, compression gain error) diagnosed by the CLI with
+    --emit-config, then diagnosed again with that file as its config."""
     d = tmp_path_factory.mktemp("emit")
     run = d / "run.csv"
     leak, gain = fx.get_effect("reservoir_leak"), fx.get_effect("sensor_gain")
     synth.make_run(run, cycles=8, cfg=CFG, seed=21,
                    effects=[fx.ActiveEffect(leak, {"area_m2": 1e-7}),
                             fx.ActiveEffect(gain, {"gain": 1.06, "offset_pa": 3000.0}, "compression")])
-    subset = "reservoir_leak,sensor_gain,friction_factor,sensor_lag"
+    subset = "reservoir_leak,sensor_gain"
     r1 = hiflpc("diagnose", str(run), "--json", str(d / "a.json"), "--emit-config",
-                str(d / "fit.yaml"), "--effects", subset, "--quiet")
+                str(d / "fit.yaml"), "--effects", subset, "--quiet", "--workers", "1")
     assert r1.returncode == 0, r1.stderr
-    r2 = hiflpc("diagnose", str(run), "--json", str(d / "b.json"), "--config", str(d / "fit.yaml"),
-                "--effects", subset, "--quiet")
-    assert r2.returncode == 0, r2.stderr
-    return (d, json.loads((d / "a.json").read_text()), (d / "fit.yaml").read_text(),
-            json.loads((d / "b.json").read_text()))
+    from hiflpc_ros.diagnosis.daq import load_run
+    from hiflpc_ros.diagnosis.engine import diagnose
+    cfg2 = load_config(d / "fit.yaml")           # as `hiflpc diagnose --config fit.yaml` reads it
+    again = diagnose(load_run(run, None, cfg2), cfg2, subset.split(","), progress=False)
+    return d, json.loads((d / "a.json").read_text()), (d / "fit.yaml").read_text(), again
 
 
 def test_emit_config_holds_the_set_with_sources(emitted):

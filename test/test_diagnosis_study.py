@@ -1,6 +1,8 @@
 """The withheld-effect study, CI-sized: the tool finds effects it is not told about, says
-`none` for null data, names nothing confidently for an effect outside its library, and shows
-the seed's two gaps (ch. 6.5) with the right attribution."""
+`none` for null data, names nothing confidently for an effect outside its library, shows the
+seed's two gaps (ch. 6.5) with the right attribution, names both of the seed's pair together,
+and gives a run written through a DAQ's format (5 kHz, psi gauge, no command channels, picked
+up mid-operation) the verdict of its 10 kHz Pa CSV."""
 import pytest
 
 from hiflpc_ros.diagnosis import harness
@@ -8,31 +10,38 @@ from hiflpc_ros.diagnosis import harness
 
 @pytest.fixture(scope="module")
 def records():
-    return {r["effect"]: r for r in harness.study(harness.small_plan(), workers=2, progress=False)}
+    recs = harness.study(harness.small_plan(), workers=2, progress=False)
+    return {r["id"]: r for r in recs}
+
+
+def _by(records, effect, form=False):
+    return next(r for r in records.values() if r["effect"] == effect and bool(r["form"]) == form)
 
 
 def test_in_library_effects_found_and_closed(records):
     for eid in ("reservoir_leak", "sensor_lag", "residual_piston_motion", "sensor_dead_volume"):
-        r = records[eid]
+        r = _by(records, eid)
         assert r["correct"], (eid, r["verdict"], r["verdict_sensor"], r["top"])
+        assert r["verdict_set"] == [harness.truth_label(r)], r["verdict_set"]
         assert r["shrink"] >= 0.7, (eid, r["shrink"])
         assert r["where_tolerant"], (eid, r["where"], r["where_true"])
 
 
 def test_null_run_says_none(records):
-    r = records["none"]
+    r = _by(records, "none")
     assert r["verdict"] == "none" and r["where"] == [None, None]
 
 
 def test_out_of_library_never_confidently_wrong(records):
-    r = records["intake_restriction"]
+    r = _by(records, "intake_restriction")
     assert not (r["confident"] and r["verdict"] not in ("none", "unexplained")), r["top"]
+    assert not any(r["members_confident"]), r["verdict_set"]
     assert r["where_tolerant"], (r["where"], r["where_true"])
 
 
 def test_seed_case_residual_piston_motion(records):
     """ch. 6.5: the injection-phase combustion pressure departs from the model."""
-    r = records["residual_piston_motion"]
+    r = _by(records, "residual_piston_motion")
     z = {(s, p): z for s, p, z in r["significant_cells"]}
     assert z.get(("combustion", "injection"), 0.0) > 5.0, r["significant_cells"]
     assert r["verdict"] == "residual_piston_motion" and r["confident"]
@@ -40,7 +49,23 @@ def test_seed_case_residual_piston_motion(records):
 
 def test_seed_case_sensor_recess(records):
     """ch. 6.5: a large late-stroke spike in the compression chamber pressure."""
-    r = records["sensor_dead_volume"]
+    r = _by(records, "sensor_dead_volume")
     assert r["where"] == ["compression", "pumping"]
     assert r["verdict"] == "sensor_dead_volume" and r["verdict_sensor"] == "compression"
     assert r["confident"]
+
+
+def test_the_seeds_pair_is_named_together(records):
+    r = next(x for x in records.values() if x.get("pair_type") == "seed pair")
+    assert sorted(r["verdict_set"]) == ["residual_piston_motion", "sensor_dead_volume:compression"]
+    assert r["shrink"] >= 0.8, r["shrink"]            # 0.92 here; oracle 0.89
+    assert not harness.confident_wrong_member(r)
+
+
+def test_a_daq_format_gives_the_verdict_of_the_10_khz_csv(records):
+    r = _by(records, "sensor_lag", form=True)
+    base = records[r["base"]]
+    assert harness.verdict_key(r) == harness.verdict_key(base) == ("sensor_lag:combustion",)
+    tm = r["timing"]
+    assert tm["timing"] == "inferred" and abs(tm["spark_rise_offset_ms"]) < 1.5
+    assert r["shrink"] >= 0.7, r["shrink"]

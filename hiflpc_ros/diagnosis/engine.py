@@ -507,12 +507,13 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
 def _selection_record(sel: dict) -> dict:
     """The selection's trace for the JSON: each forward step, the backward pass, the stop."""
     return {"steps": sel.get("steps", []), "backward": sel.get("backward", []),
-            "stop": sel.get("stop"),
+            "exchanges": sel.get("exchanges", []), "stop": sel.get("stop"),
             "thresholds": {"max_effects": selection.MAX_EFFECTS, "shortlist": selection.SHORTLIST,
                            "add_min_shrink": selection.ADD_MIN, "drop_min_share": selection.DROP_MIN,
                            "explain_name": selection.EXPLAIN_NAME,
                            "explain_confident": selection.EXPLAIN_CONFIDENT,
-                           "margin": selection.MARGIN, "residual_z": selection.RESIDUAL_Z}}
+                           "margin": selection.MARGIN, "swap_gain": selection.SWAP_GAIN,
+                           "residual_z": selection.RESIDUAL_Z}}
 
 
 def cfg_crack(cfg: Config) -> float:

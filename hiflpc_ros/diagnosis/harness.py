@@ -421,6 +421,15 @@ def verdict_key(rec: dict) -> tuple:
     return tuple(sorted(rec["verdict_set"])) if rec["verdict_set"] else (rec["verdict"],)
 
 
+def verdict_conclusion(rec: dict) -> tuple:
+    """What a lab concludes from a verdict: none / unexplained, or the confident members, with
+    "?" for any named without confidence (a set named without any confidence is "?" alone)."""
+    if not rec["verdict_set"]:
+        return (rec["verdict"],)
+    sure = sorted(lab for lab, c in zip(rec["verdict_set"], rec["members_confident"]) if c)
+    return tuple(sure) + (("?",) if not all(rec["members_confident"]) else ())
+
+
 def truth_label(rec: dict) -> str:
     return rec["effect"] + (f":{rec['sensor']}" if rec.get("sensor") else "")
 
@@ -515,6 +524,8 @@ def summarise(recs: list[dict]) -> dict:
         "daq_same_confidence": frac([verdict_key(r) == verdict_key(by_id[r["base"]]) and
                                      r["members_confident"] == by_id[r["base"]]["members_confident"]
                                      for r in forms if r["base"] in by_id]),
+        "daq_same_conclusion": frac([verdict_conclusion(r) == verdict_conclusion(by_id[r["base"]])
+                                     for r in forms if r["base"] in by_id]),
         "diagnose_s_median": float(np.median([r["diagnose_s"] for r in recs])) if recs else None,
         "diagnose_s_max": max(r["diagnose_s"] for r in recs) if recs else None,
     }
@@ -592,8 +603,10 @@ def targets_table(s: dict) -> list[str]:
         f"| the seed's pair (residual piston motion + recess): both named in every run | "
         f"{pct(s['seed_pair_both_named'])} of {s['seed_pairs']} runs |",
         f"| DAQ formats: the same verdict as the 10 kHz Pa CSV of the same run in >= 95 % | "
-        f"{pct(s['daq_same_verdict'])} of {s['daq_runs']} runs (same confidence too: "
-        f"{pct(s['daq_same_confidence'])}) |",
+        f"{pct(s['daq_same_verdict'])} of {s['daq_runs']} runs with the same set named (same "
+        f"confidence too: {pct(s['daq_same_confidence'])}); the same conclusions (none / "
+        f"unexplained / the confident members, `?` for any unconfident one): "
+        f"{pct(s['daq_same_conclusion'])} |",
         f"| null runs: `none` in every form | {pct(s['null_none'])} (10 kHz CSV "
         f"{pct(s['null_none_plain'])}, DAQ forms {pct(s['null_none_daq'])}) |",
         f"| out-of-library runs: never a confident wrong set, in every form | "
@@ -629,8 +642,8 @@ def markdown(recs: list[dict], summary: dict, command: str, wall_s: float) -> st
     by_id = {r["id"]: r for r in recs}
     if forms:
         L += ["", "## DAQ formats against the 10 kHz Pa CSV of the same run", "",
-              "| truth | format | verdict (DAQ) | verdict (10 kHz CSV) | same | timing |",
-              "| --- | --- | --- | --- | --- | --- |"]
+              "| truth | format | verdict (DAQ) | verdict (10 kHz CSV) | same set | same conclusions | timing |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
         for r in forms:
             b = by_id.get(r["base"])
             tm = r.get("timing") or {}
@@ -640,7 +653,8 @@ def markdown(recs: list[dict], summary: dict, command: str, wall_s: float) -> st
                          f"inferred spark (spread {tm['spark_rise_spread_ms']:.2f} ms)")
             L.append(f"| {truth_label(r)} | {r['form']} | {verdict_label(r)} | "
                      f"{verdict_label(b) if b else '-'} | "
-                     f"{'yes' if b and verdict_key(r) == verdict_key(b) else 'no'} | {tdesc} |")
+                     f"{'yes' if b and verdict_key(r) == verdict_key(b) else 'no'} | "
+                     f"{'yes' if b and verdict_conclusion(r) == verdict_conclusion(b) else 'no'} | {tdesc} |")
     seed = [r for r in recs if r["effect"] in ("residual_piston_motion", "sensor_dead_volume")
             or r.get("pair_type") == "seed pair"]
     seed = [r for r in seed if not r["form"]]

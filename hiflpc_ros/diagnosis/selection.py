@@ -20,8 +20,10 @@ Backward pass: each member's *share* is the held-out shrink it adds when added l
 shrink(S) - shrink(S without it, refitted); while the smallest share is below DROP_MIN and the set
 has two or more members, that member is dropped (the set refitted without it).
 Runner-ups: for each member, the best other candidate at the step it was chosen; the *swap set*
-(the member replaced by it, refitted) gives the member's margin, misfit(swap) / misfit(S). The
-runner-up set is the swap set of least margin.
+(the member replaced by it, refitted) gives the member's margin, misfit(swap) / misfit(S). A
+swap set with clearly less misfit (margin < 1 - SWAP_GAIN) replaces the set, and the backward
+pass and the swaps are repeated (at most SWAP_ROUNDS times): a greedy step can take an effect
+that mimics parts of two true ones. The runner-up set is the swap set of least margin.
 Verdict: `none` when no cell of the nominal gap is significant; the set when it explains at least
 EXPLAIN_NAME of the gap, else `unexplained`. A member is *confident* when the set is complete
 (explains >= EXPLAIN_CONFIDENT, no significant misfit cell left), its margin is >= MARGIN and
@@ -37,12 +39,14 @@ from .phases import PHASES
 
 # --- thresholds (docs/diagnosis.md; set on harness seeds 1 and 2) -----------------------------
 MAX_EFFECTS = 3
-SHORTLIST = 3          # candidates refitted jointly per forward step
+SHORTLIST = 4          # candidates refitted jointly per forward step
 ADD_MIN = 0.02         # a candidate is added if it raises the held-out shrink by >= 2 % of g0
 DROP_MIN = 0.02        # a member whose share is below 2 % of g0 is dropped
 EXPLAIN_NAME = 0.5
 EXPLAIN_CONFIDENT = 0.85
 MARGIN = 2.0
+SWAP_GAIN = 0.1        # a swap set with 10 % less misfit than the set replaces it
+SWAP_ROUNDS = 2        # at most twice
 RESIDUAL_Z = 2.5
 SIGNIFICANT_MIN = 2e-3
 
@@ -200,25 +204,43 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None) ->
         if len(best.members) == 2:
             best_pair_sets[tuple(sorted(best.labels))] = best
         S = best
-    # --- backward pass -----------------------------------------------------------------
-    backward = []
+    # --- backward pass, runner-ups, and swaps that do better ------------------------------
+    backward, exchanges = [], []
     singles_by = {r.labels[0]: r for r in ranked}
+    for _round in range(1 + SWAP_ROUNDS):
+        S, shares = _backward(S, singles_by, best_pair_sets, run, g0, show, backward)
+        swaps = _swaps(S, alternatives, ranked, run, g0, show)
+        # a greedy step can pick an effect that mimics part of two true ones: a swap set whose
+        # misfit is clearly smaller (by SWAP_GAIN) replaces the set, and the pass is repeated
+        better = [(w.rank_key(), i, w) for i, w in enumerate(swaps) if w is not None
+                  and margin_of(S, w) < 1.0 - SWAP_GAIN]
+        if not better or _round == SWAP_ROUNDS:
+            break
+        _, i, w = min(better)
+        old, new = S.labels[i], w.labels[-1]
+        exchanges.append({"replaced": old, "by": new, "set": w.labels,
+                          "misfit_ratio": margin_of(S, w)})
+        alternatives[new] = [S] + list(alternatives.get(old, ranked))
+        if len(w.members) == 2:
+            best_pair_sets[tuple(sorted(w.labels))] = w
+        S = w
+    return {"set": S, "shares": shares, "steps": trace, "backward": backward, "swaps": swaps,
+            "exchanges": exchanges, "stop": stop, "ranked": ranked}
+
+
+def _backward(S, singles_by, pairs, run, g0, show, log):
+    """Drop members whose share is below DROP_MIN (the smallest first); (set, shares)."""
     while True:
         if len(S.members) < 2:
-            shares = [S.m["shrink"]]      # drop-one of a single member: the nominal model
-            break
-        drops = _drop_one(S, singles_by, best_pair_sets, run, g0, show)
+            return S, [S.m["shrink"]]     # drop-one of a single member: the nominal model
+        drops = _drop_one(S, singles_by, pairs, run, g0, show)
         shares = [S.m["shrink"] - d.m["shrink"] for d in drops]
         i = min(range(len(shares)), key=lambda k: shares[k])
-        backward.append({"set": S.labels, "shares": dict(zip(S.labels, shares)),
-                         "dropped": S.labels[i] if shares[i] < DROP_MIN else None})
+        log.append({"set": S.labels, "shares": dict(zip(S.labels, shares)),
+                    "dropped": S.labels[i] if shares[i] < DROP_MIN else None})
         if shares[i] >= DROP_MIN:
-            break
+            return S, shares
         S = drops[i]
-    # --- runner-ups: swap each member for the best alternative of its step -----------------
-    swaps = _swaps(S, alternatives, ranked, run, g0, show)
-    return {"set": S, "shares": shares, "steps": trace, "backward": backward, "swaps": swaps,
-            "stop": stop, "ranked": ranked}
 
 
 def _screened_as_set(c: dict, S: SetEval, g0: float) -> SetEval:

@@ -1,7 +1,10 @@
-"""Speed of the gap diagnosis: `hiflpc diagnose` on a 16-cycle run against the whole library,
-timed as a whole process (start-up, CSV reading, every candidate fitted, JSON written), after a
-warm-up that fills numba's on-disk cache. `make bench` calls `run()`; the target is 2 minutes on
-this 2-core machine.
+"""Speed of the gap diagnosis: `hiflpc diagnose` on a 16-cycle run against the whole library
+with the whole selection (forward steps, joint refits, backward pass, runner-up sets), timed as
+a whole process (start-up, CSV reading, the local Dask cluster, JSON written), after a warm-up
+that fills numba's on-disk cache. Two runs: the issue's example (a 1.5 ms ignition delay plus a
+0.4 ms compression sensor lag: two forward steps) and an out-of-library run (an intake check
+valve at 6 % of its area: the selection goes to its three effects, the longest it runs).
+`make bench` calls `run()`; the target is 2 minutes each on this 2-core machine.
 
     python -m hiflpc_ros.tools.bench_diagnosis
 """
@@ -20,16 +23,22 @@ def _hiflpc() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "hiflpc_ros.cli"]
 
 
+CASES = {
+    "two effects (ignition delay 1.5 ms + compression sensor lag 0.4 ms)": (
+        [("ignition_delay", None, {"delay_s": 1.5e-3}),
+         ("sensor_lag", "compression", {"tau_s": 4e-4})], {}),
+    "out of library (intake check valve at 6 % of its area)": (
+        [], {"valves.int_area_m2": 0.06 * 2.801e-5}),
+}
+
+
 def run(cycles: int = 16, target_s: float = 120.0) -> dict:
     from ..core.config import load_config
     from ..diagnosis import effects as fx
     from ..diagnosis import synth
     cfg = load_config()
+    out_all = {}
     with tempfile.TemporaryDirectory() as d:
-        csv = Path(d) / "run.csv"
-        e = fx.get_effect("residual_piston_motion")
-        synth.make_run(csv, cycles=cycles, effects=[fx.ActiveEffect(e, {"flow_m3_s": 3e-4})],
-                       cfg=cfg, seed=7)
         out = Path(d) / "out.json"
         # warm-up: a short run fills numba's cache for the diagnosis' compiled helpers
         short = Path(d) / "short.csv"
@@ -37,19 +46,27 @@ def run(cycles: int = 16, target_s: float = 120.0) -> dict:
         subprocess.run(_hiflpc() + ["diagnose", str(short), "--json", str(out), "--quiet",
                                     "--effects", "sensor_offset_jump,sensor_lag,sensor_dead_volume"],
                        check=True, stdout=subprocess.DEVNULL)
-        t0 = time.perf_counter()
-        subprocess.run(_hiflpc() + ["diagnose", str(csv), "--json", str(out), "--quiet"],
-                       check=True, stdout=subprocess.DEVNULL)
-        wall = time.perf_counter() - t0
-        res = json.loads(out.read_text())
-    n = len(res["candidates"])
-    line = (f"diagnose: hiflpc diagnose on a {cycles}-cycle run against the whole library "
-            f"({n} candidates): {wall:.1f} s wall (whole process; target {target_s:.0f} s), "
-            f"in-process {res['runtime_s']:.1f} s; verdict {res['verdict']['effect']}")
-    print(line)
-    return {"cycles": cycles, "candidates": n, "process_wall_s": wall,
-            "in_process_s": res["runtime_s"], "target_s": target_s,
-            "verdict": res["verdict"]["effect"]}
+        for name, (effects, overrides) in CASES.items():
+            csv = Path(d) / "run.csv"
+            act = [fx.ActiveEffect(fx.get_effect(e), v, s) for e, s, v in effects]
+            synth.make_run(csv, cycles=cycles, effects=act, cfg=cfg, seed=7, overrides=overrides)
+            t0 = time.perf_counter()
+            subprocess.run(_hiflpc() + ["diagnose", str(csv), "--json", str(out), "--quiet"],
+                           check=True, stdout=subprocess.DEVNULL)
+            wall = time.perf_counter() - t0
+            res = json.loads(out.read_text())
+            v = res["verdict"]
+            steps = len(res["selection"]["steps"])
+            label = " + ".join(m["label"] for m in v.get("effects", [])) or v["effect"]
+            print(f"diagnose, {name}: {wall:.1f} s wall (whole process, {len(res['candidates'])} "
+                  f"candidates, {steps} forward step(s); target {target_s:.0f} s), in-process "
+                  f"{res['runtime_s']:.1f} s; verdict {label}")
+            out_all[name] = {"cycles": cycles, "candidates": len(res["candidates"]),
+                             "forward_steps": steps, "process_wall_s": wall,
+                             "in_process_s": res["runtime_s"], "target_s": target_s,
+                             "verdict": label, "units": res["engine"].get("units"),
+                             "remote_units": res["engine"].get("remote_units")}
+    return out_all
 
 
 if __name__ == "__main__":

@@ -1,0 +1,195 @@
+"""Several effects at once: the selection's rules on scripted fits (forward steps, the stop
+rules, the backward pass, shares, swap-set runner-ups, the verdict's sentences), a real
+plant x sensor run found as a set, and the units of work giving the same numbers wherever they
+run (this process, a task rebuilt from plain data, the Dask engine)."""
+import numpy as np
+import pytest
+
+from hiflpc_ros.core.config import load_config
+from hiflpc_ros.diagnosis import effects as fx
+from hiflpc_ros.diagnosis import selection, sets, synth
+from hiflpc_ros.diagnosis.engine import Runner, _payload, diagnose, prepare, run_unit_task
+from hiflpc_ros.diagnosis.gap import GAP_SENSORS
+from hiflpc_ros.diagnosis.phases import PHASES
+
+CFG = load_config()
+PLANT = ("reservoir_leak", "friction_factor", "wall_heat_loss", "check_valve_leak")
+M = {e: (e, None) for e in PLANT}
+
+
+def after(shrink, explained=None, cells=()):
+    """A held-out gap map with gap_before 1: total = 1 - shrink; `cells` keep a significant
+    misfit."""
+    e = shrink if explained is None else explained
+    z = {s: {p: 0.0 for p in PHASES} for s in GAP_SENSORS}
+    mis = {s: dict(r) for s, r in z.items()}
+    for s, p in cells:
+        mis[s][p] = 0.1
+    return {"total": 1 - shrink, "total_misfit": 1 - e,
+            "signed_ms": {"misfit": (1 - e) ** 2, "gap": (1 - shrink) ** 2},
+            "gap": z, "misfit": mis, "floor": {s: {p: 1e-3 for p in PHASES} for s in GAP_SENSORS}}
+
+
+class Script:
+    """Canned unit results: the held-out map of each set, the screening reduction of each
+    candidate on top of each base."""
+
+    def __init__(self, sets_, screens):
+        self.sets, self.screens, self.calls = sets_, screens, []
+
+    def fits(self, members):
+        v = [{"area_m2": 1e-8} if e == "reservoir_leak" else {"x": 1.0} for e, _ in members]
+        return [{"values": list(v), "sigma": [{k: 0.1 for k in d} for d in v]} for _ in range(2)]
+
+    def single(self, e):
+        key = frozenset([e])
+        f = self.fits([M[e]])
+        return {"op": "single", "members": [list(M[e])],
+                "fits": [{"values": x["values"][0], "sigma": x["sigma"][0]} for x in f],
+                "after": self.sets[key]}
+
+    def run(self, units):
+        out = []
+        for u in units:
+            self.calls.append(u["op"])
+            if u["op"] == "screen":
+                base = frozenset(m[0] for m in u["base"])
+                e = u["member"][0]
+                out.append({"op": "screen", "members": u["base"] + [u["member"]],
+                            "values": {"x": 1.0}, "reduction": self.screens.get((base, e), 0.0)})
+            else:
+                key = frozenset(m[0] for m in u["members"])
+                out.append({"op": "joint", "members": u["members"], "fits": self.fits(u["members"]),
+                            "after": self.sets.get(key, after(0.3, cells=[("reservoir", "return")]))})
+        return out
+
+
+def _select(script, order):
+    singles = [script.single(e) for e in order]
+    return selection.select(singles, 1.0, [M[e] for e in PLANT], script.run)
+
+
+def test_forward_selection_adds_the_second_effect_and_stops_on_noise():
+    cells = [("reservoir", "return")]
+    S = Script({frozenset(["reservoir_leak"]): after(0.5, cells=cells),
+                frozenset(["friction_factor"]): after(0.4, cells=cells),
+                frozenset(["wall_heat_loss"]): after(0.1, cells=cells),
+                frozenset(["check_valve_leak"]): after(0.05, cells=cells),
+                frozenset(["reservoir_leak", "friction_factor"]): after(0.95),
+                frozenset(["reservoir_leak", "wall_heat_loss"]): after(0.55, cells=cells),
+                frozenset(["reservoir_leak", "check_valve_leak"]): after(0.52, cells=cells),
+                frozenset(["wall_heat_loss", "friction_factor"]): after(0.45, cells=cells)},
+               {(frozenset(["reservoir_leak"]), "friction_factor"): 0.9,
+                (frozenset(["reservoir_leak"]), "wall_heat_loss"): 0.1,
+                (frozenset(["reservoir_leak"]), "check_valve_leak"): 0.05})
+    sel = _select(S, ["reservoir_leak", "friction_factor", "wall_heat_loss", "check_valve_leak"])
+    assert sel["set"].labels == ["reservoir_leak", "friction_factor"]
+    assert sel["stop"].startswith("no cell of the remaining gap")
+    assert sel["shares"] == pytest.approx([0.95 - 0.4, 0.95 - 0.5])
+    v = selection.verdict(sel, 1.0, [{"sensor": "reservoir", "phase": "return", "z": 9.0}])
+    assert [m["label"] for m in v["effects"]] == ["reservoir_leak", "friction_factor"]
+    assert v["effect"] == "reservoir_leak" and v["shrink"] == pytest.approx(0.95)
+    assert all(m["confident"] for m in v["effects"]) and v["confident"]
+    # the first member's runner-up is the step's next candidate not in the set (wall heat loss)
+    assert v["effects"][0]["runner_up"] == "wall_heat_loss"
+    assert v["runner_up_set"]["effects"] in (["wall_heat_loss", "friction_factor"],
+                                             ["reservoir_leak", "wall_heat_loss"])
+
+
+def test_a_candidate_that_adds_less_than_the_threshold_is_not_added():
+    cells = [("reservoir", "return")]
+    S = Script({frozenset(["reservoir_leak"]): after(0.9, cells=cells),
+                frozenset(["friction_factor"]): after(0.3, cells=cells),
+                frozenset(["wall_heat_loss"]): after(0.2, cells=cells),
+                frozenset(["check_valve_leak"]): after(0.1, cells=cells),
+                frozenset(["reservoir_leak", "friction_factor"]): after(0.91, cells=cells),
+                frozenset(["reservoir_leak", "wall_heat_loss"]): after(0.905, cells=cells),
+                frozenset(["reservoir_leak", "check_valve_leak"]): after(0.90, cells=cells)}, {})
+    sel = _select(S, ["reservoir_leak", "friction_factor", "wall_heat_loss", "check_valve_leak"])
+    assert sel["set"].labels == ["reservoir_leak"]
+    assert "adds 0.010" in sel["stop"]
+    v = selection.verdict(sel, 1.0, [{"sensor": "reservoir", "phase": "return", "z": 9.0}])
+    assert not v["confident"] and "leaves a significant gap" in v["effects"][0]["reason"]
+
+
+def test_the_backward_pass_drops_a_member_the_later_ones_made_redundant(monkeypatch):
+    c = [("compression", "pumping")]
+    table = {frozenset(["reservoir_leak"]): after(0.6, cells=c),
+             frozenset(["friction_factor"]): after(0.55, cells=c),
+             frozenset(["wall_heat_loss"]): after(0.3, cells=c),
+             frozenset(["check_valve_leak"]): after(0.1, cells=c),
+             frozenset(["reservoir_leak", "friction_factor"]): after(0.8, cells=c),
+             frozenset(["reservoir_leak", "wall_heat_loss"]): after(0.7, cells=c),
+             frozenset(["reservoir_leak", "check_valve_leak"]): after(0.65, cells=c),
+             frozenset(["reservoir_leak", "friction_factor", "wall_heat_loss"]): after(0.95),
+             frozenset(["reservoir_leak", "friction_factor", "check_valve_leak"]): after(0.85, cells=c),
+             frozenset(["friction_factor", "wall_heat_loss"]): after(0.94),
+             frozenset(["friction_factor", "check_valve_leak"]): after(0.6, cells=c),
+             frozenset(["reservoir_leak", "check_valve_leak", "wall_heat_loss"]): after(0.7, cells=c),
+             frozenset(["wall_heat_loss", "check_valve_leak"]): after(0.35, cells=c),
+             frozenset(["reservoir_leak", "wall_heat_loss", "check_valve_leak"]): after(0.7, cells=c)}
+    scr = {(frozenset(["reservoir_leak"]), "friction_factor"): 0.5,
+           (frozenset(["reservoir_leak", "friction_factor"]), "wall_heat_loss"): 0.6}
+    order = ["reservoir_leak", "friction_factor", "wall_heat_loss", "check_valve_leak"]
+    sel = _select(Script(table, scr), order)
+    assert sel["set"].labels == ["friction_factor", "wall_heat_loss"]     # reservoir_leak dropped
+    assert sel["backward"][0]["dropped"] == "reservoir_leak"
+    assert sel["backward"][0]["shares"]["reservoir_leak"] == pytest.approx(0.01)
+    monkeypatch.setattr(selection, "DROP_MIN", -1.0)                       # switched off
+    sel = _select(Script(table, scr), order)
+    assert len(sel["set"].labels) == 3
+    monkeypatch.setattr(selection, "MAX_EFFECTS", 2)                       # and at most 2
+    sel = _select(Script(table, scr), order)
+    assert len(sel["set"].labels) == 2 and sel["stop"] == "at most 2 effects"
+
+
+def test_unexplained_beside_a_high_shrink_says_why():
+    c = [("reservoir", "pumping")]
+    S = Script({frozenset([e]): after(0.9 if e == "reservoir_leak" else 0.1, explained=0.3,
+                                      cells=c) for e in PLANT}, {})
+    sel = _select(S, list(PLANT))
+    v = selection.verdict(sel, 1.0, [{"sensor": "reservoir", "phase": "pumping", "z": 2.7}])
+    assert v["effect"] == "unexplained" and v["shrink"] == pytest.approx(0.9)
+    assert "does not mean it closes the gap" in v["reason"] and "z = 2.7" in v["reason"]
+
+
+@pytest.fixture(scope="module")
+def pair_run():
+    leak, gain = fx.get_effect("reservoir_leak"), fx.get_effect("sensor_gain")
+    block = synth.simulate_run(8, [fx.ActiveEffect(leak, {"area_m2": 1e-7}),
+                                   fx.ActiveEffect(gain, {"gain": 1.06, "offset_pa": 3000.0},
+                                                   "compression")], CFG, seed=21)
+    return synth.as_run(block)
+
+
+def test_a_plant_and_a_sensor_effect_are_found_together(pair_run):
+    res = diagnose(pair_run, CFG, ["reservoir_leak", "sensor_gain", "friction_factor"],
+                   progress=False)
+    v = res["verdict"]
+    assert sorted(m["label"] for m in v["effects"]) == ["reservoir_leak", "sensor_gain:compression"]
+    assert v["confident"] and v["shrink"] > 0.75 and not v["remaining_where"]   # 0.85 here
+    # one effect alone closes much less (the set is needed)
+    assert res["candidates"][0]["shrink"] < 0.7                                 # 0.61 here
+    by = {m["label"]: m for m in v["effects"]}
+    assert by["reservoir_leak"]["params"]["area_m2"] == pytest.approx(1e-7, rel=0.05)
+    assert by["sensor_gain:compression"]["params"]["gain"] == pytest.approx(1.06, abs=0.005)
+    assert by["sensor_gain:compression"]["uncertainty"]["offset_pa"] > 1.0     # not collapsed
+    for m in v["effects"]:
+        assert m["share"] > 0.15 and m["confident"]                  # 0.81 and 0.24 here
+    assert {"effects", "shrink", "remaining_where", "runner_up_set"} <= set(v)
+
+
+def test_units_of_work_give_the_same_numbers_wherever_they_run(pair_run):
+    ctx = prepare(pair_run, CFG)
+    units = [{"op": "single", "member": ["reservoir_leak", None]},
+             {"op": "joint", "members": [["reservoir_leak", None], ["sensor_gain", "compression"]],
+              "start": [[{"area_m2": 9e-8}, {"gain": 1.05, "offset_pa": 0.0}]] * 2}]
+    here = [sets.run_unit(ctx, u) for u in units]
+    task = _payload(pair_run, ctx.cfg)
+    rebuilt = [run_unit_task(dict(u, **task)) for u in units]   # what a worker runs
+    strip = lambda r: {k: v for k, v in r.items() if k != "wall_s"}
+    assert [strip(r) for r in here] == [strip(r) for r in rebuilt]
+    with Runner(ctx, pair_run, ctx.cfg, workers=2) as runner:    # on the Dask engine
+        far = runner.run(units)
+    assert runner.stats["remote_units"] == 2
+    assert [strip(r) for r in far] == [strip(r) for r in here]
