@@ -131,8 +131,10 @@ def test_commands_are_validated():
 def test_every_parameter_has_a_source_and_a_range():
     cfg = load_config()
     dimensionless = {"cd", "zeta", "restitution", "friction_factor", "stiffness_scale", "c_hr",
-                     "gamma_propane", "afr_stoich", "rtol", "laminar_ratio"}
+                     "gamma_propane", "afr_stoich", "rtol", "laminar_ratio",
+                     *(f"{s}_gain" for s in ("combustion", "compression", "reservoir", "buffer"))}
     units = ("_pa", "_k", "_m", "_m2", "_m3", "_s", "_kg", "_hz", "_j_kg", "_j_kg_k", "_kg_m3",
+             "_per_ml",
              "_kg_m4", "_n_per_m", "_w_per_k", "_m3_s", "_pa_s_m3", "_rad_s", "_1_s",
              "_kpa_mm12", "_kpa_mm9", "_kpa_mm6", "_kpa_mm3")
     for key, spec in cfg.specs.items():
