@@ -96,14 +96,15 @@ def test_recorder_disk_full_closes_the_bag_and_reports_error(ros_env, tmp_path, 
         g.nodes.append(rec)
         g.start("controller", {"wait_for_subscribers": 2})
         plant = g.start("plant", {"mode": "realtime", "end_s": 60.0, "wait_for_subscribers": 2})
-        assert lis.spin_until(lambda: any(s["level"] == 2 for s in seen), 60), \
+        assert lis.spin_until(lambda: any(s["level"] == 2 and s["name"].endswith("recorder: bag")
+                                          for s in seen), 60), \
             (seen, g.logs())
         assert rec.wait(30) == 1, rec.log()
         plant.stop(signal.SIGINT, 20)
         log = rec.log()
     lis.close()
-    err = next(s for s in seen if s["level"] == 2)
-    assert err["name"].endswith("recorder: bag")
+    # the recorder's own status (plant and controller publish on /diagnostics too)
+    err = next(s for s in seen if s["level"] == 2 and s["name"].endswith("recorder: bag"))
     assert "file size limit" in err["message"] and str(bag) in err["message"]
     assert "Traceback" not in log and "file size limit" in log and str(bag) in log
     cols = bag_samples(bag)                       # closed and readable: metadata.yaml, summary
