@@ -34,6 +34,7 @@ import numpy as np
 
 from ..core.channels import C, COMMAND_NAMES, N_COMMANDS, O, SAMPLE_DT_S, SENSOR_INDEX
 from ..core.config import Config, load_config
+from ..core.controller import BufferRegulator
 from ..core.model import Simulator
 from .data import from_arrays
 from .gap import GAP_SENSORS, GapModel, cycle_figures
@@ -87,7 +88,7 @@ def _verdict_job(t_s, measured, commands, cfg, effect_ids):
 class MonitorCore:
     def __init__(self, cfg: Config | None = None, window_cycles: int = 8,
                  verdict_every_cycles: int = 8, verdict: bool = True, effect_ids=None,
-                 cfg_overrides: dict | None = None, log=print):
+                 cfg_overrides: dict | None = None, log=print, regulate_buffer: bool = False):
         if window_cycles < 2:
             raise ValueError("window_cycles must be at least 2")
         self.cfg_overrides = dict(cfg_overrides or {})
@@ -97,6 +98,9 @@ class MonitorCore:
         self.effect_ids = effect_ids
         self.log = log
         self.period = max(1, round(self.cfg["controller.period_s"] / SAMPLE_DT_S))
+        # no buffer valve channel in the input (InferredLevels): the controller's regulator on
+        # the model's own buffer sensor, decided at each period as the RTW controller does
+        self.regulate_buffer = bool(regulate_buffer)
         from .engine import cfg_crack
         self.crack = cfg_crack(self.cfg)
         self.pool = ProcessPoolExecutor(max_workers=1) if verdict and verdict_every_cycles > 0 else None
@@ -128,6 +132,11 @@ class MonitorCore:
     @property
     def n(self) -> int:
         return self._meas.n
+
+    @property
+    def lag_samples(self) -> int:
+        """Samples of data the model has not reached yet."""
+        return 0 if self.sim is None else self.n - self._model.n
 
     meas = property(lambda self: self._meas.v)
     cmds = property(lambda self: self._cmds.v)
@@ -218,16 +227,35 @@ class MonitorCore:
                                     self.cmds[:INIT_SAMPLES]), self.cfg)
             self.sim = Simulator(rp.cfg, seed=0, p_res0=rp.p_res0)
             self.replay_info = rp.describe()
+            self._reg = BufferRegulator(self.cfg["controller.buf_on_pa"],
+                                        self.cfg["controller.buf_off_pa"]) \
+                if self.regulate_buffer else None
+            self._last_buf = None
+            self._held = []
         a, b = self.pushed, self.n
-        for k, ch, v in self._events(a, b):
-            self.sim.push(k + self.base, ch, v)
+        events = self._held + [(k + self.base, ch, v) for k, ch, v in self._events(a, b)]
+        self._held = []
         self.pushed = b
         target = ((b + self.base) // self.period) * self.period
-        m = target - self.sim.next_sample
-        if m > 0:
-            blk = self.sim.advance(m)
+        if self._reg is None:
+            for e in events:
+                self.sim.push(*e)
+            events = []
+        while self.sim.next_sample < target:
+            k = self.sim.next_sample
+            end = target if self._reg is None else min(target, (k // self.period + 1) * self.period)
+            if self._reg is not None:
+                if self._last_buf is not None and k % self.period == 0:
+                    v = self._reg.decide(self._last_buf)
+                    if v is not None:
+                        self.sim.push(k, "buf_valve", v)
+                while events and events[0][0] < end:
+                    self.sim.push(*events.pop(0))
+            blk = self.sim.advance(end - k)
+            self._last_buf = float(blk.measured[-1, SENSOR_INDEX["buffer"]])
             self._model.append(np.column_stack([blk.true[:, O["x_check_m"]],
                                                 blk.measured[:, _GAP_IDX]]))
+        self._held = events              # beyond the last whole period: after its decision
 
     def _events(self, a: int, b: int) -> list[tuple[int, str, float]]:
         ev = []
