@@ -51,7 +51,13 @@ def test_other_rates_are_resampled_without_aliasing(clean, tmp_path):
         err = np.sqrt(np.mean((run.measured[200:-200, :3] - ref[200:-200]) ** 2, axis=0))
         assert np.all(err < [400.0, 60.0, 2.0]), (rate, err)        # Pa; measured 130 / 2 / 0.03
         d = np.abs(run.commands[:, :4] - clean.commands[:run.n, :4]).sum(axis=0)
-        assert np.all(d <= 2 * 6), (rate, d)     # every edge within one 10 kHz sample
+        if rate < 10000.0:
+            # between two 5 kHz samples an edge could be either of two grid samples: the
+            # configured schedule places every one of them exactly (daq.snap_to_schedule)
+            assert np.all(d == 0), (rate, d)
+            assert run.meta["timing"]["edges"].startswith("on the 10 kHz grid")
+        else:
+            assert np.all(d <= 2 * 6), (rate, d)     # every edge within one 10 kHz sample
     # a 7 kHz tone in a 20 kHz record must not fold into the 10 kHz grid's band (naive
     # decimation would alias it to 3 kHz at full amplitude)
     t = np.arange(40001) / 20000.0
@@ -63,6 +69,22 @@ def test_other_rates_are_resampled_without_aliasing(clean, tmp_path):
     assert np.abs(y).max() < 100.0, np.abs(y).max()
 
 
+def test_cycle_starts_from_both_injectors_are_one_a_cycle(clean):
+    """Both injectors recorded (they open at different times of the cycle): one start per cycle,
+    at the configured offset of the one that opens first; spark and exhaust filled in from
+    them land where the plant put them."""
+    from hiflpc_ros.core.channels import C
+    have = {c: clean.commands[:, C[c]] for c in ("fuel_inj", "air_inj")}
+    starts = daq.cycle_starts_from(have, clean.n, CFG)
+    inj = clean.commands[:, C["fuel_inj"]] > 0
+    true = list(np.flatnonzero(inj[1:] & ~inj[:-1]) + 1)
+    if inj[0]:
+        true = [0] + true
+    assert starts == true
+    cmds = daq.commands_from(starts, clean.n, CFG, have)
+    np.testing.assert_array_equal(cmds[:, :4], clean.commands[:, :4])
+
+
 def test_missing_commands_are_inferred_and_an_ignition_delay_reported(clean, tmp_path):
     noisy = synth.simulate_run(6, [fx.ActiveEffect(fx.get_effect("ignition_delay"),
                                                    {"delay_s": 2e-3})], CFG, seed=3)
@@ -70,7 +92,7 @@ def test_missing_commands_are_inferred_and_an_ignition_delay_reported(clean, tmp
     tm = run.meta["timing"]
     assert tm["timing"] == "inferred" and tm["phase_from"] != "combustion: spark rise"
     d = np.abs(run.commands[:, :4] - noisy.commands[:run.n, :4]).sum(axis=0)
-    assert np.all(d <= 2 * 6), d            # within a sample of the true schedule
+    assert np.all(d == 0), d                # the true schedule, to the sample
     assert tm["spark_rise_offset_ms"] == pytest.approx(2.0, abs=0.15)
     assert tm["spark_rise_spread_ms"] < 0.2
 

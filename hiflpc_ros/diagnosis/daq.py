@@ -32,8 +32,12 @@ Decisions (docs/diagnosis.md, "Any DAQ's format"):
   trace are then filtered alike by the same zero-phase FIR at 40 % of the lower of the two rates
   (BandLimit), so model and data are compared in the band both can hold. No decimation by
   dropping samples anywhere. A 10 kHz run is used as it is.
-- Command edges: the first sample at the new level (at 10 kHz and above); below 10 kHz the
-  midpoint between the last sample before and the first after (the edge is somewhere between).
+- Command edges: the first sample at the new level (at 10 kHz and above). Below 10 kHz an
+  edge lies somewhere between the last sample before and the first after it (two or more grid
+  samples): if the configured schedule (`controller.*`) at some cycle start reproduces every
+  recorded level of every cycle at the DAQ's sample times, the recorded channels are taken
+  from that schedule at those starts (snap_to_schedule; the run's meta says so); otherwise
+  each edge is put at the midpoint between the two samples.
 - Missing command channels: the timing comes from `controller.*` (core.controller.CycleTiming);
   the cycles are found in the combustion pressure (infer_cycle_starts). Missing channels of a
   partial set are filled in from the recorded ones and the configured timing.
@@ -380,15 +384,46 @@ def _zero_phase(x: np.ndarray, taps: np.ndarray) -> np.ndarray:
 
 
 class BandLimit:
-    """The common band of a resampled run: a zero-phase FIR at 10 kHz (daq docstring), applied
-    to the data once and to every model trace the diagnosis compares with it."""
+    """The common band of a resampled run (daq docstring): `filter` is the zero-phase FIR at
+    10 kHz the data went through once; calling it on a model trace gives the model what the
+    data went through. Below 10 kHz that is the DAQ's own sampling too: the trace is taken at
+    the DAQ's sample times (`t_first_s`: the time of the trace's first row; the spec's
+    `daq_t0_s` and `data_rate_hz` place the DAQ's samples), put back on the grid by the same
+    cubic spline, then filtered. A DAQ without an anti-alias filter folds what lies above its
+    Nyquist frequency into the band alike in data and model, so it does not show as a gap."""
 
-    def __init__(self, spec: dict):
+    def __init__(self, spec: dict, t_first_s: float | None = None):
         self.spec = dict(spec)
         self.taps = _fir(spec["cutoff_hz"], SAMPLE_RATE_HZ, spec["transition_hz"])
+        fs = float(spec.get("data_rate_hz", SAMPLE_RATE_HZ))
+        self._resample = None
+        if fs < SAMPLE_RATE_HZ and t_first_s is not None and "daq_t0_s" in spec:
+            # the DAQ's sample times as positions on the trace's grid (rows)
+            off = ((float(t_first_s) - float(spec["daq_t0_s"])) * fs) % 1.0
+            self._resample = (fs, (1.0 - off) % 1.0 / fs / SAMPLE_DT_S)
+
+    def filter(self, x: np.ndarray) -> np.ndarray:
+        return _zero_phase(np.asarray(x, float), self.taps)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        return _zero_phase(np.asarray(x, float), self.taps)
+        x = np.asarray(x, float)
+        if self._resample is not None:
+            x = self._daq_sampled(x)
+        return self.filter(x)
+
+    def _daq_sampled(self, x: np.ndarray) -> np.ndarray:
+        from scipy.interpolate import CubicSpline
+        fs, first = self._resample
+        n = x.shape[0]
+        step = SAMPLE_RATE_HZ / fs
+        u = first + np.arange(int(np.floor((n - 1 - first) / step)) + 1) * step
+        if u.size < 4:
+            return x
+        grid = np.arange(n, dtype=float)
+        whole = np.allclose(u, np.rint(u), atol=1e-9)
+        xs = x[np.rint(u).astype(np.int64)] if whole else CubicSpline(grid, x, axis=0)(u)
+        y = CubicSpline(u, xs, axis=0)(grid)
+        return y
 
 
 def band_spec(rate_hz: float) -> dict:
@@ -406,6 +441,7 @@ def to_grid(rec: Recording) -> tuple[np.ndarray, dict, dict, dict | None]:
     n_grid = int(math.floor((rec.t_s[-1] - t0) * SAMPLE_RATE_HZ + 1e-9)) + 1
     tg = t0 + np.arange(n_grid) * SAMPLE_DT_S
     spec = band_spec(fs)
+    spec["daq_t0_s"] = t0
     band = BandLimit(spec)
     pres = {}
     aa = _fir(ANTI_ALIAS_HZ, fs, 0.1 * ANTI_ALIAS_HZ) if fs > SAMPLE_RATE_HZ else None
@@ -413,7 +449,7 @@ def to_grid(rec: Recording) -> tuple[np.ndarray, dict, dict, dict | None]:
         if aa is not None:
             x = _zero_phase(x, aa)
         y = CubicSpline(rec.t_s, x)(tg)
-        pres[s] = band(y)
+        pres[s] = band.filter(y)
     cmds = {}
     for c, lv in rec.commands.items():
         g = np.zeros(n_grid)
@@ -470,7 +506,8 @@ def _rises(comb: np.ndarray, p_atm: float, period: int) -> np.ndarray:
     return np.array(out)
 
 
-def _align(d: np.ndarray, tpl: np.ndarray, a: int, b: int, reach: int) -> float:
+def _align(d: np.ndarray, tpl: np.ndarray, a: int, b: int, reach: int,
+           whole: bool = False) -> float:
     """The shift (samples, sub-sample) that best aligns the data trace d with the template over
     the template's samples [a, b): min over s of |d(a+s : b+s) - (alpha tpl + beta)|^2."""
     seg = tpl[a:b]
@@ -489,7 +526,7 @@ def _align(d: np.ndarray, tpl: np.ndarray, a: int, b: int, reach: int) -> float:
     costs = np.array(costs)
     j = int(np.argmin(costs))
     s = float(j - reach)
-    if 0 < j < len(costs) - 1 and np.all(np.isfinite(costs[j - 1:j + 2])):
+    if not whole and 0 < j < len(costs) - 1 and np.all(np.isfinite(costs[j - 1:j + 2])):
         c0, c1, c2 = costs[j - 1:j + 2]
         den = c0 - 2 * c1 + c2
         if den > 0:
@@ -498,7 +535,8 @@ def _align(d: np.ndarray, tpl: np.ndarray, a: int, b: int, reach: int) -> float:
 
 
 def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg: Config,
-                       buf: np.ndarray | None = None) -> tuple[list[int], dict]:
+                       buf: np.ndarray | None = None,
+                       band: "BandLimit | None" = None) -> tuple[list[int], dict]:
     """Cycle starts (samples of the 10 kHz grid) of a run without command channels, and a report.
 
     1. The nominal model's cycle (a template) gives where its combustion pressure crosses
@@ -512,11 +550,17 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
        combustion pressure's injection rise and the exhaust's blow-down, and the reservoir's
        dip while the air injector draws on it. The feature the model reproduces best (the least misfit after the
        shift, relative to the mean cycle's own noise) fixes the phase; twice, the second time
-       from the corrected starts. An unmodelled effect changes the shape of the features it
+       from the corrected starts. At the configured period the starts are whole grid samples
+       (the controller's), so the shift is the best whole one: a sub-sample estimate rounded
+       was one sample early in most cycles of a 5 kHz record, whose features the resampling
+       smooths asymmetrically; at the data's own period, the sub-sample one. An unmodelled effect changes the shape of the features it
        moves (a lag smooths them, offset steps jump, residual motion reshapes the injection), so
        the timing comes from a feature it leaves alone; an ignition delay moves only the
        features tied to the combustion (the spark's rise, the compression pressure's pump and
        return strokes: reported, not used).
+    `band`: a run resampled from another rate (to_grid) is compared with the model through the
+    same band limit as the diagnosis uses (a sharp feature smoothed in the data alone would
+    bias the alignment: measured 0.1 ms at 5 kHz).
     The report gives how well the inferred sparks line up with the combustion pressure rises
     (their mean offset from the model's rise at the inferred timing, and the spread), and every
     feature's shift and misfit."""
@@ -581,10 +625,12 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
             raise DataError("fewer than two complete cycles in the run to infer the timing from")
         cmds = commands_from(ks, n, cfg, {})
         model = Replay(RunData("<timing>", np.arange(n) * SAMPLE_DT_S, measured, cmds), cfg).simulate()
-        shifts, chi = {}, {}
+        mmeas = model.measured if band is None else np.column_stack(
+            [band(model.measured[:, :3]), model.measured[:, 3:]])
+        shifts, chi, noises = {}, {}, {}
         for f, (col, (a, b)) in windows.items():
             d = np.array([measured[s:s + P, col] for s in full])
-            mcyc = pad(np.mean([model.measured[s:s + P, col] for s in full], axis=0))
+            mcyc = pad(np.mean([mmeas[s:s + P, col] for s in full], axis=0))
             # the mean cycle's random part in the window, each cycle's own level removed (the
             # reservoir climbs from cycle to cycle)
             dw = d[:, a - reach:b - reach]
@@ -592,15 +638,29 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
             noise = float(np.sum(np.var(dw, axis=0, ddof=1))) / len(full)
             shifts[f], ssr = _align(pad(d.mean(axis=0)), mcyc, a, b, reach)
             chi[f] = ssr / max(noise, 1e-300)
+            noises[f] = max(noise, 1e-300)
         best = min(tied, key=lambda f: (chi[f], f))
         delta = shifts[best]
         starts = starts + delta
         total += delta
         if abs(delta) < 0.3:
             break
+    if period == float(P):
+        # the controller's starts are whole grid samples: of the rounded starts and their
+        # neighbours one sample either way, the one whose replay fits the features the
+        # commands fix best together (the sum of their misfits relative to their noise;
+        # replayed, not shifted: a record below 10 kHz shifted by an odd number of grid
+        # samples compares interpolated with sampled values, which biased the sub-sample
+        # estimate by about half a sample at 5 kHz)
+        base = sorted({max(0, int(round(s))) for s in starts if s >= -5})
+        fits = {o: _feature_fit(base, o, {f: windows[f] for f in tied}, noises, measured, n,
+                                P, reach, cfg, band) for o in (0, -1, 1)}
+        o = min(fits, key=lambda x: (fits[x][0], abs(x)))
+        starts = np.array(base, float) + o
+        mmeas = fits[o][1]
     out = sorted({max(0, int(round(s))) for s in starts if s >= -5})
     # the data's combustion pressure rises against the model's at the inferred timing
-    m_rises = _rises(model.measured[:, 0], p_atm, P)
+    m_rises = _rises(mmeas[:, 0], p_atm, P)
     jitter = np.array([r - m_rises[int(np.argmin(np.abs(m_rises - r)))] for r in rises]) \
         if m_rises.size else np.zeros(1)
     jitter = jitter[np.abs(jitter) < 0.25 * P] * SAMPLE_DT_S
@@ -620,6 +680,29 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
     return out, report
 
 
+def _feature_fit(base, o, windows, noises, measured, n, P, reach, cfg, band):
+    """(sum over the features of the residual sum of squares / noise, band-limited model
+    sensors) of the nominal replay with the cycle starts `base` moved by `o` samples, on each
+    feature's window of the mean cycle (free scale and offset, as _align)."""
+    from .replay import Replay
+    ks = [k + o for k in base if k + o >= 0]
+    full = [s for s in ks if s + P <= n]
+    cmds = commands_from(ks, n, cfg, {})
+    model = Replay(RunData("<timing>", np.arange(n) * SAMPLE_DT_S, measured, cmds), cfg).simulate()
+    mm = model.measured if band is None else np.column_stack(
+        [band(model.measured[:, :3]), model.measured[:, 3:]])
+    total = 0.0
+    for f, (col, (a, b)) in windows.items():
+        a, b = a - reach, b - reach
+        d = np.mean([measured[s + a:s + b, col] for s in full], axis=0)
+        m = np.mean([mm[s + a:s + b, col] for s in full], axis=0)
+        A = np.column_stack([m, np.ones_like(m)])
+        coef, *_ = np.linalg.lstsq(A, d, rcond=None)
+        r = d - A @ coef
+        total += float(r @ r) / noises[f]
+    return total, mm
+
+
 def commands_from(starts: list[int], n: int, cfg: Config, have: dict) -> np.ndarray:
     """The four logged command channels (n, N_COMMANDS): the recorded ones as they are, the
     others from the configured timing of each cycle start."""
@@ -637,10 +720,52 @@ def commands_from(starts: list[int], n: int, cfg: Config, have: dict) -> np.ndar
     return cmds
 
 
+def snap_to_schedule(rec: Recording, tg: np.ndarray, starts: list[int], cfg: Config,
+                     reach: int = 3) -> list[int] | None:
+    """Cycle starts on the 10 kHz grid at which the configured schedule reproduces every
+    recorded command level at the DAQ's own sample times (a DAQ below 10 kHz sees an edge only
+    between two of its samples); None if some cycle has no such start. Each start is searched
+    within `reach` grid samples of its estimate from the midpoint edges; of several consistent
+    ones the nearest to the estimate is taken."""
+    from ..core.controller import CycleTiming
+    tm = CycleTiming.from_config(cfg)
+    t0 = float(tg[0])
+    g = np.rint((rec.t_s - t0) / SAMPLE_DT_S).astype(np.int64)   # DAQ samples on the grid
+    chans = [c for c in LOGGED_COMMANDS if c in rec.commands]
+    rec_lv = {c: rec.commands[c] > 0.5 for c in chans}
+    out = []
+    bounds = list(starts[1:]) + [None]
+    for s0, s_next in zip(starts, bounds):
+        hi = s0 + tm.period if s_next is None else min(s_next, s0 + tm.period)
+        sel = np.flatnonzero((g >= max(s0, 0)) & (g < hi))
+        if sel.size == 0:
+            out.append(s0)
+            continue
+        best = None
+        for d in sorted(range(-reach, reach + 1), key=abs):
+            s = s0 + d
+            ok = True
+            for c in chans:
+                lv = np.zeros(sel.size, bool)
+                for k, ch, v in tm.events(s):
+                    if ch == c:
+                        lv[g[sel] >= k] = v > 0.5
+                if np.any(lv != rec_lv[c][sel]):
+                    ok = False
+                    break
+            if ok:
+                best = s
+                break
+        if best is None:
+            return None
+        out.append(best)
+    return out
+
+
 def cycle_starts_from(have: dict, n: int, cfg: Config) -> list[int] | None:
-    """Cycle starts from the recorded channels: the injector openings (the earlier of the
-    recorded injectors), else the sparks, else the exhaust openings, less their configured time
-    from the cycle start (None: no channel to take them from)."""
+    """Cycle starts from the recorded channels: the openings of the injector that opens first
+    in the configured cycle (of those recorded), else the sparks, else the exhaust openings,
+    less their configured time from the cycle start (None: no channel to take them from)."""
     from ..core.controller import CycleTiming
     tm = CycleTiming.from_config(cfg)
     offsets = {"fuel_inj": tm.fuel_on, "air_inj": tm.air_on, "spark": tm.spark_on,
@@ -649,15 +774,13 @@ def cycle_starts_from(have: dict, n: int, cfg: Config) -> list[int] | None:
         chans = [c for c in group if c in have]
         if not chans:
             continue
-        on = np.zeros(n, bool)
-        for c in chans:
-            on |= have[c] > 0
+        c = min(chans, key=lambda x: (offsets[x], x))
+        on = have[c] > 0
         up = np.flatnonzero(on[1:] & ~on[:-1]) + 1
         if on[0]:
             up = np.concatenate([[0], up])
         if up.size:
-            off = min(offsets[c] for c in chans)
-            return [int(u) - off for u in up]
+            return [int(u) - offsets[c] for u in up]
     return None
 
 
@@ -676,11 +799,21 @@ def to_run(rec: Recording, cfg: Config, fmt: str, extra_meta: dict | None = None
     starts = cycle_starts_from(have, n, cfg)
     if starts is None:
         starts, report = infer_cycle_starts(pres["combustion"], pres["compression"],
-                                            pres["reservoir"], cfg, pres.get("buffer"))
+                                            pres["reservoir"], cfg, pres.get("buffer"),
+                                            BandLimit(spec, float(tg[0])) if spec else None)
         meta["timing"] = report
     else:
         meta["timing"] = {"timing": "recorded" if len(have) == len(LOGGED_COMMANDS) else
                           f"recorded ({', '.join(sorted(have))}), the rest from controller.*"}
+    if have and rec.rate_hz < SAMPLE_RATE_HZ and meta["timing"]["timing"].startswith("recorded"):
+        snapped = snap_to_schedule(rec, tg, starts, cfg)
+        if snapped is not None:
+            starts, have = snapped, {}
+            meta["timing"]["edges"] = ("on the 10 kHz grid by the configured schedule (every "
+                                       "recorded level reproduced at the DAQ's sample times)")
+        else:
+            meta["timing"]["edges"] = ("midway between the DAQ samples around each edge (the "
+                                       "configured schedule does not reproduce them)")
     cmds = commands_from(starts, n, cfg, have)
     measured = np.zeros((n, len(SENSOR_NAMES)))
     for s in SENSOR_NAMES:

@@ -259,7 +259,7 @@ def _band_limited(ctx: Context, run: RunData) -> Context:
     spec = run.meta.get("band")
     if spec:
         from .daq import BandLimit
-        ctx.band = BandLimit(spec)
+        ctx.band = BandLimit(spec, float(run.t_s[0]))
         ctx._raw = ctx.nominal_cols
         ctx.nominal_cols = ctx.band(ctx.nominal_cols)
     return ctx

@@ -581,6 +581,8 @@ def read_raw(path: str | os.PathLike, topics: Sequence[str] | None = None
     reader = open_reader(path)
     try:
         conns = [c for c in reader.connections if topics is None or c.topic in topics]
+        if not conns:       # (rosbags reads every connection when given none)
+            return
         try:
             for conn, t_ns, raw in reader.messages(connections=conns):
                 yield conn.topic, conn.msgtype, t_ns, raw

@@ -52,6 +52,9 @@ from .common import (LeanSpinner, RefusalLog, StartupError, accept, check_overri
 REALTIME_LOOKAHEAD_S = 0.1
 
 
+TRIM_PERIOD_S = 5.0
+
+
 class PlantNode(Node):
     def __init__(self):
         super().__init__("plant")
@@ -140,7 +143,9 @@ class PlantNode(Node):
         self.busy = {"integrate": 0.0, "outputs": 0.0, "publish": 0.0}  # CPU seconds
         self.latency_ms: deque = deque(maxlen=20000)   # the latest batches' (realtime)
         self.lag_max_s = None           # realtime: the largest lag since the last status
-        self.trim_at = None             # huge messages were refused: give memory back then
+        # when to give freed heap memory back (release_memory): every TRIM_PERIOD_S, and soon
+        # after huge messages were refused (keep_large_buffers keeps freed buffers otherwise)
+        self.trim_at = time.monotonic() + TRIM_PERIOD_S
         self.counts = {"commands": 0, "commands_refused": 0, "repeats": 0, "draws": 0,
                        "draws_refused": 0, "requests": 0, "requests_repeated": 0}
         self.get_logger().info(
@@ -182,7 +187,7 @@ class PlantNode(Node):
             self.gate.refuse(exc, batch.controller if batch is not None else None)
             self.refusals.log("commands", exc)
             if exc.kind == "too_large":   # once the flood is over (`work`)
-                self.trim_at = time.monotonic() + 0.5
+                self.trim_at = min(self.trim_at, time.monotonic() + 0.5)
 
     def on_draw(self, msg) -> None:
         try:
@@ -260,9 +265,8 @@ class PlantNode(Node):
 
     def work(self) -> float | None:
         """Integrate and publish what is allowed now; the seconds to wait for more."""
-        if self.trim_at is not None and time.monotonic() >= self.trim_at \
-                and not self.pacer.due_soon(0.005):
-            self.trim_at = None
+        if time.monotonic() >= self.trim_at and not self.pacer.due_soon(0.005):
+            self.trim_at = time.monotonic() + TRIM_PERIOD_S
             release_memory()
         if time.monotonic() - self.last_status_wall >= 1.0 and not self.pacer.due_soon():
             self.publish_status()

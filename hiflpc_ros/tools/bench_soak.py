@@ -48,7 +48,9 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
         series: dict[str, list[tuple[float, int]]] = {"plant": [], "controller": [],
                                                       "recorder": []}
         with Graph(d / "logs", env=env) as g:
-            rec = g.start("recorder", {"output": str(bag)})
+            from ..io import codec
+            topics = [t.name for t in codec.TOPICS] + [codec.DIAGNOSTICS.name]
+            rec = g.start("recorder", {"output": str(bag), "topics": topics})
             ctl = g.start("controller", {"wait_for_subscribers": 2})
             plant = g.start("plant", {"mode": "fast", "end_s": float(sim_s),
                                       "wait_for_subscribers": 1})
@@ -75,7 +77,6 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
         except BagError as exc:
             err = str(exc)
         # the recorder's own /diagnostics, recorded in the bag: how far it fell behind
-        from ..io import codec
         from ..io.bag import read_messages
         bunches = []
         try:
