@@ -394,3 +394,48 @@ def test_takeover_vents_before_the_next_cycle(phase):
     fires = [e[0] for e in events if e[1] in ("fuel_inj", "air_inj", "spark") and e[2] == 1.0]
     assert min(fires) == k0 + T.period + min(T.fuel_on, T.air_on)   # the next cycle, on grid
     assert max(e[0] for e in sent if e[1] == "exhaust") < min(fires)
+
+
+def test_the_plant_keeps_no_record_of_past_cycles():
+    """A plant node runs for hours: each cycle is reported once and dropped (the cycle
+    tracker kept every cycle's figures, ~1 kB each: 13 MB of RSS growth per simulated hour in
+    the soak), so what the plant holds does not grow with the cycles run. The run without
+    ROS (core.runner) still gets every cycle."""
+    import tracemalloc
+    from hiflpc_ros.lockstep.runner import run_lockstep
+    cfg = load_config()
+    reports = []
+    res = run_lockstep(cfg, 30 * 2500, on_step=lambda st: reports.extend(st.cycles))
+    assert len(res.cycles) == len(reports) >= 29
+    assert [c["index"] for c in reports] == list(range(len(reports)))
+    plant = PlantLogic(cfg, batch_samples=100)
+    ctl = ControllerLogic(cfg)
+    from hiflpc_ros.lockstep.gate import CommandGate, counting_tokens
+    from hiflpc_ros.lockstep.runner import plant_request
+    gate = CommandGate(tokens=counting_tokens())
+
+    def run_to(k_end):
+        n = 0
+        while plant.sim.next_sample < k_end:
+            if not plant.can_step():
+                batch, _ = ctl.respond(plant_request(plant, gate), 0)
+                batch = gate.admit(batch)
+                if batch is not None and plant.accept(batch):
+                    gate.taken(batch)
+                continue
+            n += len(plant.step().cycles)
+        return n
+    import gc
+    run_to(20 * 2500)
+    tracemalloc.start()
+    run_to(60 * 2500)                      # bounded caches filled under tracing (~15 kB)
+    gc.collect()                           # (what reference cycles hold is not kept)
+    a = tracemalloc.take_snapshot()
+    n = run_to(140 * 2500)
+    gc.collect()
+    b = tracemalloc.take_snapshot()
+    tracemalloc.stop()
+    grown = sum(s.size_diff for s in b.compare_to(a, "filename"))
+    assert n >= 79
+    assert grown < 50 * n, (grown, n)      # measured ~0; it was ~1,200 bytes a cycle
+    assert run_open_loop(cfg, 3).cycles and len(run_open_loop(cfg, 3).cycles) == 3

@@ -26,7 +26,11 @@ _NONE = np.empty(0, dtype=np.int64)
 class CycleTracker:
     """Consumes SampleBlocks in order; yields finished cycles as dicts (CYCLE_FIELDS...)."""
 
-    def __init__(self, cfg):
+    def __init__(self, cfg, keep: bool = True):
+        """`keep`: hold every finished cycle in `cycles` (a run of bounded length); a node that
+        runs for hours passes False and keeps only their number (`count`)."""
+        self.keep = bool(keep)
+        self.count = 0
         self.v_res = cfg["chambers.v_res_m3"]
         self.p_atm = cfg["gas.p_atm_pa"]
         self.gam = cfg["gas.cp_air_j_kg_k"] / cfg["gas.cv_air_j_kg_k"]
@@ -99,7 +103,7 @@ class CycleTracker:
     # internals ---------------------------------------------------------------------------
     def _open(self, block, i):
         m = block.measured[i]
-        self._cur = dict(index=len(self.cycles), t_start_s=float(block.t_s[i]),
+        self._cur = dict(index=self.count, t_start_s=float(block.t_s[i]),
                          p_res_start_pa=float(m[SENSOR_INDEX["reservoir"]]),
                          p_buf_start_pa=float(m[SENSOR_INDEX["buffer"]]),
                          m_fuel_start=float(block.true[i, O["m_fuel_in_kg"]]),
@@ -136,7 +140,9 @@ class CycleTracker:
                    eff_iso=float(e_iso / e_fuel) if e_fuel > 0 else 0.0,
                    peak_comb_pa=c["peak_comb_pa"], peak_comp_pa=c["peak_comp_pa"],
                    t_start_s=c["t_start_s"], fuel_method=method)
-        self.cycles.append(out)
+        self.count += 1
+        if self.keep:
+            self.cycles.append(out)
         return out
 
 

@@ -69,7 +69,7 @@ class PlantOutputs:
 
     def __init__(self, cfg: Config, batch_samples: int = 100, acc0: np.ndarray | None = None,
                  k0: int = 0):
-        self.tracker = CycleTracker(cfg)
+        self.tracker = CycleTracker(cfg, keep=False)   # each cycle is reported once, then gone
         self.batch_samples = int(batch_samples)
         self._acc = np.zeros(len(_ACC)) if acc0 is None else np.array(acc0, dtype=float)
         self._acc_k = k0
