@@ -276,7 +276,8 @@ def test_core_without_commands_infers_the_timing(nominal_bag, delay_bag):
     i_inj = (L[:, 1] + L[:, 2]) > 0
     inf_starts = np.flatnonzero(i_inj[1:] & ~i_inj[:-1]) + 1
     assert len(inf_starts) >= len(true_starts) - 1
-    assert np.abs(inf_starts[:len(true_starts) - 1] - true_starts[:len(inf_starts)][:len(true_starts) - 1]).max() <= 1
+    m = len(true_starts) - 1
+    assert np.abs(inf_starts[:m] - true_starts[:m]).max() == 0     # to the sample
     ref = feed(MonitorCore(window_cycles=8, verdict=False), run)
     assert [m["cycle"] for m in got] == [m["cycle"] for m in ref]
     assert not any(m["significant"] for m in got)

@@ -293,7 +293,8 @@ class InferredLevels:
             else:                                  # a gap: infer afresh after it
                 self.log(f"monitor: pressures missing before t = {k0 * SAMPLE_DT_S:.4f} s: "
                          f"inferring the timing afresh")
-                self.buf, self.k_buf, self.k, self.starts, self.anchor = np.zeros((0, 4)), None, None, [], None
+                self.buf, self.k_buf, self.k = np.zeros((0, 4)), None, None
+                self.starts, self.anchor = [], None
         if self.k_buf is None:
             self.k_buf = k0
         self.buf = np.concatenate([self.buf, rows[:, 1:5]])
