@@ -40,6 +40,8 @@ def test_diagnose_refuses_fewer_than_4_cycles(runs, tmp_path):
     (["--json", "{t}/d.json", "--report", "{t}/no/r.html"], "no such directory"),
     (["--json", "{t}/d.json", "--plugin", "{runs}/c5.csv"], "not a Python module"),
     (["--json", "{t}/d.json", "--plugin", "{t}/missing.py"], "no such file"),
+    (["--json", "{t}/d.json", "--scheduler", "not-an-address"], "is not of the form"),
+    (["--json", "{t}/d.json", "--scheduler", "tcp://127.0.0.1:9"], "cannot reach the dask scheduler"),
 ])
 def test_diagnose_bad_arguments_exit_2_before_anything_is_written(runs, tmp_path, args, words):
     args = [a.format(t=tmp_path, runs=runs) for a in args]

@@ -366,10 +366,9 @@ def test_graph_monitor_names_an_ignition_delay(ros_env, tmp_path):
 
 
 def test_graph_monitor_no_false_alarm(ros_env, tmp_path):
-    """Nominal plant and nominal model: OK for the whole run (20 s here; the 60 s run is
-    tools/bench.py's monitor bench)."""
-    lis, logs = run_graph(tmp_path, ros_env, "t_mon_ok", {}, 20.0)
-    assert len(lis.gaps) >= 60, logs[-4000:]
+    """Nominal plant and nominal model: OK for the whole run, 60 s of realtime (240 cycles)."""
+    lis, logs = run_graph(tmp_path, ros_env, "t_mon_ok", {}, 60.0)
+    assert len(lis.gaps) >= 200, logs[-4000:]
     assert not any(g["significant"] for g in lis.gaps), [g["significant"] for g in lis.gaps
                                                          if g["significant"]]
     levels = lis.monitor_levels(before_ns=lis.last_gap_ns)   # while the plant ran
@@ -377,7 +376,7 @@ def test_graph_monitor_no_false_alarm(ros_env, tmp_path):
     # plant starved of CPU by other jobs on a loaded 2-core machine stalls for over a second)
     not_ok = [(t, s.level, s.message) for t, s in lis.diagnostics
               if s.level and s.name.endswith("/monitor") and t < lis.last_gap_ns]
-    assert len(levels) >= 15 and codec.WARN not in levels, not_ok[:5] + [lis.t_end]
+    assert len(levels) >= 50 and codec.WARN not in levels, not_ok[:5] + [lis.t_end]
     assert all(m.startswith("no data") for _, lv, m in not_ok if lv == codec.ERROR), not_ok[:5]
     assert levels.count(codec.OK) >= 0.8 * len(levels), not_ok[:5]
     assert codec.ERROR in lis.monitor_levels()      # and once the data stopped: ERROR

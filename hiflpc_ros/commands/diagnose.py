@@ -50,6 +50,7 @@ def run(args) -> int:
     from ..diagnosis.daq import load_run
     from ..diagnosis.engine import default_workers, diagnose
     from ..io.files import AtomicFile, OutputError, check_output_path, describe_write_error
+    from ..parallel import SchedulerUnreachable, check_address
     try:
         check_output_path(args.json, "--json")
         if getattr(args, "emit_config", None):
@@ -69,7 +70,9 @@ def run(args) -> int:
         if args.workers is not None and args.workers < 1:
             raise ConfigError("--workers must be at least 1")
         run_data = load_run(args.data, args.map, cfg)
-    except (ConfigError, DataError, OutputError) as exc:
+        if args.scheduler is not None:
+            check_address(args.scheduler)
+    except (ConfigError, DataError, OutputError, SchedulerUnreachable) as exc:
         print(f"hiflpc diagnose: {exc}", file=sys.stderr)
         return 2
     workers = args.workers or default_workers()
@@ -80,7 +83,7 @@ def run(args) -> int:
                           workers=workers, keep=args.report is not None,
                           scheduler=args.scheduler)
         emitted = _emit(args, result, cfg)
-    except (DataError, ConfigError) as exc:
+    except (DataError, ConfigError, SchedulerUnreachable) as exc:
         print(f"hiflpc diagnose: {exc}", file=sys.stderr)
         return 2
     html = None
