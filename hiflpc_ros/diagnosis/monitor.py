@@ -73,6 +73,17 @@ class Grow:
         return self.a[:self.n]
 
 
+WORKER_NICE = 10
+
+
+def _lower_priority() -> None:
+    import os
+    try:
+        os.nice(WORKER_NICE)
+    except OSError:        # not allowed here: the worker runs at the monitor's priority
+        pass
+
+
 def _verdict_job(t_s, measured, commands, cfg, effect_ids):
     """The diagnosis of one window (runs in the worker process)."""
     from .engine import diagnose
@@ -103,7 +114,10 @@ class MonitorCore:
         self.regulate_buffer = bool(regulate_buffer)
         from .engine import cfg_crack
         self.crack = cfg_crack(self.cfg)
-        self.pool = ProcessPoolExecutor(max_workers=1) if verdict and verdict_every_cycles > 0 else None
+        # the verdict worker runs at a lower priority: on a small machine it shares the cores
+        # with the rig's own nodes (a realtime plant), which must not wait for it
+        self.pool = ProcessPoolExecutor(max_workers=1, initializer=_lower_priority) \
+            if verdict and verdict_every_cycles > 0 else None
         self.pending = None          # (future, window cycles, cycle index at submission)
         self.verdicts_skipped = 0
         self.restarts = 0
