@@ -254,6 +254,24 @@ def _inferred(cfg=None):
     return InferredLevels(cfg or load_config(), log=lambda *_: None)
 
 
+def test_core_without_commands_waits_on_an_idle_rig():
+    """No cycles in the data (a rig standing still): the timing cannot be inferred; it is
+    tried again once a period later, not on every batch, and no levels are given."""
+    il = _inferred()
+    calls = []
+    orig = il._infer
+    il._infer = lambda: calls.append(1) or orig()
+    t = np.arange(40000) * 1e-4
+    rows = np.column_stack([t, np.full((t.size, 2), 101353.0), np.full(t.size, 5.4e5)])
+    out = [il.add_pressures(rows[i:i + 100]) for i in range(0, t.size, 100)]
+    assert all(o is None for o in out)
+    assert il.failures == len(calls) and 3 <= len(calls) <= 10      # ~ once a period
+    core = MonitorCore(window_cycles=4, verdict=False)     # and the monitor holds ~3 s of it
+    for i in range(0, t.size, 100):
+        core.add_pressures(rows[i:i + 100])
+    assert core.unjoined_rows <= 30000 and core.sim is None
+
+
 def test_core_without_commands_infers_the_timing(nominal_bag, delay_bag):
     """No command source: the configured schedule at cycle starts found in the data. On
     nominal data the inferred starts are the plant's (within a sample) and no cell is

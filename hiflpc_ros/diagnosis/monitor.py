@@ -41,6 +41,7 @@ from .gap import GAP_SENSORS, GapModel, cycle_figures
 from .phases import PHASES, labels as phase_labels, segment
 from .replay import Replay
 
+HOLD_ROWS = 30000      # rows of one source kept while the other has not caught up (3 s)
 SETTLE = 16            # samples of the next cycle before a cycle's gap is computed
 INIT_SAMPLES = 100     # samples from the start before the model's initial state is taken
 _GAP_IDX = [SENSOR_INDEX[s] for s in GAP_SENSORS]
@@ -148,6 +149,11 @@ class MonitorCore:
         return self._meas.n
 
     @property
+    def unjoined_rows(self) -> int:
+        """Rows of input held until the other source covers them."""
+        return sum(v[1].shape[0] for v in self._src.values() if v is not None)
+
+    @property
     def lag_samples(self) -> int:
         """Samples of data the model has not reached yet."""
         return 0 if self.sim is None else self.n - self._model.n
@@ -190,6 +196,11 @@ class MonitorCore:
     def _join(self) -> None:
         p, l_ = self._src["p"], self._src["l"]
         if p is None or l_ is None:
+            # one source heard only (no levels yet: timing not yet inferred, an idle rig):
+            # keep its last ~2 s, as when one source is far ahead of the other
+            s = p if l_ is None else l_
+            if s is not None and s[1].shape[0] > HOLD_ROWS:
+                s[0], s[1] = s[0] + s[1].shape[0] - HOLD_ROWS, s[1][-HOLD_ROWS:]
             return
         a = max(p[0], l_[0])
         b = min(p[0] + p[1].shape[0], l_[0] + l_[1].shape[0])
@@ -197,8 +208,8 @@ class MonitorCore:
             # one source is far ahead of the other (a topic stopped): keep at most ~2 s
             for key in ("p", "l"):
                 s = self._src[key]
-                if s[1].shape[0] > 20000:
-                    s[0], s[1] = s[0] + s[1].shape[0] - 20000, s[1][-20000:]
+                if s[1].shape[0] > HOLD_ROWS:
+                    s[0], s[1] = s[0] + s[1].shape[0] - HOLD_ROWS, s[1][-HOLD_ROWS:]
             return
         P = p[1][a - p[0]:b - p[0]]
         L = l_[1][a - l_[0]:b - l_[0]]

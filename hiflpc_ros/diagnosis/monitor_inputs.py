@@ -273,6 +273,7 @@ class InferredLevels:
         self.cycles_since = 0
         self.report = None
         self.failures = 0
+        self.retry_at = -1                     # no inference before this sample
         self.p_buf = float(cfg["initial.p_buf_pa"])
 
     def add_pressures(self, rows: np.ndarray):
@@ -300,9 +301,10 @@ class InferredLevels:
         self.buf = np.concatenate([self.buf, rows[:, 1:5]])
         end = self.k_buf + self.buf.shape[0]
         if self.anchor is None:
-            if self.buf.shape[0] < self.keep:
+            if self.buf.shape[0] < self.keep or end < self.retry_at:
                 return None
             if not self._infer():
+                self.retry_at = end + self.P      # (an idle rig: try again a period later)
                 self._trim(end)
                 return None
         out = self._step(end)
