@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from importlib import metadata
 
@@ -29,9 +30,11 @@ def main(argv=None) -> int:
            "samples": lis.n_samples, "gaps": lis.gaps, "repeats": lis.repeats,
            "k_first": lis.k_first, "batches": lis.batches, "cycles": len(lis.cycles),
            "statuses": sorted({s.name for _, s in lis.diagnostics})}
-    lis.close()
     print(json.dumps(out), flush=True)
-    return 0 if ok else 1
+    # what was heard is out; leave without rclpy's shutdown, which was seen to hang now and
+    # then in a Kilted listener hearing a Jazzy plant (the process never ended, nothing printed)
+    sys.stderr.flush()
+    os._exit(0 if ok else 1)
 
 
 if __name__ == "__main__":
