@@ -506,8 +506,7 @@ def _rises(comb: np.ndarray, p_atm: float, period: int) -> np.ndarray:
     return np.array(out)
 
 
-def _align(d: np.ndarray, tpl: np.ndarray, a: int, b: int, reach: int,
-           whole: bool = False) -> float:
+def _align(d: np.ndarray, tpl: np.ndarray, a: int, b: int, reach: int) -> float:
     """The shift (samples, sub-sample) that best aligns the data trace d with the template over
     the template's samples [a, b): min over s of |d(a+s : b+s) - (alpha tpl + beta)|^2."""
     seg = tpl[a:b]
@@ -526,7 +525,7 @@ def _align(d: np.ndarray, tpl: np.ndarray, a: int, b: int, reach: int,
     costs = np.array(costs)
     j = int(np.argmin(costs))
     s = float(j - reach)
-    if not whole and 0 < j < len(costs) - 1 and np.all(np.isfinite(costs[j - 1:j + 2])):
+    if 0 < j < len(costs) - 1 and np.all(np.isfinite(costs[j - 1:j + 2])):
         c0, c1, c2 = costs[j - 1:j + 2]
         den = c0 - 2 * c1 + c2
         if den > 0:
@@ -551,9 +550,10 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
        dip while the air injector draws on it. The feature the model reproduces best (the least misfit after the
        shift, relative to the mean cycle's own noise) fixes the phase; twice, the second time
        from the corrected starts. At the configured period the starts are whole grid samples
-       (the controller's), so the shift is the best whole one: a sub-sample estimate rounded
-       was one sample early in most cycles of a 5 kHz record, whose features the resampling
-       smooths asymmetrically; at the data's own period, the sub-sample one. An unmodelled effect changes the shape of the features it
+       (the controller's): of the rounded starts and their neighbours one sample either way,
+       the one whose replay fits the three features best together is taken (the rounded
+       sub-sample estimate was one sample early in most cycles of a 5 kHz record). An
+       unmodelled effect changes the shape of the features it
        moves (a lag smooths them, offset steps jump, residual motion reshapes the injection), so
        the timing comes from a feature it leaves alone; an ignition delay moves only the
        features tied to the combustion (the spark's rise, the compression pressure's pump and
@@ -564,7 +564,6 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
     The report gives how well the inferred sparks line up with the combustion pressure rises
     (their mean offset from the model's rise at the inferred timing, and the spread), and every
     feature's shift and misfit."""
-    from .replay import Replay
     c_tpl, _, _, tm = _template(cfg)
     P = tm.period
     p_atm = cfg["gas.p_atm_pa"]
@@ -623,10 +622,7 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
         full = [s for s in ks if s >= 0 and s + P <= n]
         if len(full) < 2:
             raise DataError("fewer than two complete cycles in the run to infer the timing from")
-        cmds = commands_from(ks, n, cfg, {})
-        model = Replay(RunData("<timing>", np.arange(n) * SAMPLE_DT_S, measured, cmds), cfg).simulate()
-        mmeas = model.measured if band is None else np.column_stack(
-            [band(model.measured[:, :3]), model.measured[:, 3:]])
+        mmeas = _replayed(ks, n, measured, cfg, band)
         shifts, chi, noises = {}, {}, {}
         for f, (col, (a, b)) in windows.items():
             d = np.array([measured[s:s + P, col] for s in full])
@@ -680,17 +676,24 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
     return out, report
 
 
+def _replayed(starts, n, measured, cfg, band):
+    """The nominal model's sensors replayed with the configured schedule at `starts` (the
+    chamber sensors through the run's band limit, if it has one)."""
+    from .replay import Replay
+    cmds = commands_from(starts, n, cfg, {})
+    model = Replay(RunData("<timing>", np.arange(n) * SAMPLE_DT_S, measured, cmds), cfg).simulate()
+    if band is None:
+        return model.measured
+    return np.column_stack([band(model.measured[:, :3]), model.measured[:, 3:]])
+
+
 def _feature_fit(base, o, windows, noises, measured, n, P, reach, cfg, band):
     """(sum over the features of the residual sum of squares / noise, band-limited model
     sensors) of the nominal replay with the cycle starts `base` moved by `o` samples, on each
     feature's window of the mean cycle (free scale and offset, as _align)."""
-    from .replay import Replay
     ks = [k + o for k in base if k + o >= 0]
     full = [s for s in ks if s + P <= n]
-    cmds = commands_from(ks, n, cfg, {})
-    model = Replay(RunData("<timing>", np.arange(n) * SAMPLE_DT_S, measured, cmds), cfg).simulate()
-    mm = model.measured if band is None else np.column_stack(
-        [band(model.measured[:, :3]), model.measured[:, 3:]])
+    mm = _replayed(ks, n, measured, cfg, band)
     total = 0.0
     for f, (col, (a, b)) in windows.items():
         a, b = a - reach, b - reach

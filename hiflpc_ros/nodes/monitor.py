@@ -131,9 +131,7 @@ class MonitorNode(Node):
     def _rows(self, rows) -> None:
         self.core.add_pressures(rows)
         if self.c_in == "none":
-            lv = self.levels.add_pressures(rows)
-            if lv is not None:
-                self.core.add_levels(*lv)
+            self._levels(self.levels.add_pressures(rows))
 
     def _on_fluid(self, sensor: str, msg) -> None:
         self.last_data = time.monotonic()
@@ -154,18 +152,19 @@ class MonitorNode(Node):
             batch = codec.decode_commands(msg)
         except codec.MessageError as exc:
             return self._refuse("commands", exc)
-        lv = self.levels.add_batch(batch)
-        if lv is not None:
-            self.core.add_levels(*lv)
+        self._levels(self.levels.add_batch(batch))
 
     def _on_request(self, msg) -> None:
         try:
             req = codec.decode_sample_hold(msg)
         except codec.MessageError as exc:
             return self._refuse("sample_hold", exc)
-        lv = self.levels.add_request(req)
-        if lv is not None:
-            self.core.add_levels(*lv)
+        self._levels(self.levels.add_request(req))
+
+    def _levels(self, rows) -> None:
+        """Level rows an input adapter has completed (or None) to the core."""
+        if rows is not None:
+            self.core.add_levels(*rows)
 
     def _refuse(self, topic: str, exc) -> None:
         self.refused["message"] += 1
