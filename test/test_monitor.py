@@ -184,6 +184,23 @@ def test_core_per_sensor_readings_give_the_batches_gaps(nominal_bag):
     assert join.dropped == 1000 and core.restarts == 1
 
 
+def test_join_takes_the_latest_buffer_reading_at_or_before_each_row():
+    """Buffer readings arriving out of order: each row carries the newest one at or before its
+    sample (an older reading that arrives later does not overwrite it)."""
+    join = SensorJoin(234500.0)
+    join.add_buffer(5, 230000.0)
+    join.add_buffer(3, 231000.0)
+    join.add_buffer(9, 229000.0)
+    rows = []
+    for k in range(6, 11):          # both early readings are before the first row
+        for s in ("combustion", "compression", "reservoir"):
+            r = join.add(s, k, 1e5)
+            if r is not None:
+                rows.append(r)
+    pb = np.concatenate(rows)[:, 4]
+    np.testing.assert_array_equal(pb, [230000.0] * 3 + [229000.0] * 2)
+
+
 def _command_levels(bag, extra=(), swap=False):
     from hiflpc_ros.io.bag import read_messages
     cl = CommandLevels(234500.0, log=lambda *_: None)

@@ -95,10 +95,11 @@ class SensorJoin:
         k = self.next_k
         while True:
             if all(k in d for d in pend.values()):
-                for kb in [kb for kb in self.buffer if kb <= k]:
-                    if kb == max(j for j in self.buffer if j <= k):
-                        self.p_buf = self.buffer[kb]
-                    del self.buffer[kb]
+                due = sorted(kb for kb in self.buffer if kb <= k)
+                if due:                          # the latest reading at or before the row
+                    self.p_buf = self.buffer[due[-1]]
+                    for kb in due:
+                        del self.buffer[kb]
                 out.append((k, *(pend[s].pop(k) for s in CHAMBER_SENSORS), self.p_buf))
                 k += 1
                 continue
@@ -268,7 +269,6 @@ class InferredLevels:
         self.k_buf = None                      # sample index of buf's first row
         self.k = None                          # first sample whose levels are not yet given
         self.starts: list[int] = []            # cycle starts given or predicted (sample index)
-        self.period = float(self.P)
         self.anchor = None                     # (sample, period): the last inference
         self.cycles_since = 0
         self.report = None
@@ -344,7 +344,6 @@ class InferredLevels:
             floor = (kept[-1] + self.P // 2) if kept else self.k
             self.starts = kept + [s for s in starts if s >= self.k and s > floor]
         self.anchor = (self.starts[-1], period)
-        self.period = period
         self.report = rep
         self.cycles_since = 0
         return True
