@@ -24,6 +24,8 @@ from hiflpc_ros.core.model import SampleBlock
 from hiflpc_ros.core.runner import run_open_loop
 from hiflpc_ros.tools.launcher import Graph, Listener
 
+from test_scheduling import fifo_allowed
+
 CYCLES = 5
 SI = {n: i for i, n in enumerate(SENSOR_NAMES)}
 
@@ -193,13 +195,25 @@ def _set_params(lis, node_name, params):
 def test_realtime_with_bad_input(cfg, core, ros_env, tmp_path, request):
     ref, ref_cycles = core
     ns = ns_for(request)
-    lis = Listener("rt_listener", keep_samples=True, namespace=ns)
+    lis = Listener("rt_listener", keep_samples=True, namespace=ns,
+                   topics=("pressures", "/clock", "cycle_report", "plant_status",
+                           "/diagnostics"))
     B = lis.B
     t_end = end_s(cfg, 4)
     with Graph(tmp_path, env=ros_env, namespace=ns) as g:
         ctl = g.start("controller", {"wait_for_subscribers": 1})
         plant = g.start("plant", {"mode": "realtime", "end_s": t_end, "wait_for_subscribers": 1})
         assert lis.spin_until(lambda: lis.n_samples > 2000, 60), g.logs()
+        # the realtime loop (the main thread) runs at SCHED_FIFO 50 where the host allows it
+        # (nodes.common.ThreadScheduling), and says so on /diagnostics
+        if fifo_allowed():
+            assert os.sched_getscheduler(plant.pid) == os.SCHED_FIFO, g.logs()
+            assert os.sched_getparam(plant.pid).sched_priority == 50
+        assert lis.spin_until(lambda: any(s.value("loop scheduling")
+                                          for s in lis.statuses("plant")), 10), g.logs()
+        sched = [s.value("loop scheduling") for s in lis.statuses("plant")][-1]
+        assert sched == "SCHED_FIFO 50" if fifo_allowed() else "refused" in sched
+        assert lis.status["scheduling"] == sched
         cmds, draw = lis.publisher("commands"), lis.publisher("reservoir/draw")
         # malformed and out-of-order commands, bad draws
         bad = codec._matrix_msg(B, "row", np.array([[0.5, 0, 1, 0], [0.4, 0, 0, 0]]),

@@ -114,6 +114,9 @@ class _File:
             os.close(fd)
 
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")   # opcode, length, channel, sequence, log, publish time
+
+
 def _record(out, op: int, body) -> None:
     out.write(struct.pack("<BQ", op, len(body)))
     out.write(body)
@@ -173,6 +176,27 @@ def _writer_class():
 
         def pending_bytes(self) -> int:
             return self.chunk.bio.tell()
+
+        def add_message(self, cid: int, t_ns: int, data) -> None:
+            """McapWriter.write of one message, with its record header packed at once (the
+            recorder's hot path: ~12,000 messages a second in fast mode)."""
+            ch = self.chunk
+            if t_ns < ch.message_start_time:
+                ch.message_start_time = t_ns
+                if t_ns < self.message_start_time:
+                    self.message_start_time = t_ns
+            if t_ns > ch.message_end_time:
+                ch.message_end_time = t_ns
+                if t_ns > self.message_end_time:
+                    self.message_end_time = t_ns
+            self.channel_stats[cid] += 1
+            bio = ch.bio
+            n = data.nbytes if isinstance(data, memoryview) else len(data)
+            ch.msgs[cid].append((t_ns, bio.tell()))
+            bio.write(_MESSAGE_HEAD.pack(OP_MESSAGE, 22 + n, cid, 0, t_ns, t_ns))
+            bio.write(data)
+            if bio.tell() > CHUNK_BYTES:
+                self.close_chunk()
 
         def close_chunk(self) -> None:
             """Write the pending chunk and its message indexes in one write, with the CRC-32
@@ -323,10 +347,19 @@ class BagWriter:
             raise self.failed
         if self.closed:
             raise BagError(f"{self.path}: the bag is closed")
+        t_ns = int(t_ns)
+        w, cid = self._w, c.conn.id
         try:
-            self._w.write(c.conn, int(t_ns), data)
+            # rosbags' Writer.write without its per-message checks (the connection is ours,
+            # no per-message compression): the storage's record, the metadata's counts
+            self._store.add_message(cid, t_ns, data)
         except OSError as exc:
             self._fail(exc)
+        w.counts[cid] += 1
+        if t_ns < w.min_timestamp:
+            w.min_timestamp = t_ns
+        if t_ns > w.max_timestamp:
+            w.max_timestamp = t_ns
         self.count += 1
         if self._store.pending_bytes() == 0:          # that write completed a chunk
             self._chunk_t0, self._chunk_k = None, None

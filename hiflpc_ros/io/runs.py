@@ -52,6 +52,7 @@ class RunBags:
         self.conns: list[dict] = [{}]
         self.topics: dict[str, tuple] = {}     # topic -> (msgtype, qos kind)
         self.layout: dict[str, str | None] = {}
+        self.kind: dict[str, tuple[bool, bool]] = {}  # topic -> (a RUN_TOPICS one, pressures)
         self.run_of: dict[str, int] = {}
         self.last_k: dict[str, int] = {}
         self.samples = 0                       # `pressures` samples written, every run
@@ -65,6 +66,8 @@ class RunBags:
         self.topics[topic] = (msgtype, qos)
         leaf = _leaf_of(topic)
         self.layout[topic] = codec.SAMPLE_TIME_LAYOUT.get(leaf) if leaf else None
+        self.kind[topic] = (leaf in RUN_TOPICS, leaf == "pressures"
+                            and self.layout[topic] == "matrix")
         for bag, conns in zip(self.bags, self.conns):
             if not bag.closed:
                 conns[topic] = bag.add_topic(topic, msgtype, qos)
@@ -101,7 +104,7 @@ class RunBags:
             if last is not None and k[0] < last:
                 if r < newest:
                     r += 1
-                elif _leaf_of(topic) in RUN_TOPICS:
+                elif self.kind[topic][0]:
                     self._new_run(f"{topic} went back from t = {last * SAMPLE_DT_S:.4f} s to "
                                   f"t = {k[0] * SAMPLE_DT_S:.4f} s")
                     r = newest = len(self.bags) - 1
@@ -111,7 +114,7 @@ class RunBags:
             self.last_k[topic] = k[0]
         self.bags[r].write_raw(self.conns[r][topic], t_ns, raw, k)
         self.messages += 1
-        if k is not None and lay == "matrix" and _leaf_of(topic) == "pressures":
+        if k is not None and self.kind[topic][1]:
             self.samples += k[1]
 
     def tick(self) -> None:

@@ -29,7 +29,8 @@ def _worst(problems: list[tuple[int, str]], ok_text: str) -> tuple[int, str]:
 def plant_status(name: str, hardware_id: str, *, mode: str, started: bool, finished: bool,
                  sim_t_s: float, lag_s: float | None, lag_max_s: float | None,
                  waiting_s: float | None, gate: CommandGate, queue_depth: int,
-                 horizon_s: float, counts: Mapping[str, int]) -> codec.DiagnosticStatus:
+                 horizon_s: float, counts: Mapping[str, int],
+                 scheduling: str | None = None) -> codec.DiagnosticStatus:
     """`lag_s` / `lag_max_s`: realtime lag now / the largest since the last status (None in
     fast mode); `waiting_s`: how long the outstanding request has gone unanswered (None if
     the plant holds the commands it needs); `queue_depth`: messages waiting for their due
@@ -74,6 +75,8 @@ def plant_status(name: str, hardware_id: str, *, mode: str, started: bool, finis
         "commands taken": counts.get("commands", 0),
         "requests": counts.get("requests", 0),
     }
+    if scheduling is not None:
+        values["loop scheduling"] = scheduling
     return codec.diagnostic_status(name, level, message, values, hardware_id)
 
 

@@ -167,6 +167,50 @@ def release_memory() -> None:
         pass
 
 
+class ThreadScheduling:
+    """The scheduling policy of the thread that runs a node's realtime loop (the caller's).
+
+    While `realtime`, SCHED_FIFO at `priority` (1-99), as ros2_control's controller_manager
+    asks for its update loop: the loop then runs as soon as it wakes, whatever else the host
+    is busy with (a monitor replaying the model, a burst of messages); it sleeps between
+    batches, and the kernel's real-time throttling keeps a share of each CPU for the rest.
+    Otherwise (fast mode, priority 0) the default policy. Threads started earlier (the DDS
+    threads) keep theirs. Where the OS refuses (no CAP_SYS_NICE and no RLIMIT_RTPRIO, or not
+    Linux) the thread stays as it was and `state` says why; `apply` returns a warning the
+    first time."""
+
+    def __init__(self, priority: int):
+        import os
+        self.priority = int(priority)
+        self._os = os
+        self.state = "default (SCHED_OTHER)"
+        self._warned = False
+
+    def apply(self, realtime: bool) -> str | None:
+        os = self._os
+        want = realtime and self.priority > 0
+        if not hasattr(os, "sched_setscheduler"):
+            if want:
+                self.state = "default: this OS has no sched_setscheduler"
+            return None
+        try:
+            if want:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+                self.state = f"SCHED_FIFO {self.priority}"
+            elif self.state.startswith("SCHED_FIFO"):
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+                self.state = "default (SCHED_OTHER)"
+        except OSError as exc:
+            self.state = f"default (SCHED_FIFO {self.priority} refused: {exc.strerror})"
+            if not self._warned:
+                self._warned = True
+                return (f"could not run the realtime loop at SCHED_FIFO priority "
+                        f"{self.priority} ({exc.strerror}): its latency will suffer when the "
+                        "host is busy; allow it with CAP_SYS_NICE or an rtprio limit "
+                        "(/etc/security/limits.conf), or set thread_priority:=0 to silence this")
+        return None
+
+
 def deserialize(raw: bytes, cls):
     """A raw (serialized) message as a `cls` message; MessageError if it is not one."""
     from rclpy.serialization import deserialize_message

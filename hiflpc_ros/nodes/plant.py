@@ -45,7 +45,7 @@ from ..lockstep.health import plant_status
 from ..lockstep.pacer import MODES, Pacer
 from .common import (LeanSpinner, RefusalLog, StartupError, accept, check_overrides, declare,
                      declare_config, describe, deserialize, keep_large_buffers, log_refusals,
-                     refuse, release_memory, run_main, topic_qos)
+                     ThreadScheduling, refuse, release_memory, run_main, topic_qos)
 
 
 # realtime: the look-ahead the plant takes with an answer (fast mode: max_lookahead_s)
@@ -89,6 +89,10 @@ class PlantNode(Node):
         declare(self, "max_commands_bytes", codec.MAX_BYTES["commands"], describe(
             "a serialized commands message over this size is refused before decoding",
             read_only=True, lo=1024, hi=64 * 2**20, integer=True))
+        declare(self, "thread_priority", 50, describe(
+            "realtime mode: SCHED_FIFO priority of the loop that integrates and publishes "
+            "(1-99; 0: the default policy); refused by the OS: a warning, and the default",
+            read_only=True, lo=0, hi=99, integer=True))
         p = self.get_parameter
         self.mode = p("mode").value
         if self.mode not in MODES:
@@ -127,6 +131,9 @@ class PlantNode(Node):
             B[codec.FLOAT64], "reservoir/draw", self.on_draw, topic_qos("reservoir/draw"))
         check_overrides(self, self.cfg)
         log_refusals(self, self.cfg_keys)
+        # the node is built by the thread that runs its loop (run_main)
+        self.scheduling = ThreadScheduling(int(p("thread_priority").value))
+        self._schedule()
         self.add_on_set_parameters_callback(self.on_parameters)
 
         self.started = False
@@ -152,6 +159,11 @@ class PlantNode(Node):
             f"plant ready: mode {self.mode}, {self.logic.batch_samples} samples a batch, "
             f"period {self.logic.sim.period} samples"
             + (f", ends at {end_s:g} s" if end_s > 0 else ""))
+
+    def _schedule(self) -> None:
+        warning = self.scheduling.apply(self.mode == "realtime")
+        if warning:
+            self.get_logger().warning(warning)
 
     def _lookahead_cap(self) -> float:
         return (min(self.max_lookahead, REALTIME_LOOKAHEAD_S) if self.mode == "realtime"
@@ -223,6 +235,7 @@ class PlantNode(Node):
             self.mode = other["mode"]
             self.gate.max_lookahead_s = self._lookahead_cap()
             self.pacer.set_mode(self.mode)
+            self._schedule()
             if self.mode == "realtime" and self.started:
                 self._anchor(self.published_k)
         if "request_timeout_s" in other:
@@ -370,6 +383,7 @@ class PlantNode(Node):
             "controller_in_charge": fmt_id(self.gate.paired),
             "refused_by_kind": dict(self.gate.refused),
             "lookaheads_capped": self.gate.capped,
+            "scheduling": self.scheduling.state,
             **self.counts,
         }
         self.pub_status.publish(codec.encode_string(self.B, json.dumps(status)))
@@ -385,7 +399,8 @@ class PlantNode(Node):
             finished=self.logic.finished, sim_t_s=self.published_k * SAMPLE_DT_S, lag_s=lag,
             lag_max_s=self.lag_max_s if self.pacer.paced else None, waiting_s=waiting,
             gate=g, queue_depth=len(self.pacer.queue),
-            horizon_s=self.logic.horizon * SAMPLE_DT_S, counts=self.counts)
+            horizon_s=self.logic.horizon * SAMPLE_DT_S, counts=self.counts,
+            scheduling=self.scheduling.state)
         self.lag_max_s = None
         self.pub_diag.publish(codec.encode_diagnostics(
             self.B, self.get_clock().now().nanoseconds, [st]))

@@ -29,10 +29,12 @@ subscribed once they appear on the graph (their type is looked up there).
 from __future__ import annotations
 
 import importlib
+import os
 import signal
 import sys
 import time
 from datetime import datetime
+from pathlib import Path
 
 import rclpy
 from rclpy.node import Node
@@ -42,9 +44,11 @@ from ..io import codec
 from ..io.bag import BagError, free_bytes
 from ..io.runs import RunBags
 from .common import (LeanSpinner, StartupError, check_overrides, declare, describe, final_log,
-                     qos, run_main)
+                     qos, release_memory, run_main)
 
 DEFAULT_TOPICS = tuple(t.name for t in codec.TOPICS)
+# give the heap's freed pages back this often (the messages of a backlog, taken and written)
+TRIM_PERIOD_S = 5.0
 
 
 def _msg_class(msgtype: str):
@@ -95,6 +99,8 @@ class RecorderNode(Node):
         self.idle_timeout = float(p("idle_timeout_s"))
         self.t_start = time.monotonic()
         self.last_msg = None
+        self.trim_at = time.monotonic() + TRIM_PERIOD_S
+        self.sim_time = self.get_clock().ros_time_is_active
         self.counts: dict[str, int] = {}
         self.waiting: dict[str, str] = {}   # resolved name -> as given, type still unknown
         self.subs: list = []                # (subscription, callback) for the LeanSpinner
@@ -130,8 +136,11 @@ class RecorderNode(Node):
         def cb(raw: bytes, full=full):
             if self.error is not None:
                 return
+            # the node's clock: /clock once use_sim_time is on, else the system time (what
+            # clock.now() gives then, for 1/60 of its cost; `sim` is updated once per bunch)
+            t_ns = clock.now().nanoseconds if self.sim_time else time.time_ns()
             try:
-                bags.write(full, clock.now().nanoseconds, raw)
+                bags.write(full, t_ns, raw)
             except BagError as exc:
                 self.fail(exc)
                 return
@@ -253,7 +262,11 @@ def loop(node: RecorderNode, executor) -> int:
             # take messages in bunches: 5 ms after a wake-up (throughput, not latency)
             spinner = LeanSpinner(node, executor, node.subs, slow_period_s=0.1,
                                   coalesce_s=0.005)
+        node.sim_time = node.get_clock().ros_time_is_active
         node.note_taken(spinner.spin_once(0.05))
+        if time.monotonic() >= node.trim_at:
+            node.trim_at = time.monotonic() + TRIM_PERIOD_S
+            release_memory()
         if node.error is None:
             try:
                 node.bags.tick()
@@ -279,7 +292,28 @@ def loop(node: RecorderNode, executor) -> int:
     return 0
 
 
+PROFILE_ENV = ("FASTDDS_DEFAULT_PROFILES_FILE", "FASTRTPS_DEFAULT_PROFILES_FILE",
+               "RMW_FASTRTPS_USE_QOS_FROM_XML")
+
+
+def use_freeing_history(env=os.environ) -> bool:
+    """Fast DDS: the recorder's readers free each sample once taken (data/fastdds_recorder.xml),
+    unless another middleware is chosen or the user names a Fast DDS profile of their own.
+    Before rclpy.init. True if set."""
+    rmw = env.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    if rmw != "rmw_fastrtps_cpp" or any(env.get(k) for k in PROFILE_ENV):
+        return False
+    xml = Path(__file__).resolve().parent.parent / "data" / "fastdds_recorder.xml"
+    if not xml.is_file():
+        return False
+    # Fast DDS 2 (Jazzy) reads the first name, Fast DDS 3 (Kilted) the second
+    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = env["FASTDDS_DEFAULT_PROFILES_FILE"] = str(xml)
+    env["RMW_FASTRTPS_USE_QOS_FROM_XML"] = "1"
+    return True
+
+
 def main(args=None) -> int:
+    use_freeing_history()
     # Our own SIGINT/SIGTERM handlers: stop spinning, take what has arrived, close the bag.
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
