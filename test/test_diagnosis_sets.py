@@ -193,3 +193,41 @@ def test_units_of_work_give_the_same_numbers_wherever_they_run(pair_run):
         far = runner.run(units)
     assert runner.stats["remote_units"] == 2
     assert [strip(r) for r in far] == [strip(r) for r in here]
+
+
+def _mimic_script():
+    """friction_factor alone mimics parts of both true effects (wall_heat_loss and
+    check_valve_leak) better than either does alone; the sets built on it stay incomplete, and
+    swapping one member for its runner-up does not reach the true pair."""
+    cells = [("reservoir", "return")]
+    return Script({frozenset(["friction_factor"]): after(0.55, cells=cells),
+                   frozenset(["wall_heat_loss"]): after(0.35, cells=cells),
+                   frozenset(["check_valve_leak"]): after(0.3, cells=cells),
+                   frozenset(["reservoir_leak"]): after(0.1, cells=cells),
+                   frozenset(["friction_factor", "reservoir_leak"]): after(0.72, cells=cells),
+                   frozenset(["friction_factor", "wall_heat_loss"]): after(0.65, cells=cells),
+                   frozenset(["friction_factor", "check_valve_leak"]): after(0.64, cells=cells),
+                   frozenset(["wall_heat_loss", "check_valve_leak"]): after(0.99),
+                   frozenset(["wall_heat_loss", "reservoir_leak"]): after(0.4, cells=cells),
+                   frozenset(["check_valve_leak", "reservoir_leak"]): after(0.35, cells=cells)},
+                  {})
+
+
+def test_an_incomplete_set_is_searched_again_from_the_next_singles():
+    S = _mimic_script()
+    sel = _select(S, ["friction_factor", "wall_heat_loss", "check_valve_leak", "reservoir_leak"])
+    assert sorted(sel["set"].labels) == ["check_valve_leak", "wall_heat_loss"]
+    taken = [r for r in sel["restarts"] if r["taken"]]
+    assert [r["start"] for r in taken] == ["wall_heat_loss"]
+    assert sel["steps"][0]["added"] == "wall_heat_loss" and sel["steps"][0]["restart"]
+    v = selection.verdict(sel, 1.0, [{"sensor": "reservoir", "phase": "return", "z": 9.0}])
+    assert v["effect"] == "wall_heat_loss" and v["confident"]
+
+
+def test_without_other_starts_the_greedy_set_stays(monkeypatch):
+    """The same script with the restarts switched off keeps the mimic (the test above fails
+    without the feature)."""
+    monkeypatch.setattr(selection, "RESTARTS", 0)
+    sel = _select(_mimic_script(), ["friction_factor", "wall_heat_loss", "check_valve_leak",
+                                    "reservoir_leak"])
+    assert "friction_factor" in sel["set"].labels and sel["restarts"] == []

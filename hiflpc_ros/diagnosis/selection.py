@@ -16,6 +16,12 @@ Forward selection (the first step is the single-candidate ranking of today's con
    jointly with the set's members (every parameter, each fold's fit cycles, fit.refine), and the
    best of those by misfit is added if it raises the held-out shrink by at least ADD_MIN;
    otherwise the selection stops ("adds less than the threshold").
+Other starts: the best single candidate need not belong to the best set (an effect can mimic
+parts of two true ones better than either does alone). When the set found is not complete
+(explains < EXPLAIN_CONFIDENT or leaves a significant cell), forward selection is run again from
+each of the next RESTARTS singles (those explaining >= RESTART_MIN_EXPLAINED alone and not in
+the set); a set with clearly less misfit (by SWAP_GAIN, and explaining ADD_MIN more) replaces
+it; this stops at a complete set.
 Backward pass: each member's *share* is the held-out shrink it adds when added last, i.e.
 shrink(S) - shrink(S without it, refitted); while the smallest share is below DROP_MIN and the set
 has two or more members, that member is dropped (the set refitted without it).
@@ -47,6 +53,8 @@ EXPLAIN_CONFIDENT = 0.85
 MARGIN = 2.0
 SWAP_GAIN = 0.1        # a swap set with 10 % less misfit than the set replaces it
 SWAP_ROUNDS = 2        # at most twice
+RESTARTS = 3           # an incomplete set: forward selection again from the next singles
+RESTART_MIN_EXPLAINED = 0.25   # ... that explain at least this much alone
 RESIDUAL_Z = 2.5
 SIGNIFICANT_MIN = 2e-3
 
@@ -145,22 +153,15 @@ def _conflicts(member, chosen) -> bool:
     return False
 
 
-def select(singles: list[dict], g0: float, members_all: list, run, show=None) -> dict:
-    """Forward selection, backward pass and runner-ups (module docstring).
+def _complete(S: SetEval) -> bool:
+    """The set explains the gap: >= EXPLAIN_CONFIDENT and no significant misfit cell left."""
+    return S.m["explained"] >= EXPLAIN_CONFIDENT and not remaining(S.after)
 
-    `singles`: the single-candidate units' results, best first (the contract's candidate
-    ranking); `members_all`: every (effect, sensor) candidate; `run(units)`: executes units of
-    work (sets.run_unit) in order, here or on the task engine. Returns the selection record."""
-    show = show or (lambda *a: None)
-    ranked = [SetEval.from_unit(r, g0) for r in singles]
-    trace = []
-    if not ranked:
-        return {"set": None, "steps": [], "backward": [], "swaps": []}
-    S = ranked[0]
-    alternatives = {S.labels[0]: [r for r in ranked[1:]]}       # step-1 runner-ups, in order
-    trace.append({"step": 1, "added": S.labels[0], "set": S.describe(),
-                  "shortlist": [dict(r.describe(), effects=r.labels) for r in ranked[:SHORTLIST]]})
-    best_pair_sets = {}
+
+def _forward(S: SetEval, ranked, g0, members_all, run, show, alternatives, best_pair_sets,
+             trace) -> tuple[SetEval, str]:
+    """Forward selection from the one-member set S (module docstring, step 2); fills `trace`,
+    `alternatives` and `best_pair_sets`; returns (set, why it stopped)."""
     stop = "at most %d effects" % MAX_EFFECTS
     while len(S.members) < MAX_EFFECTS:
         if not remaining(S.after):
@@ -204,6 +205,51 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None) ->
         if len(best.members) == 2:
             best_pair_sets[tuple(sorted(best.labels))] = best
         S = best
+    return S, stop
+
+
+def select(singles: list[dict], g0: float, members_all: list, run, show=None) -> dict:
+    """Forward selection, backward pass and runner-ups (module docstring).
+
+    `singles`: the single-candidate units' results, best first (the contract's candidate
+    ranking); `members_all`: every (effect, sensor) candidate; `run(units)`: executes units of
+    work (sets.run_unit) in order, here or on the task engine. Returns the selection record."""
+    show = show or (lambda *a: None)
+    ranked = [SetEval.from_unit(r, g0) for r in singles]
+    trace = []
+    if not ranked:
+        return {"set": None, "steps": [], "backward": [], "swaps": []}
+    S = ranked[0]
+    alternatives = {S.labels[0]: [r for r in ranked[1:]]}       # step-1 runner-ups, in order
+    trace.append({"step": 1, "added": S.labels[0], "set": S.describe(),
+                  "shortlist": [dict(r.describe(), effects=r.labels) for r in ranked[:SHORTLIST]]})
+    best_pair_sets = {}
+    S, stop = _forward(S, ranked, g0, members_all, run, show, alternatives, best_pair_sets,
+                       trace)
+    # --- other starts: the best single alone need not be a member of the best set -----------
+    restarts = []
+    if not _complete(S):
+        for start in ranked[1:1 + RESTARTS]:
+            if start.labels[0] in S.labels or start.m["explained"] < RESTART_MIN_EXPLAINED:
+                continue
+            show(f"the set found explains {_pct(S.m['explained'])}: forward selection again "
+                 f"from {start.labels[0]}")
+            alt_trace = [{"step": 1, "added": start.labels[0], "set": start.describe(),
+                          "restart": True}]
+            alt_alts = {start.labels[0]: [r for r in ranked if r is not start]}
+            T, why = _forward(start, ranked, g0, members_all, run, show, alt_alts,
+                              best_pair_sets, alt_trace)
+            # clearly less misfit, by as much as an added effect must bring
+            better = (T.m["misfit"] < (1.0 - SWAP_GAIN) * S.m["misfit"]
+                      and T.m["explained"] - S.m["explained"] >= ADD_MIN)
+            restarts.append({"start": start.labels[0], "set": T.describe(),
+                             "taken": better, "steps": alt_trace})
+            if better:
+                S, stop = T, why
+                alternatives.update(alt_alts)
+                trace = alt_trace
+            if _complete(S):
+                break
     # --- backward pass, runner-ups, and swaps that do better ------------------------------
     backward, exchanges = [], []
     singles_by = {r.labels[0]: r for r in ranked}
@@ -225,7 +271,7 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None) ->
             best_pair_sets[tuple(sorted(w.labels))] = w
         S = w
     return {"set": S, "shares": shares, "steps": trace, "backward": backward, "swaps": swaps,
-            "exchanges": exchanges, "stop": stop, "ranked": ranked}
+            "exchanges": exchanges, "stop": stop, "ranked": ranked, "restarts": restarts}
 
 
 def _backward(S, singles_by, pairs, run, g0, show, log):
