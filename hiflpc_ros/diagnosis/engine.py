@@ -514,7 +514,11 @@ def _selection_record(sel: dict) -> dict:
     """The selection's trace for the JSON: each forward step, the backward pass, the stop."""
     return {"steps": sel.get("steps", []), "backward": sel.get("backward", []),
             "exchanges": sel.get("exchanges", []), "stop": sel.get("stop"),
+            "restarts": [{"start": r["start"], "set": r["set"], "taken": r["taken"]}
+                         for r in sel.get("restarts", [])],
             "thresholds": {"max_effects": selection.MAX_EFFECTS, "shortlist": selection.SHORTLIST,
+                           "restarts": selection.RESTARTS,
+                           "restart_min_explained": selection.RESTART_MIN_EXPLAINED,
                            "add_min_shrink": selection.ADD_MIN, "drop_min_share": selection.DROP_MIN,
                            "explain_name": selection.EXPLAIN_NAME,
                            "explain_confident": selection.EXPLAIN_CONFIDENT,

@@ -3,7 +3,9 @@
 
 Memory: VmRSS of the plant, the controller and the recorder read from /proc/PID/status every
 `sample_s` of wall time. The first fifth of the run is the warm-up (caches, DDS history
-fill; at least 30 s); "flat" means every later sample is within 5 % of the warm-up's last one. Lost samples:
+fill; at least 30 s); "flat" means every later sample is within 5 % of the warm-up's last one.
+The median of each quarter after the warm-up is printed too: the trend without the transients
+(the recorder's memory goes up and down with the backlog it holds). Lost samples:
 the bag is streamed back (io.bag.iter_sample_blocks refuses a gap or a repeat) and its samples
 counted against the hour's 36,000,000. The bag (~11 GB) is removed afterwards. Wall time is
 reported, and the largest bunch of messages the recorder took at once (from its /diagnostics,
@@ -19,6 +21,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 from ..core.channels import SAMPLE_DT_S
 
@@ -104,7 +108,11 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
                                                             / later[len(later) // 2] - 1), 2),
                      "max_change_pct": round(
                          100 * max(abs(v - ref) for v in later) / ref, 2),
-                     "samples": len(s)}
+                     "samples": len(s),
+                     # the trend without the transients: median of each quarter after warm-up
+                     "quarter_medians_mb": [round(float(np.median(q)) / 1024, 1)
+                                            for q in np.array_split(np.array(later), 4)
+                                            if len(q)]}
     flat = all(m["max_change_pct"] <= 5.0 for m in mem.values()) and len(mem) == 3
     out = {"sim_s": sim_s, "run_wall_s": round(run_wall, 1),
            "total_wall_s": round(time.monotonic() - t0, 1), "x_real_time": sim_s / run_wall,
@@ -122,7 +130,9 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
     print(f"  the recorder's /diagnostics ({len(bunches)} in the bag): largest bunch of messages "
           f"taken at once {out['recorder_largest_bunch']} (queue depth 20000)")
     for k, m in mem.items():
-        print(f"  {k} RSS (wall s, MB): " + " ".join(f"{t}:{v}" for t, v in m["series_mb"]))
+        print(f"  {k} RSS (wall s, MB): " + " ".join(f"{t}:{v}" for t, v in m["series_mb"])
+              + f"; median of each quarter after warm-up: "
+              + ", ".join(f"{v:g}" for v in m["quarter_medians_mb"]) + " MB")
     return out
 
 
