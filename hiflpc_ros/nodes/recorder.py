@@ -17,6 +17,12 @@ restarts under it (sample times go back), the bag is closed and the new run goes
 chunks, is logged with the path and the space needed, reported as ERROR on /diagnostics for
 `error_linger_s`, and the recorder exits with status 1.
 
+Memory: each subscription holds up to `queue_depth` messages the recorder has not taken yet
+(a backlog); its DDS readers free a sample once it is taken (the Fast DDS profile
+hiflpc_ros/data/fastdds_recorder.xml, used unless the user names a Fast DDS profile of their own
+or another RMW) and the freed heap is given back every TRIM_PERIOD_S, so the memory a backlog
+took comes back once it is drained.
+
 /diagnostics (diagnostic_msgs/DiagnosticArray, 1 Hz): one status "<node>: bag", OK while
 recording, WARN when the disk has room for less than a minute at the current rate or the
 largest bunch of messages taken in the last second reached half the queue depth, ERROR once a
@@ -137,7 +143,7 @@ class RecorderNode(Node):
             if self.error is not None:
                 return
             # the node's clock: /clock once use_sim_time is on, else the system time (what
-            # clock.now() gives then, for 1/60 of its cost; `sim` is updated once per bunch)
+            # clock.now() gives then, for 1/60 of its cost; `sim_time` is read once per bunch)
             t_ns = clock.now().nanoseconds if self.sim_time else time.time_ns()
             try:
                 bags.write(full, t_ns, raw)
