@@ -74,6 +74,13 @@ class Grow:
         return self.a[:self.n]
 
 
+def _keep_last(src: list) -> None:
+    """A held source [first sample index, rows] cut to its last HOLD_ROWS rows."""
+    n = src[1].shape[0]
+    if n > HOLD_ROWS:
+        src[0], src[1] = src[0] + n - HOLD_ROWS, src[1][-HOLD_ROWS:]
+
+
 WORKER_NICE = 10
 
 
@@ -197,19 +204,17 @@ class MonitorCore:
         p, l_ = self._src["p"], self._src["l"]
         if p is None or l_ is None:
             # one source heard only (no levels yet: timing not yet inferred, an idle rig):
-            # keep its last ~2 s, as when one source is far ahead of the other
+            # keep its last HOLD_ROWS, as when one source is far ahead of the other
             s = p if l_ is None else l_
-            if s is not None and s[1].shape[0] > HOLD_ROWS:
-                s[0], s[1] = s[0] + s[1].shape[0] - HOLD_ROWS, s[1][-HOLD_ROWS:]
+            if s is not None:
+                _keep_last(s)
             return
         a = max(p[0], l_[0])
         b = min(p[0] + p[1].shape[0], l_[0] + l_[1].shape[0])
         if b <= a:
-            # one source is far ahead of the other (a topic stopped): keep at most ~2 s
-            for key in ("p", "l"):
-                s = self._src[key]
-                if s[1].shape[0] > HOLD_ROWS:
-                    s[0], s[1] = s[0] + s[1].shape[0] - HOLD_ROWS, s[1][-HOLD_ROWS:]
+            # one source is far ahead of the other (a topic stopped): keep at most HOLD_ROWS
+            _keep_last(p)
+            _keep_last(l_)
             return
         P = p[1][a - p[0]:b - p[0]]
         L = l_[1][a - l_[0]:b - l_[0]]

@@ -158,7 +158,7 @@ def _complete(S: SetEval) -> bool:
     return S.m["explained"] >= EXPLAIN_CONFIDENT and not remaining(S.after)
 
 
-def _forward(S: SetEval, ranked, g0, members_all, run, show, alternatives, best_pair_sets,
+def _forward(S: SetEval, g0, members_all, run, show, alternatives, best_pair_sets,
              trace) -> tuple[SetEval, str]:
     """Forward selection from the one-member set S (module docstring, step 2); fills `trace`,
     `alternatives` and `best_pair_sets`; returns (set, why it stopped)."""
@@ -224,8 +224,7 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None) ->
     trace.append({"step": 1, "added": S.labels[0], "set": S.describe(),
                   "shortlist": [dict(r.describe(), effects=r.labels) for r in ranked[:SHORTLIST]]})
     best_pair_sets = {}
-    S, stop = _forward(S, ranked, g0, members_all, run, show, alternatives, best_pair_sets,
-                       trace)
+    S, stop = _forward(S, g0, members_all, run, show, alternatives, best_pair_sets, trace)
     # --- other starts: the best single alone need not be a member of the best set -----------
     restarts = []
     if not _complete(S):
@@ -237,8 +236,8 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None) ->
             alt_trace = [{"step": 1, "added": start.labels[0], "set": start.describe(),
                           "restart": True}]
             alt_alts = {start.labels[0]: [r for r in ranked if r is not start]}
-            T, why = _forward(start, ranked, g0, members_all, run, show, alt_alts,
-                              best_pair_sets, alt_trace)
+            T, why = _forward(start, g0, members_all, run, show, alt_alts, best_pair_sets,
+                              alt_trace)
             # clearly less misfit, by as much as an added effect must bring
             better = (T.m["misfit"] < (1.0 - SWAP_GAIN) * S.m["misfit"]
                       and T.m["explained"] - S.m["explained"] >= ADD_MIN)

@@ -1,6 +1,7 @@
 """rclpy helpers shared by the hiflpc nodes: QoS, config parameters, executors, main()."""
 from __future__ import annotations
 
+import os
 import sys
 from typing import Callable, Iterable
 
@@ -180,14 +181,11 @@ class ThreadScheduling:
     first time."""
 
     def __init__(self, priority: int):
-        import os
         self.priority = int(priority)
-        self._os = os
         self.state = "default (SCHED_OTHER)"
         self._warned = False
 
     def apply(self, realtime: bool) -> str | None:
-        os = self._os
         want = realtime and self.priority > 0
         if not hasattr(os, "sched_setscheduler"):
             if want:
