@@ -114,3 +114,36 @@ def test_gap_in_a_bag_is_an_error(sim_bag, tmp_path):
     with pytest.raises(BagError, match="missing"):
         export_csv(tmp_path / "gap", tmp_path / "x.csv")
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_chunk_indexes_are_kept_on_disk_not_in_memory(tmp_path):
+    """A long recording closes a chunk every flush (an hour in fast mode: ~11,000); their
+    summary indexes wait in an unlinked file (bag._ChunkIndexes), so the writer's memory does
+    not grow with them, and the summary still indexes every chunk."""
+    import tracemalloc
+    from mcap.reader import make_reader
+    bag = tmp_path / "many_chunks"
+    w = BagWriter(bag, flush_s=0.001)
+    c = w.add_topic("/clock", "rosgraph_msgs/msg/Clock", "data")
+    B = codec.rosbags_backend()
+    raw = [bytes(codec.typestore().serialize_cdr(codec.encode_clock(B, 10 * i),
+                                                  "rosgraph_msgs/msg/Clock"))
+           for i in range(4000)]
+    tracemalloc.start()
+    for i in range(1000):                     # each message spans 0.001 s: a chunk each
+        w.write_raw(c, i + 1, raw[i], (10 * i, 10))
+    before = tracemalloc.get_traced_memory()[0]
+    for i in range(1000, 4000):
+        w.write_raw(c, i + 1, raw[i], (10 * i, 10))
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert grown < 150_000, f"{grown} bytes for 3000 chunks"   # in memory: ~700 kB
+    assert [p.name for p in bag.iterdir()] == ["many_chunks_0.mcap"]   # nothing else on disk
+    w.close()
+    with open(bag / "many_chunks_0.mcap", "rb") as fh:
+        s = make_reader(fh, validate_crcs=True).get_summary()
+    assert len(s.chunk_indexes) == 4000
+    assert s.statistics.message_count == 4000 and s.statistics.chunk_count == 4000
+    assert [int(m.log_time) for m in
+            (x[2] for x in make_reader(open(bag / "many_chunks_0.mcap", "rb")).iter_messages())
+            ][::1000] == [1, 1001, 2001, 3001]

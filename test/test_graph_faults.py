@@ -2,6 +2,7 @@
 (SIGKILL) and its bag recovered, the recorder's disk full (a file size limit) with
 /diagnostics ERROR, the plant restarted under a running recorder, and Ctrl-C while a node
 publishes."""
+import os
 import signal
 import subprocess
 import sys
@@ -167,3 +168,46 @@ def test_ctrl_c_while_publishing_is_a_clean_stop(ros_env):
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_fast_plant_keeps_within_its_lead_of_a_recorder_and_lets_a_stopped_one_go(
+        ros_env, tmp_path, request):
+    """lockstep.recorders on the graph: a stopped recorder (SIGSTOP) holds a fast plant at
+    recorder_lead_s beyond what it has written (/diagnostics WARN says so) until
+    recorder_timeout_s; then the plant runs on, takes the recorder back once it reports
+    again, and the bag still holds every sample (its DDS queue held the rest)."""
+    ns = ns_for(request)
+    bag = tmp_path / "paced"
+    end_s, lead_s = 60.0, 1.0
+    lis = Listener("pace_listener", topics=("pressures",), namespace=ns)
+    seen = []
+    diag_listener(lis, seen)
+    with Graph(tmp_path / "logs", env=ros_env, namespace=ns) as g:
+        rec = g.start("recorder", {"output": str(bag)})
+        g.start("controller", {"wait_for_subscribers": 2})
+        plant = g.start("plant", {"mode": "fast", "end_s": end_s, "wait_for_subscribers": 2,
+                                  "recorder_lead_s": lead_s, "recorder_timeout_s": 3.0})
+        assert lis.spin_until(lambda: lis.n_samples >= 50000, 60), g.logs()
+        assert "is recording" in plant.log(), plant.log()
+        os.kill(rec.pid, signal.SIGSTOP)
+        lis.spin_until(lambda: False, 0.7)         # the plant reaches its lead and waits
+        k_held = lis.k_next
+        lis.spin_until(lambda: False, 1.5)
+        k_after = lis.k_next
+        assert lis.spin_until(lambda: "no longer waited for" in plant.log(), 10), plant.log()
+        assert lis.spin_until(lambda: lis.k_next >= k_after + 50000, 30), g.logs()
+        os.kill(rec.pid, signal.SIGCONT)
+        assert plant.wait(120) == 0, g.logs()
+        assert rec.stop(signal.SIGINT, 30) == 0, rec.log()
+        log = plant.log()
+    lis.close()
+    print(f"held at {k_held * 1e-4:.2f} s: {(k_after - k_held)} samples in 1.5 s")
+    assert k_after - k_held <= 100, "the plant ran on past its lead of a stopped recorder"
+    assert "reports again" in log, log
+    warned = [s for s in seen if s["name"].endswith("plant") and s["level"] == 1
+              and "for a recorder" in s["message"]]
+    assert warned, [s["message"] for s in seen if s["name"].endswith("plant")]
+    cols = bag_samples(bag)
+    n = len(cols["t_s"])
+    assert n == int(round(end_s / 1e-4)), f"{n} samples in the bag"
+    assert (abs(cols["t_s"][1:] - cols["t_s"][:-1] - 1e-4) < 1e-9).all()

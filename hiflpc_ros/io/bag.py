@@ -114,6 +114,47 @@ class _File:
             os.close(fd)
 
 
+class _ChunkIndexes:
+    """The chunk indexes of the summary, kept in an unlinked temporary file next to the bag
+    instead of memory (a bag of an hour in fast mode has ~11,000 of ~230 bytes each: the
+    recorder's memory would grow by ~2.5 MB an hour). What rosbags' McapWriter.close needs
+    of its `chunks` list: len, iteration (BytesIO records), clear; and append / pop for the
+    writer. Nothing is left on disk whatever happens to the process."""
+
+    def __init__(self, directory: Path):
+        self.fh = tempfile.TemporaryFile(dir=directory, prefix=".chunk_indexes.")
+        self.starts = array("q")          # where each index starts in the file
+        self.end = 0
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def append(self, record: bytes) -> None:
+        self.fh.seek(self.end)
+        self.fh.write(record)
+        self.fh.flush()                   # a full disk shows here, not at close
+        self.starts.append(self.end)
+        self.end += len(record)
+
+    def pop(self) -> None:
+        self.end = self.starts.pop()
+        self.fh.truncate(self.end)
+
+    def __iter__(self) -> Iterator[BytesIO]:
+        self.fh.flush()
+        bounds = list(self.starts) + [self.end]
+        for a, b in zip(bounds, bounds[1:]):
+            self.fh.seek(a)
+            rec = BytesIO()
+            rec.write(self.fh.read(b - a))   # rosbags writes rec.tell() bytes of rec
+            yield rec
+
+    def clear(self) -> None:
+        self.fh.close()
+        self.starts = array("q")
+        self.end = 0
+
+
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")   # opcode, length, channel, sequence, log, publish time
 
 
@@ -148,6 +189,7 @@ def _writer_class():
             # the summary after a failed write); messages per channel of the latest ones
             self.ends, self.t0s, self.t1s = array("q"), array("q"), array("q")
             self.recent: deque = deque(maxlen=KEEP_CHUNK_COUNTS)
+            self.chunks = _ChunkIndexes(path)
 
         @property
         def n_chunks(self) -> int:
@@ -158,21 +200,11 @@ def _writer_class():
             return self.ends[-1] if self.ends else self.header_end
 
         def close(self, version, metadata):
-            # rosbags writes each chunk index with record.tell() / getbuffer(): BytesIO again
-            # (kept as bytes while writing: a long recording holds one per chunk)
+            # rosbags writes each chunk index of `chunks` (_ChunkIndexes: read back from its
+            # file, as many times as a retried close needs)
             if self.chunk.bio.tell():
                 self.close_chunk()
-            bios = []
-            for b in self.chunks:
-                bio = BytesIO()
-                bio.write(b)
-                bios.append(bio)
-            self.chunks = bios
-            try:
-                super().close(version, metadata)
-            except BaseException:
-                self.chunks = [bytes(b.getbuffer()) for b in bios]
-                raise
+            super().close(version, metadata)
 
         def pending_bytes(self) -> int:
             return self.chunk.bio.tell()

@@ -152,7 +152,13 @@ TOPICS: tuple[Topic, ...] = (
 DIAGNOSTICS = Topic("/diagnostics", DIAGNOSTIC_ARRAY, "every node", "control",
                     "health of plant, controller and recorder, 1 Hz, for rqt_robot_monitor "
                     "and Foxglove")
-TOPIC = {t.name: t for t in TOPICS + (DIAGNOSTICS,)}
+# Not one of the rig's topics either: a recorder's progress, published next to each `pressures`
+# it records (`<ns>/recorded` for `<ns>/pressures`), so that a fast plant does not run more
+# than `recorder_lead_s` ahead of what its recorders have written (lockstep.recorders).
+RECORDED = Topic("recorded", FLOAT64_MULTI_ARRAY, "recorder", "control",
+                 "a recorder's progress: [samples of `pressures` written, recorder id]; "
+                 "-1 samples: it has stopped")
+TOPIC = {t.name: t for t in TOPICS + (DIAGNOSTICS, RECORDED)}
 MSGTYPES = sorted({t.msgtype for t in TOPIC.values()})
 
 # QoS of each kind (plain data; the nodes turn it into rclpy QoSProfile). Everything is
@@ -557,6 +563,34 @@ def decode_sample_hold(msg) -> Request:
     levels = tuple(check_event(n, float(v))
                    for n, v in zip(COMMAND_NAMES, data[_N_HOLD_HEAD + 2:]))
     return Request(k_from, k_until, measured, token, controller, levels)
+
+
+RECORDED_LABEL = "field:samples_written,recorder"
+
+
+def recorded_topic(pressures_topic: str) -> str:
+    """The `recorded` topic next to a (full) `pressures` topic name."""
+    return pressures_topic[: -len("pressures")] + RECORDED.name
+
+
+def encode_recorded(B: MsgBackend, samples: int, recorder: int) -> Any:
+    """A recorder's progress: `samples` of `pressures` written (-1: it has stopped)."""
+    data = np.array([float(samples), float(recorder)], dtype=np.float64)
+    layout = B["std_msgs/msg/MultiArrayLayout"](dim=[_dim(B, RECORDED_LABEL, 2, 1)],
+                                                data_offset=0)
+    return B[FLOAT64_MULTI_ARRAY](layout=layout, data=B.farray(data))
+
+
+def decode_recorded(msg) -> tuple[int, int]:
+    """(samples written, -1 if the recorder has stopped; recorder id); MessageError."""
+    dims = list(msg.layout.dim)
+    data = _as_array(msg.data)
+    if len(dims) != 1 or str(dims[0].label) != RECORDED_LABEL or data.size != 2:
+        raise MessageError(f"recorded: layout is not ({RECORDED_LABEL}), 2 values")
+    n = float(data[0])
+    if not (math.isfinite(n) and n == int(n) and -1 <= n < 2 ** 53):
+        raise MessageError(f"recorded: samples written {n!r} is not an integer >= -1")
+    return int(n), _id(float(data[1]), "recorded: recorder id", zero_ok=False)
 
 
 # --- diagnostics --------------------------------------------------------------------------

@@ -56,6 +56,7 @@ class RunBags:
         self.run_of: dict[str, int] = {}
         self.last_k: dict[str, int] = {}
         self.samples = 0                       # `pressures` samples written, every run
+        self.until: dict[str, int] = {}        # topic -> sample index its messages are written to
         self.messages = 0
 
     @property
@@ -112,6 +113,7 @@ class RunBags:
                 r = newest
             self.run_of[topic] = r
             self.last_k[topic] = k[0]
+            self.until[topic] = k[0] + k[1]
         self.bags[r].write_raw(self.conns[r][topic], t_ns, raw, k)
         self.messages += 1
         if k is not None and self.kind[topic][1]:

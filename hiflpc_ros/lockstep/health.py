@@ -15,6 +15,7 @@ from .gate import CommandGate, fmt_id
 
 LAG_WARN_S = 0.020      # realtime: publication this late is a WARN ...
 LAG_ERROR_S = 1.0       # ... and this late an ERROR
+RECORDER_WARN_S = 0.5   # fast mode: waiting this long for a recorder is a WARN
 RECENT_S = 5.0          # refusals and second controllers within this long are reported
 PLANT_SILENT_S = 2.0    # controller: no request from a plant for this long is a WARN
 
@@ -30,11 +31,13 @@ def plant_status(name: str, hardware_id: str, *, mode: str, started: bool, finis
                  sim_t_s: float, lag_s: float | None, lag_max_s: float | None,
                  waiting_s: float | None, gate: CommandGate, queue_depth: int,
                  horizon_s: float, counts: Mapping[str, int],
-                 scheduling: str | None = None) -> codec.DiagnosticStatus:
+                 scheduling: str | None = None, recorders: int = 0,
+                 recorder_held_s: float | None = None) -> codec.DiagnosticStatus:
     """`lag_s` / `lag_max_s`: realtime lag now / the largest since the last status (None in
     fast mode); `waiting_s`: how long the outstanding request has gone unanswered (None if
     the plant holds the commands it needs); `queue_depth`: messages waiting for their due
-    time."""
+    time; `recorders`: recorders a fast plant keeps within its lead of, `recorder_held_s`: how
+    long one has held it (None: not held)."""
     problems: list[tuple[int, str]] = []
     if not started:
         problems.append((codec.WARN, "waiting for a controller on sample_hold"))
@@ -50,6 +53,9 @@ def plant_status(name: str, hardware_id: str, *, mode: str, started: bool, finis
         problems.append((codec.ERROR, f"realtime lag {lag * 1e3:.0f} ms"))
     elif lag >= LAG_WARN_S:
         problems.append((codec.WARN, f"realtime lag {lag * 1e3:.1f} ms"))
+    if recorder_held_s is not None and recorder_held_s >= RECORDER_WARN_S:
+        problems.append((codec.WARN, f"waiting {recorder_held_s:.1f} s for a recorder to "
+                                     "write what was published (fast mode)"))
     others = gate.others_within(RECENT_S)
     if others:
         problems.append((codec.WARN, f"second controller {', '.join(map(fmt_id, others))} "
@@ -74,6 +80,8 @@ def plant_status(name: str, hardware_id: str, *, mode: str, started: bool, finis
         "controller hand-overs": gate.handovers,
         "commands taken": counts.get("commands", 0),
         "requests": counts.get("requests", 0),
+        "recorders kept up with (fast mode)": recorders,
+        "waiting for a recorder s": recorder_held_s,
     }
     if scheduling is not None:
         values["loop scheduling"] = scheduling

@@ -43,6 +43,7 @@ from ..lockstep import PlantLogic, plant_keys, plant_restart_only, sensor_noise,
 from ..lockstep.gate import CommandGate, fmt_id
 from ..lockstep.health import plant_status
 from ..lockstep.pacer import MODES, Pacer
+from ..lockstep.recorders import RecorderPace
 from .common import (LeanSpinner, RefusalLog, StartupError, accept, check_overrides, declare,
                      declare_config, describe, deserialize, keep_large_buffers, log_refusals,
                      ThreadScheduling, refuse, release_memory, run_main, topic_qos)
@@ -89,6 +90,14 @@ class PlantNode(Node):
         declare(self, "max_commands_bytes", codec.MAX_BYTES["commands"], describe(
             "a serialized commands message over this size is refused before decoding",
             read_only=True, lo=1024, hi=64 * 2**20, integer=True))
+        declare(self, "recorder_lead_s", 1.0, describe(
+            "fast mode: publish at most this much simulated time beyond what the slowest "
+            "recorder has written (its `recorded` reports), so that its backlog stays "
+            "bounded (0: never wait for a recorder); realtime mode never waits",
+            read_only=True, lo=0.0, hi=3600.0))
+        declare(self, "recorder_timeout_s", 2.0, describe(
+            "fast mode: a recorder that reports nothing for this long (wall) while the plant "
+            "waits for it is let go until it reports again", read_only=True, lo=0.05, hi=600.0))
         declare(self, "thread_priority", 50, describe(
             "realtime mode: SCHED_FIFO priority of the loop that integrates and publishes "
             "(1-99; 0: the default policy); refused by the OS: a warning, and the default",
@@ -106,6 +115,8 @@ class PlantNode(Node):
         self.max_lookahead = float(p("max_lookahead_s").value)
         self.gate = CommandGate(float(p("controller_timeout_s").value), self._lookahead_cap())
         self.max_commands_bytes = int(p("max_commands_bytes").value)
+        self.recorders = RecorderPace(sample_index(float(p("recorder_lead_s").value)),
+                                      float(p("recorder_timeout_s").value))
         self.status_name = codec.status_name(self.get_name(), self.get_namespace())
         self.refusals = RefusalLog(self.get_logger())
         self.noise = sensor_noise(self.cfg)
@@ -129,6 +140,9 @@ class PlantNode(Node):
             raw=True)
         self.sub_draw = self.create_subscription(
             B[codec.FLOAT64], "reservoir/draw", self.on_draw, topic_qos("reservoir/draw"))
+        self.sub_recorded = self.create_subscription(
+            B[codec.FLOAT64_MULTI_ARRAY], codec.RECORDED.name, self.on_recorded,
+            topic_qos(codec.RECORDED.name))
         check_overrides(self, self.cfg)
         log_refusals(self, self.cfg_keys)
         # the node is built by the thread that runs its loop (run_main)
@@ -154,7 +168,8 @@ class PlantNode(Node):
         # after huge messages were refused (keep_large_buffers keeps freed buffers otherwise)
         self.trim_at = time.monotonic() + TRIM_PERIOD_S
         self.counts = {"commands": 0, "commands_refused": 0, "repeats": 0, "draws": 0,
-                       "draws_refused": 0, "requests": 0, "requests_repeated": 0}
+                       "draws_refused": 0, "requests": 0, "requests_repeated": 0,
+                       "recorded_refused": 0}
         self.get_logger().info(
             f"plant ready: mode {self.mode}, {self.logic.batch_samples} samples a batch, "
             f"period {self.logic.sim.period} samples"
@@ -210,6 +225,26 @@ class PlantNode(Node):
         except codec.MessageError as exc:
             self.counts["draws_refused"] += 1
             self.refusals.log("reservoir/draw", exc)
+
+    def on_recorded(self, msg) -> None:
+        try:
+            samples, ident = codec.decode_recorded(msg)
+        except codec.MessageError as exc:
+            self.counts["recorded_refused"] += 1
+            self.refusals.log(codec.RECORDED.name, exc)
+            return
+        news = self.recorders.note(ident, samples, time.monotonic())
+        if news:
+            self.get_logger().info(news)
+
+    def held_by_recorder(self) -> bool:
+        """Fast mode: a recorder has not written enough of what was published yet."""
+        if self.mode != "fast":
+            return False
+        held, gone = self.recorders.holds(self.published_k, time.monotonic())
+        for text in gone:
+            self.get_logger().warning(text)
+        return held
 
     def on_parameters(self, params):
         cfg_changes = {p.name: p.value for p in params if p.name in self.cfg_keys}
@@ -293,14 +328,22 @@ class PlantNode(Node):
             self.started = True
             self._send_request()
         self._publish_due()
+        held = False
         while self.logic.can_step() and self.pacer.may_integrate(self.logic.request()[0]):
+            held = self.held_by_recorder()
+            if held:
+                break
             self._step()
             self._publish_due()
+        if not held:
+            self.recorders.release()
         if self.logic.finished and not self.pacer.queue:
             self.done = True
             return 0.0
         if self.pacer.queue:
             return self.pacer.wait_s(self.logic.request()[0] if self.logic.can_step() else None)
+        if held:   # until a recorder's next report wakes the loop, or one is due to be let go
+            return self.recorders.wait_s(time.monotonic())
         timeout = self.request_timeout if self.t_first is not None else min(
             0.2, self.request_timeout)  # the very first request may race discovery
         let_go = self.gate.check_silence()
@@ -384,6 +427,8 @@ class PlantNode(Node):
             "refused_by_kind": dict(self.gate.refused),
             "lookaheads_capped": self.gate.capped,
             "scheduling": self.scheduling.state,
+            "recorders_waited_for": self.recorders.recorders,
+            "waits_for_recorders": self.recorders.waits,
             **self.counts,
         }
         self.pub_status.publish(codec.encode_string(self.B, json.dumps(status)))
@@ -400,7 +445,9 @@ class PlantNode(Node):
             lag_max_s=self.lag_max_s if self.pacer.paced else None, waiting_s=waiting,
             gate=g, queue_depth=len(self.pacer.queue),
             horizon_s=self.logic.horizon * SAMPLE_DT_S, counts=self.counts,
-            scheduling=self.scheduling.state)
+            scheduling=self.scheduling.state, recorders=self.recorders.recorders,
+            recorder_held_s=(None if self.recorders.held_since is None or self.mode != "fast"
+                             else time.monotonic() - self.recorders.held_since))
         self.lag_max_s = None
         self.pub_diag.publish(codec.encode_diagnostics(
             self.B, self.get_clock().now().nanoseconds, [st]))
@@ -416,7 +463,8 @@ class PlantNode(Node):
 def loop(node: PlantNode, executor) -> int:
     # one `commands` message per wake-up: between two, due batches are published
     spinner = LeanSpinner(node, executor, [(node.sub_commands, node.on_commands, 1),
-                                           (node.sub_draw, node.on_draw)])
+                                           (node.sub_draw, node.on_draw),
+                                           (node.sub_recorded, node.on_recorded)])
     while not node.done:
         wait = node.work()
         if node.done:

@@ -49,6 +49,7 @@ from rclpy.signals import SignalHandlerOptions
 from ..io import codec
 from ..io.bag import BagError, free_bytes
 from ..io.runs import RunBags
+from ..lockstep.gate import fmt_id, random_tokens
 from .common import (LeanSpinner, StartupError, check_overrides, declare, describe, final_log,
                      qos, release_memory, run_main)
 
@@ -98,6 +99,8 @@ class RecorderNode(Node):
         self.bunches: list = []             # (monotonic time, messages taken at once)
         self._rate = (time.monotonic(), 0)  # for the disk-space estimate
         self.B = codec.rclpy_backend()
+        self.ident = next(random_tokens())
+        self.progress: dict[str, list] = {}  # pressures topic -> [publisher, samples reported]
         from diagnostic_msgs.msg import DiagnosticArray
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", qos("control"))
         self.create_timer(1.0, self.publish_diagnostics)
@@ -121,7 +124,8 @@ class RecorderNode(Node):
         if self.waiting:
             self.create_timer(0.5, self._discover)
             self._discover()
-        self.get_logger().info(f"recording {len(self.counts)} topics to {self.bags.base}"
+        self.get_logger().info(f"recorder {fmt_id(self.ident)}: recording {len(self.counts)} "
+                               f"topics to {self.bags.base}"
                                + (f" ({len(self.waiting)} more once they appear)"
                                   if self.waiting else ""))
 
@@ -156,6 +160,25 @@ class RecorderNode(Node):
         q.depth = max(q.depth, self.queue_depth)  # a lagging recorder must not lose samples
         sub = self.create_subscription(_msg_class(msgtype), full, cb, q, raw=True)
         self.subs.append((sub, cb))
+        if bags.kind[full][1]:   # a plant's `pressures`: say how far it is written
+            pub = self.create_publisher(_msg_class(codec.RECORDED.msgtype),
+                                        codec.recorded_topic(full), qos(codec.RECORDED.qos))
+            self.progress[full] = [pub, None]
+
+    def report_progress(self, stopped: bool = False) -> None:
+        """`recorded` next to each `pressures` topic whose written samples moved on (or -1
+        once stopped), so that a fast plant keeps within its lead of this recorder."""
+        for topic, entry in self.progress.items():
+            pub, last = entry
+            n = -1 if stopped else self.bags.until.get(topic)
+            if n is None or n == last:
+                continue
+            entry[1] = n
+            try:
+                pub.publish(codec.encode_recorded(self.B, n, self.ident))
+            except Exception as exc:  # noqa: BLE001 - a context shutting down
+                if self.context.ok():
+                    self.get_logger().warning(f"{codec.RECORDED.name} not published: {exc}")
 
     def _discover(self) -> None:
         if not self.waiting:
@@ -175,6 +198,7 @@ class RecorderNode(Node):
         self.error = str(exc)
         self.t_error = time.monotonic()
         self.get_logger().error(f"recording stopped: {exc}")
+        self.report_progress(stopped=True)      # a fast plant need not wait for this one
         try:
             self.bags.close()
         except BagError:
@@ -236,6 +260,7 @@ class RecorderNode(Node):
                 and now - self.last_msg >= self.idle_timeout)
 
     def close(self) -> None:
+        self.report_progress(stopped=True)
         if self.error is not None:
             return
         if not all(b.closed for b in self.bags.bags):
@@ -270,6 +295,8 @@ def loop(node: RecorderNode, executor) -> int:
                                   coalesce_s=0.005)
         node.sim_time = node.get_clock().ros_time_is_active
         node.note_taken(spinner.spin_once(0.05))
+        if node.error is None:
+            node.report_progress()
         if time.monotonic() >= node.trim_at:
             node.trim_at = time.monotonic() + TRIM_PERIOD_S
             release_memory()
@@ -290,6 +317,7 @@ def loop(node: RecorderNode, executor) -> int:
     last, quiet_since = -1, time.monotonic()
     while rclpy.ok() and time.monotonic() < t_end:
         spinner.spin_once(0.01)
+        node.report_progress()
         n = sum(node.counts.values())
         if n != last:
             last, quiet_since = n, time.monotonic()

@@ -87,7 +87,7 @@ def target_decoders(n: int, derandomize: bool = True, counter: Counter | None = 
     ts = codec.typestore()
     c = counter or Counter()
     decoders = (codec.decode_pressures, codec.decode_state, codec.decode_commands,
-                codec.decode_sample_hold)
+                codec.decode_sample_hold, codec.decode_recorded)
 
     @_settings(n, derandomize)
     @given(dims=S["dims"], offset=S["offset"], data=S["data"], text=st.text(max_size=60),

@@ -71,6 +71,7 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
             rec_rc = rec.stop(timeout=120)
             ctl.stop()
             logs = g.logs()
+            plant_log = plant.log()
         if rc != 0 or rec_rc != 0:
             print(f"soak: the run failed (plant rc {rc}, recorder rc {rec_rc})")
             return {"error": "the soak run failed", "log": logs[-3000:]}
@@ -92,6 +93,8 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
         except BagError:
             pass
     expected = int(round(sim_s / SAMPLE_DT_S))
+    # the plant's pacing by the recorder (lockstep.recorders): how often it let the recorder go
+    let_go = plant_log.count("no longer waited for")
     mem = {}
     t_warm = max(0.2 * run_wall, 30.0)
     for name, s in series.items():
@@ -119,7 +122,7 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
            "bag_samples": n, "expected_samples": expected, "lost_samples": expected - n,
            "bag_error": err, "rss": mem, "memory_flat_within_5pct": flat,
            "recorder_largest_bunch": max(bunches, default=None),
-           "recorder_diagnostics": len(bunches)}
+           "recorder_diagnostics": len(bunches), "recorder_let_go": let_go}
     print(f"soak: {sim_s:g} s simulated in fast mode with the recorder: {run_wall:.0f} s wall "
           f"({out['x_real_time']:.1f}x), {out['total_wall_s']:.0f} s with the read-back; bag "
           f"{n} of {expected} samples ({expected - n} lost{'; ' + err if err else ''}); RSS "
@@ -128,7 +131,8 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
                       for k, m in mem.items())
           + f": {'flat' if flat else 'NOT flat'} within 5 %", flush=True)
     print(f"  the recorder's /diagnostics ({len(bunches)} in the bag): largest bunch of messages "
-          f"taken at once {out['recorder_largest_bunch']} (queue depth 20000)")
+          f"taken at once {out['recorder_largest_bunch']} (queue depth 20000); the plant let "
+          f"the recorder go {let_go} times (silent for recorder_timeout_s)")
     for k, m in mem.items():
         print(f"  {k} RSS (wall s, MB): " + " ".join(f"{t}:{v}" for t, v in m["series_mb"])
               + f"; median of each quarter after warm-up: "
