@@ -24,7 +24,8 @@ lockstep, with one round trip per n + 1 periods.
 The controller's two modes (`open_loop`, the seed's RTW diagram, and `closed_loop`) are those
 of `core.controller.Controller`, which ControllerLogic extends. `bagsink.py` writes a run's
 messages as the graph would publish them (`hiflpc simulate --bag`); `pacer.py` paces a
-realtime plant against a monotonic clock.
+realtime plant against a monotonic clock; `recorders.py` keeps a fast plant within a lead of
+what its recorders have written.
 """
 from .controller import ControllerLogic
 from .params import SYNC_KEY, controller_keys, plant_keys, plant_restart_only

@@ -9,6 +9,8 @@ span, and only then does the plant integrate it. In `fast` mode it does so at on
 goes as fast as plant and controller allow; in `realtime` mode each batch is published when
 wall time reaches its simulated end (simulated time follows wall time) and the plant still
 never passes the commands it holds: if the controller lags, the plant waits and says so.
+A fast plant also keeps within `recorder_lead_s` of what each recorder reports written on
+`recorded` (lockstep.recorders), so that a recorder on a busy host does not pile up a backlog.
 
 One controller in charge (`lockstep.gate.CommandGate`): each request carries a token, and
 the plant takes only an answer that carries it, spans the request, and comes from the
@@ -21,7 +23,8 @@ Parameters: `mode` (realtime, the default, | fast), `batch_samples` (samples per
 publish the last cycle's report and exit; 0 = run until shut down), `wait_for_subscribers`
 (hold the first sample until `pressures` has that many subscribers, e.g. a recorder, then
 0.5 s for their other subscriptions to match), `request_timeout_s`, `controller_timeout_s`,
-`max_lookahead_s`, `max_commands_bytes`; `config_file` and every model key of
+`max_lookahead_s`, `max_commands_bytes`, `thread_priority`, `recorder_lead_s`,
+`recorder_timeout_s`; `config_file` and every model key of
 config/hiflpc.yaml by its dotted name.
 """
 from __future__ import annotations

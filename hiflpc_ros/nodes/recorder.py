@@ -17,11 +17,16 @@ restarts under it (sample times go back), the bag is closed and the new run goes
 chunks, is logged with the path and the space needed, reported as ERROR on /diagnostics for
 `error_linger_s`, and the recorder exits with status 1.
 
+Progress: after each bunch of messages written, `recorded` (samples of `pressures` written,
+this recorder's id; -1 once it stops) is published next to each `pressures` topic recorded, and
+a fast plant does not run more than its `recorder_lead_s` beyond it (lockstep.recorders).
+
 Memory: each subscription holds up to `queue_depth` messages the recorder has not taken yet
-(a backlog); its DDS readers free a sample once it is taken (the Fast DDS profile
-hiflpc_ros/data/fastdds_recorder.xml, used unless the user names a Fast DDS profile of their own
-or another RMW) and the freed heap is given back every TRIM_PERIOD_S, so the memory a backlog
-took comes back once it is drained.
+(a backlog; behind a fast plant, about its recorder_lead_s); its DDS readers free a sample once
+it is taken (the Fast DDS profile hiflpc_ros/data/fastdds_recorder.xml, used unless the user
+names a Fast DDS profile of their own or another RMW) and the freed heap is given back every
+TRIM_PERIOD_S, so the memory a backlog took comes back once it is drained; the summary's chunk
+indexes wait in an unlinked file until the bag is closed (io.bag).
 
 /diagnostics (diagnostic_msgs/DiagnosticArray, 1 Hz): one status "<node>: bag", OK while
 recording, WARN when the disk has room for less than a minute at the current rate or the
