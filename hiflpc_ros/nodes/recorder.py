@@ -129,8 +129,8 @@ class RecorderNode(Node):
         if self.waiting:
             self.create_timer(0.5, self._discover)
             self._discover()
-        self.get_logger().info(f"recorder {fmt_id(self.ident)}: recording {len(self.counts)} "
-                               f"topics to {self.bags.base}"
+        self.get_logger().info(f"recording {len(self.counts)} topics to {self.bags.base} "
+                               f"(recorder {fmt_id(self.ident)})"
                                + (f" ({len(self.waiting)} more once they appear)"
                                   if self.waiting else ""))
 
