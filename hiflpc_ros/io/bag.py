@@ -231,31 +231,40 @@ def _writer_class():
                 self.close_chunk()
 
         def close_chunk(self) -> None:
-            """Write the pending chunk and its message indexes in one write, with the CRC-32
-            of its uncompressed records (rosbags writes 0: "not computed")."""
+            """Write the pending chunk and its message indexes, with the CRC-32 of its
+            uncompressed records (rosbags writes 0: "not computed"): the chunk's bytes straight
+            from the pending buffer (no copy of the megabyte; a failed write is cut off by
+            keep_chunks)."""
             ch = self.chunk
             raw = ch.bio.getbuffer()
-            compressed = self.compressor(bytes(raw)) if self.compression else raw
-            head = struct.pack("<QQQI", ch.message_start_time, ch.message_end_time, len(raw),
-                               zlib.crc32(raw))
-            body = BytesIO()
-            body.write(head)
-            body.write(_mcap_string(self.compression))
-            body.write(struct.pack("<Q", len(compressed)))
-            body.write(compressed)
-            out = BytesIO()
-            _record(out, OP_CHUNK, body.getbuffer())
-            del raw
-            start = self.bio.tell()
-            chunk_len = out.tell()
-            offsets = []
-            for cid, msgs in ch.msgs.items():
-                offsets.append((cid, start + out.tell()))
-                flat = [v for m in msgs for v in m]
-                _record(out, OP_MESSAGE_INDEX,
-                        struct.pack(f"<HI{len(flat)}Q", cid, 8 * len(flat), *flat))
-            index_len = out.tell() - chunk_len
-            self.bio.write(out.getbuffer())          # all of it, or OSError
+            compressed = None
+            try:
+                compressed = self.compressor(bytes(raw)) if self.compression else raw
+                comp = _mcap_string(self.compression)
+                body_len = 28 + len(comp) + 8 + len(compressed)
+                head = (struct.pack("<BQ", OP_CHUNK, body_len)
+                        + struct.pack("<QQQI", ch.message_start_time, ch.message_end_time,
+                                      len(raw), zlib.crc32(raw))
+                        + comp + struct.pack("<Q", len(compressed)))
+                start = self.bio.tell()
+                chunk_len = 9 + body_len
+                offsets, parts, pos = [], [], start + chunk_len
+                for cid, msgs in ch.msgs.items():
+                    offsets.append((cid, pos))
+                    flat = [v for m in msgs for v in m]
+                    rec = struct.pack(f"<BQHI{len(flat)}Q", OP_MESSAGE_INDEX, 6 + 8 * len(flat),
+                                      cid, 8 * len(flat), *flat)
+                    parts.append(rec)
+                    pos += len(rec)
+                indexes = b"".join(parts)
+                index_len = len(indexes)
+                self.bio.write(head)                    # each all of it, or OSError
+                self.bio.write(compressed)
+                self.bio.write(indexes)
+                n_compressed, n_raw = len(compressed), len(raw)
+            finally:
+                del compressed
+                raw.release()
             idx = BytesIO()
             idx.write(struct.pack("<QQQQI", ch.message_start_time, ch.message_end_time, start,
                                   chunk_len, 10 * len(offsets)))
@@ -263,9 +272,9 @@ def _writer_class():
                 idx.write(struct.pack("<HQ", cid, off))
             idx.write(struct.pack("<Q", index_len))
             idx.write(_mcap_string(self.compression))
-            idx.write(struct.pack("<QQ", len(compressed), ch.bio.tell()))
+            idx.write(struct.pack("<QQ", n_compressed, n_raw))
             self.chunks.append(bytes(idx.getbuffer()))
-            self.ends.append(start + out.tell())
+            self.ends.append(start + chunk_len + index_len)
             self.t0s.append(min(ch.message_start_time, 2**63 - 1))
             self.t1s.append(ch.message_end_time)
             self.recent.append({c: len(m) for c, m in ch.msgs.items()})

@@ -3,7 +3,9 @@
 
 Memory: VmRSS of the plant, the controller and the recorder read from /proc/PID/status every
 `sample_s` of wall time. The first fifth of the run is the warm-up (caches, DDS history
-fill; at least 30 s); "flat" means every later sample is within 5 % of the warm-up's last one.
+fill; at least 30 s); "flat" means every later sample is within 5 % of the warm-up's level: the
+median of its last 10 samples (20 s; one sample alone may fall on a trough of the allocator's
+churn, and the criterion would carry its noise).
 The median of each quarter after the warm-up is printed too: the trend without the transients
 (the recorder's memory goes up and down with the backlog it holds). Lost samples:
 the bag is streamed back (io.bag.iter_sample_blocks refuses a gap or a repeat) and its samples
@@ -102,7 +104,7 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
         later = [v for t, v in s if t > t_warm]
         if not warm or len(later) < 3:
             continue
-        ref = warm[-1]
+        ref = float(np.median(warm[-10:]))
         step = max(1, len(s) // 12)
         mem[name] = {"series_mb": [(round(t), round(v / 1024)) for t, v in s[::step]],
                      "warm_kb": ref, "min_kb": min(later), "max_kb": max(later),
