@@ -439,3 +439,24 @@ def test_the_plant_keeps_no_record_of_past_cycles():
     assert n >= 79
     assert grown < 50 * n, (grown, n)      # measured ~0; it was ~1,200 bytes a cycle
     assert run_open_loop(cfg, 3).cycles and len(run_open_loop(cfg, 3).cycles) == 3
+
+
+def test_a_node_keeps_only_the_latest_closed_loop_decisions(monkeypatch):
+    """The controller node closes the loop for hours: it keeps the number of its decisions
+    and the latest DecisionLog.LAST (100; 5 here), not one tuple a cycle; its commands are the
+    same."""
+    from hiflpc_ros.core.controller import DecisionLog
+    monkeypatch.setattr(DecisionLog, "LAST", 5)
+    cfg = load_config(overrides={"initial.p_res_pa": 4.0e5})
+    closed = ClosedLoopSettings(4.4e5)
+    runs = {}
+    for keep in (True, False):
+        ctl = ControllerLogic(cfg, mode="closed_loop", closed=closed, keep_decisions=keep)
+        runs[keep] = (run_lockstep(cfg, 60000, ctl, lookahead=9, keep_blocks=True,
+                                   draws=((0.0, 2e-5),)), ctl)
+    (full, ctl_full), (lean, ctl_lean) = runs[True], runs[False]
+    n = len(ctl_full.decisions)
+    assert n > DecisionLog.LAST                  # 30 s: more cycles than it keeps
+    assert len(ctl_lean.decisions) == n and len(ctl_lean.decisions.items) == DecisionLog.LAST
+    assert list(ctl_lean.decisions) == list(ctl_full.decisions)[-DecisionLog.LAST:]
+    assert all(np.array_equal(a.commands, b.commands) for a, b in zip(full.blocks, lean.blocks))

@@ -18,6 +18,7 @@ side (answers to the plant's requests, the guarded look-ahead) on top of it.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 from .channels import SAMPLE_DT_S, sample_index as _k
@@ -119,13 +120,43 @@ def _check_mode(mode: str) -> None:
         raise ConfigError(f"'mode' = {mode!r} must be one of {', '.join(MODES)}", "mode")
 
 
+class DecisionLog:
+    """The closed loop's decisions, (k0, reservoir reading, injection scale) a cycle: all of
+    them (`keep`, for in-process runs and their checks), or their number and the latest LAST
+    only (a node closing the loop for hours: a tuple a cycle would grow it ~1.4 MB an hour)."""
+
+    LAST = 100
+
+    def __init__(self, keep: bool = True):
+        self.items: list | deque = [] if keep else deque(maxlen=self.LAST)
+        self.n = 0
+
+    def append(self, decision: tuple) -> None:
+        self.items.append(decision)
+        self.n += 1
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        return iter(self.items)
+
+    def truncate(self, n: int) -> None:
+        """Back to the first n decisions (a look-ahead's plans undone)."""
+        for _ in range(min(self.n - n, len(self.items))):
+            self.items.pop()
+        self.n = min(n, self.n)
+
+
 class Controller:
     """Plans the commands of each controller period: the RTW cycle schedule (open loop) or the
     setpoint rule (closed loop), started and stopped on demand, plus the buffer regulator."""
 
     def __init__(self, cfg: Config, *, mode: str = "open_loop", cycles: int | None = None,
-                 autostart: bool = True, closed: ClosedLoopSettings | None = None):
+                 autostart: bool = True, closed: ClosedLoopSettings | None = None,
+                 keep_decisions: bool = True):
         _check_mode(mode)
+        self._keep_decisions = keep_decisions
         self.mode = mode
         self.closed = closed or ClosedLoopSettings()
         self.closed.check()
@@ -185,7 +216,7 @@ class Controller:
         self.pending: list[Event] = []
         self._fire: list[int] = []
         self.fired = 0
-        self.decisions: list[tuple[int, float | None, float]] = []  # (k0, p_res, scale)
+        self.decisions = DecisionLog(self._keep_decisions)   # (k0, p_res, scale) a cycle
 
     # requests from the robot -------------------------------------------------------------------
     def fire(self, n: int) -> None:

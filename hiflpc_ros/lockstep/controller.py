@@ -55,7 +55,7 @@ class ControllerLogic(Controller):
         (self.regulator.open, self.remaining, self.next_slot, self.busy_until, pending,
          self.fired, n_dec) = snap
         self.pending = list(pending)
-        del self.decisions[n_dec:]
+        self.decisions.truncate(n_dec)
         self.next_k = k
 
     # take-over ----------------------------------------------------------------------------

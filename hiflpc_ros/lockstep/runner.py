@@ -69,7 +69,7 @@ def run_lockstep(cfg: Config, end_k: int, controller: ControllerLogic | None = N
         if on_step is not None:
             on_step(step)
     res.fired = ctl.fired
-    res.decisions = ctl.decisions
+    res.decisions = list(ctl.decisions)
     return res
 
 

@@ -77,7 +77,8 @@ class ControllerNode(Node):
             self.closed = self._closed({})
             self.logic = ControllerLogic(self.cfg, ident=self.ident, mode=p("mode"),
                                          cycles=int(p("cycles")) or None,
-                                         autostart=bool(p("autostart")), closed=self.closed)
+                                         autostart=bool(p("autostart")), closed=self.closed,
+                                         keep_decisions=False)
         except ConfigError as exc:
             raise StartupError(str(exc)) from None
         self.wait_for = int(p("wait_for_subscribers"))
