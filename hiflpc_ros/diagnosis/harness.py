@@ -231,7 +231,8 @@ def small_plan() -> list[dict]:
 
 # --- one run -----------------------------------------------------------------------------------
 
-def _active(members, cfg) -> list:
+def active_effects(members, cfg) -> list:
+    """The effects of planned members ({effect, sensor, params}), checked, ready to install."""
     out = []
     for m in members:
         eff = fx.get_effect(m["effect"])
@@ -242,7 +243,7 @@ def _active(members, cfg) -> list:
 def _build(spec: dict, cfg):
     """(effects, overrides, transforms, reported params) of a planned run (pairs: drawn)."""
     if spec["kind"] in ("library", "pair"):
-        return _active(spec["members"], cfg), {}, [], spec["params"]
+        return active_effects(spec["members"], cfg), {}, [], spec["params"]
     if spec["kind"] == "null":
         return [], {}, [], {}
     rng = np.random.default_rng(spec["params"]["draw_seed"])
@@ -260,7 +261,7 @@ def _null_floor(cycles: int, cfg, seed: int) -> dict:
 def _alone_significant(member: dict, cycles: int, cfg, seed: int, floor: dict) -> tuple[bool, float]:
     """Whether one effect alone, noise-free (the study's cycle-to-cycle spread), leaves a cell
     above 2.5 x the study's noise floor (and 0.2 % of the swing): (yes, largest z)."""
-    block = synth.simulate_run(cycles, _active([member], cfg), cfg, seed=seed, noise={})
+    block = synth.simulate_run(cycles, active_effects([member], cfg), cfg, seed=seed, noise={})
     ctx = prepare(synth.as_run(block), cfg)
     g = ctx.gm.gap_map(ctx.nominal_cols)["gap"]
     z = max(g[s][p] / max(floor[s][p], 1e-12) for s in g for p in g[s] if g[s][p] > 2e-3) \
