@@ -9,6 +9,9 @@ def test_a_null_run_is_quiet_and_an_effect_is_not():
     leak = null_alarm({"seed": 4242, "cycles": 8, "members": [
         {"effect": "reservoir_leak", "sensor": None, "params": {"area_m2": 8e-8}}]})
     assert leak["significant_cells"] and leak["z_max"] > 2.5
+    from hiflpc_ros.diagnosis.harness import DAQ_FORMS
+    daq = null_alarm({"seed": 5, "cycles": 16, "form": dict(DAQ_FORMS[5])})   # 5 kHz, inferred
+    assert daq["significant_cells"] == [] and 0 < daq["z_max"] < 2.5
 
 
 def test_rate_and_bound_do_not_depend_on_the_workers():

@@ -301,7 +301,8 @@ def signature_where(spec: dict, cycles: int, cfg) -> tuple[str, str, dict]:
     return s, p, gm["gap"]
 
 
-def _load_form(block, form: dict, d: str, cfg):
+def load_form(block, form: dict, d: str, cfg):
+    """The run `block` written through a DAQ form (DAQ_FORMS) into directory d, read back."""
     import yaml
     from . import daq
     kw = {k: form[k] for k in ("rate_hz", "units", "gauge", "time_unit", "commands", "start_s",
@@ -324,7 +325,7 @@ def run_one(spec: dict, cycles: int = 16, workdir: str | None = None) -> dict:
         block = synth.simulate_run(cycles, effs, cfg, seed=spec["seed"], overrides=ov,
                                    transforms=tr)
         if spec.get("form"):
-            run = _load_form(block, spec["form"], d, cfg)
+            run = load_form(block, spec["form"], d, cfg)
         else:
             path = os.path.join(d, "run.csv")
             synth.write_csv(block, path)
