@@ -103,3 +103,31 @@ def test_a_clean_run_has_no_replay_warning(runs):
     q = p.copy()
     q[k_open - 5000:] += np.minimum(np.arange(q.size - k_open + 5000) * 50.0, 10000.0)
     assert unexplained_buffer_rises(q, level, closing=closing) != []
+
+
+def test_a_buffer_opening_hidden_by_a_5_khz_record_is_taken_from_its_rise(tmp_path):
+    """At 5 kHz the reading the controller decided the refill on is not in the record; put back
+    on the grid it lay 24 Pa above buf_on (the controller's own was 94 Pa below), so the rule
+    kept the valve shut, the replay lost the refill and every later cycle (reservoir misfit up
+    to 90 % of its swing in this run). The rise the opening gave is in the record: the replay
+    opens the valve there. A rise with the reading far above the threshold is still reported."""
+    from hiflpc_ros.diagnosis import synth
+    from hiflpc_ros.diagnosis.harness import DAQ_FORMS, load_form
+    from hiflpc_ros.diagnosis.data import from_arrays
+    cfg = load_config()
+    block = synth.simulate_run(16, [], cfg, seed=501, c2c=0.0)
+    run = load_form(block, dict(DAQ_FORMS[0]), str(tmp_path), cfg)
+    rep = Replay(run, cfg)
+    assert rep.warnings == [], rep.warnings
+    assert "opened where the record rises" in rep.buf_valve_source
+    model = rep.simulate()
+    err = np.abs(model.measured[:, 2] - run.measured[:, 2]).max()
+    assert err < 2000.0, err                   # the reservoir followed (lost refill: ~10 kPa)
+    # a rise while the buffer reads 7 kPa above buf_on (a third of the band): not an opening
+    m = block.measured.copy()
+    k = int(1.0 / 1e-4)
+    assert m[k, 3] - cfg["controller.buf_on_pa"] > 5000.0
+    m[k:, 3] += np.minimum(np.arange(m.shape[0] - k) * 50.0, 10000.0)
+    odd = from_arrays(block.t_s, m, block.commands, "<rise>", has_buf_valve=False, has_draw=False)
+    odd.commands[:, 4:] = 0.0
+    assert any("rises at t = 0.987" in w for w in Replay(odd, cfg).warnings)

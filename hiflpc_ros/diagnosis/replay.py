@@ -47,13 +47,16 @@ def command_events(cmds: np.ndarray, channels) -> list[tuple[int, str, float]]:
     return ev
 
 
-def reconstruct_buffer_valve(p_buf: np.ndarray, cfg: Config) -> list[tuple[int, str, float]]:
-    """The regulator's decisions on the recorded buffer pressure, as the controller made them."""
+def reconstruct_buffer_valve(p_buf: np.ndarray, cfg: Config,
+                             force_open: frozenset = frozenset()) -> list[tuple[int, str, float]]:
+    """The regulator's decisions on the recorded buffer pressure, as the controller made them;
+    at the period starts in `force_open` a shut valve is opened whatever the reading (the data
+    shows the rise that opening gave: Replay)."""
     reg = BufferRegulator(cfg["controller.buf_on_pa"], cfg["controller.buf_off_pa"])
     period = max(1, sample_index(cfg["controller.period_s"]))
     ev = []
     for k in range(period, p_buf.shape[0], period):
-        v = reg.decide(float(p_buf[k - 1]))
+        v = reg.decide(-np.inf if k in force_open and not reg.open else float(p_buf[k - 1]))
         if v is not None:
             ev.append((k, "buf_valve", v))
     return ev
@@ -100,6 +103,31 @@ def unexplained_buffer_rises(p_buf: np.ndarray, valve_open: np.ndarray, rise_pa:
     return out
 
 
+NEAR_ON = 0.05   # Replay: a reading this far into the band above buf_on may hide an opening
+
+
+def _valve_level(events, n: int) -> np.ndarray:
+    """The reconstructed valve's command level (open: True) at every sample."""
+    level = np.zeros(n, bool)
+    state, last = 0.0, 0
+    for k, _, v in events:
+        level[last:k] = state > 0
+        state, last = v, k
+    level[last:] = state > 0
+    return level
+
+
+def _opening_before(p_buf: np.ndarray, i: int, cfg: Config, window: int = 200) -> int:
+    """The period start at which the valve most likely opened for a rise found at sample i
+    (unexplained_buffer_rises: the rise lies within `window` samples after i): of the period
+    starts from one period before i to the end of the window, the one whose deciding reading
+    (the sample before it) is lowest."""
+    period = max(1, sample_index(cfg["controller.period_s"]))
+    ks = [k for k in range((max(i - period, period) // period) * period, i + window + 1, period)
+          if 1 <= k < p_buf.shape[0]]
+    return min(ks, key=lambda k: (float(p_buf[k - 1]), k)) if ks else period
+
+
 def initial_level(x: np.ndarray, draining: np.ndarray, most: int) -> float:
     """A tank's pressure at sample 0: the mean of its samples before the valve that drains it
     first opens (at most `most` of them), or, if it opens at once, the intercept at sample 0 of
@@ -142,17 +170,34 @@ class Replay:
             ev += command_events(run.commands, ("buf_valve",))
             self.buf_valve_source = "recorded"
         else:
-            bv = reconstruct_buffer_valve(run.measured[:, _BUF], self.cfg)
-            ev += bv
-            self.buf_valve_source = "reconstructed (controller on/off rule on the recorded buffer)"
-            level = np.zeros(run.n, bool)
-            state, last = 0.0, 0
-            for k, _, v in bv:
-                level[last:k] = state > 0
-                state, last = v, k
-            level[last:] = state > 0
+            p_buf = run.measured[:, _BUF]
             closing = valve_close_samples(self.cfg["valves.bfv_wn_rad_s"], self.cfg["valves.zeta"])
-            odd = unexplained_buffer_rises(run.measured[:, _BUF], level, closing=closing)
+            bv = reconstruct_buffer_valve(p_buf, self.cfg)
+            odd = unexplained_buffer_rises(p_buf, _valve_level(bv, run.n), closing=closing)
+            self.buf_valve_source = "reconstructed (controller on/off rule on the recorded buffer)"
+            if odd:
+                # The rule kept the valve shut where the buffer then rose: the reading it was
+                # decided on lay near the threshold and is not in the record as the controller
+                # read it (a DAQ below 10 kHz logs every other sample, interpolated between; the
+                # reading's noise decides). The rise is the opening's own trace: open it at the
+                # period start before the rise whose reading is lowest, and re-run the rule;
+                # only where that reading lies within NEAR_ON of the hysteresis band above the
+                # threshold (measured at 5 kHz: the reading put back on the grid lay 120-200 Pa
+                # above the one the controller had, 1 % of the band); further up the valve
+                # cannot have opened there, and the warning stands.
+                on, off = self.cfg["controller.buf_on_pa"], self.cfg["controller.buf_off_pa"]
+                near = on + NEAR_ON * (off - on)
+                ks = [_opening_before(p_buf, i, self.cfg) for i in odd]
+                forced = frozenset(k for k in ks if p_buf[k - 1] <= near)
+                bv2 = reconstruct_buffer_valve(p_buf, self.cfg, forced)
+                odd2 = unexplained_buffer_rises(p_buf, _valve_level(bv2, run.n), closing=closing)
+                if forced and len(odd2) < len(odd):
+                    self.buf_valve_source += (
+                        "; opened where the record rises although the reading was above the "
+                        "threshold, at t = " + ", ".join(f"{run.t_s[k]:.3f}" for k in sorted(forced))
+                        + " s")
+                    bv, odd = bv2, odd2
+            ev += bv
             if odd:
                 self.warnings.append(
                     f"the recorded buffer pressure rises at t = "
