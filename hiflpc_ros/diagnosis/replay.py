@@ -11,7 +11,11 @@
   replay runs the controller's own on/off rule (`controller.buf_on_pa` / `buf_off_pa`, decided
   at each controller period from the last recorded buffer sample of the previous period),
   which is exactly what the RTW controller saw and did; recorded buffer rises that the rule does
-  not explain are listed in `warnings`. The valve is a second-order lag (`valves.bfv_wn_rad_s`,
+  not explain are listed in `warnings`. Below 10 kHz that reading is not in the record (put back
+  on the grid it can land on the other side of the threshold): where the record rises although
+  the rule kept the valve shut, and the reading before the rise lies within NEAR_ON of the
+  hysteresis band above `buf_on_pa`, the valve is opened at that period start and the rule run
+  on from there (`describe()['buf_valve']` says where). The valve is a second-order lag (`valves.bfv_wn_rad_s`,
   `valves.zeta`): after the rule shuts it, propane still flows until it has closed (~16 ms on
   the default config), so a rise during that time is explained.
 - Draw: recorded in a bag; zero otherwise.
