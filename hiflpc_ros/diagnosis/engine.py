@@ -166,6 +166,11 @@ def significant(gapmap: dict, sensor: str, phase: str) -> bool:
     return bool(g > SIGNIFICANT_MIN and g > SIGNIFICANT_Z * gapmap["floor"][sensor][phase])
 
 
+def cell_z(gapmap: dict, sensor: str, phase: str) -> float:
+    """A cell's gap in units of its noise floor."""
+    return gapmap["gap"][sensor][phase] / max(gapmap["floor"][sensor][phase], 1e-12)
+
+
 def locate(gapmap: dict) -> tuple[str, str]:
     """`where`: the cell with the largest (noise-corrected, normalised) gap."""
     _, s, p = max((gapmap["gap"][s][p], s, p) for s in GAP_SENSORS for p in PHASES)
@@ -269,7 +274,7 @@ def _where(before: dict) -> dict:
     """The largest cell of the gap map and every significant one, largest first."""
     ws, wp = locate(before)
     cells = sorted(({"sensor": s, "phase": p, "nrmse": before["gap"][s][p],
-                     "z": before["gap"][s][p] / max(before["floor"][s][p], 1e-12)}
+                     "z": cell_z(before, s, p)}
                     for s in GAP_SENSORS for p in PHASES if significant(before, s, p)),
                    key=lambda c: -c["nrmse"])
     return {"sensor": ws, "phase": wp, "nrmse": before["gap"][ws][wp],

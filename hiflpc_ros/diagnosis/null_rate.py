@@ -27,7 +27,7 @@ import numpy as np
 
 from ..core.config import load_config
 from . import synth
-from .engine import prepare, significant
+from .engine import cell_z, prepare, significant
 from .gap import GAP_SENSORS
 from .phases import PHASES
 
@@ -47,10 +47,9 @@ def null_alarm(task: dict) -> dict:
         run = synth.as_run(block)
     ctx = prepare(run, cfg)
     g = ctx.gm.gap_map(ctx.nominal_cols)
-    cells = [[s, p, g["gap"][s][p] / max(g["floor"][s][p], 1e-12)]
-             for s in GAP_SENSORS for p in PHASES if significant(g, s, p)]
-    z = max(g["gap"][s][p] / max(g["floor"][s][p], 1e-12) for s in GAP_SENSORS for p in PHASES)
-    return {"seed": int(task["seed"]), "z_max": float(z), "significant_cells": cells,
+    z = {(s, p): cell_z(g, s, p) for s in GAP_SENSORS for p in PHASES}
+    cells = [[s, p, z[s, p]] for s, p in z if significant(g, s, p)]
+    return {"seed": int(task["seed"]), "z_max": float(max(z.values())), "significant_cells": cells,
             "gap": g["gap"], "floor": g["floor"]}
 
 

@@ -237,7 +237,6 @@ def _writer_class():
             keep_chunks)."""
             ch = self.chunk
             raw = ch.bio.getbuffer()
-            compressed = None
             try:
                 compressed = self.compressor(bytes(raw)) if self.compression else raw
                 comp = _mcap_string(self.compression)
@@ -263,8 +262,7 @@ def _writer_class():
                 self.bio.write(indexes)
                 n_compressed, n_raw = len(compressed), len(raw)
             finally:
-                del compressed
-                raw.release()
+                raw.release()    # the pending buffer is exported no more
             idx = BytesIO()
             idx.write(struct.pack("<QQQQI", ch.message_start_time, ch.message_end_time, start,
                                   chunk_len, 10 * len(offsets)))

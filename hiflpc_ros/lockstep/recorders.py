@@ -19,6 +19,7 @@ plant never waits for a recorder (simulated time follows wall time). Without the
 """
 from __future__ import annotations
 
+from ..core.channels import SAMPLE_DT_S
 from .gate import fmt_id
 
 
@@ -43,8 +44,8 @@ class RecorderPace:
         if ident not in self.written:
             news = (f"recorder {fmt_id(ident)} " + ("reports again" if ident in self.let_go
                                                      else "is recording")
-                    + f" (written through t = {samples * 1e-4:.4f} s): fast mode keeps "
-                    f"within {self.lead * 1e-4:g} s of it")
+                    + f" (written through t = {samples * SAMPLE_DT_S:.4f} s): fast mode keeps "
+                    f"within {self.lead * SAMPLE_DT_S:g} s of it")
             self.let_go.discard(ident)
         self.written[ident] = max(samples, self.written.get(ident, 0))
         self.heard[ident] = now
@@ -60,7 +61,7 @@ class RecorderPace:
         for i in behind:
             if now - self.heard[i] >= self.timeout_s:
                 gone.append(f"recorder {fmt_id(i)} has written nothing for "
-                            f"{now - self.heard[i]:.1f} s, {(published - self.written[i]) * 1e-4:.2f} "
+                            f"{now - self.heard[i]:.1f} s, {(published - self.written[i]) * SAMPLE_DT_S:.2f} "
                             "s behind: no longer waited for (until it reports again)")
                 del self.written[i], self.heard[i]
                 self.let_go.add(i)
