@@ -12,7 +12,7 @@ import yaml
 
 from hiflpc_ros.core.channels import C, SENSOR_NAMES
 from hiflpc_ros.core.config import load_config
-from hiflpc_ros.diagnosis import daq, synth
+from hiflpc_ros.diagnosis import daq, engine, synth
 from hiflpc_ros.diagnosis import effects as fx
 from hiflpc_ros.diagnosis.data import DataError
 
@@ -95,6 +95,10 @@ def test_missing_commands_are_inferred_and_an_ignition_delay_reported(clean, tmp
     assert np.all(d == 0), d                # the true schedule, to the sample
     assert tm["spark_rise_offset_ms"] == pytest.approx(2.0, abs=0.15)
     assert tm["spark_rise_spread_ms"] < 0.2
+    # the phase's resolution, which the diagnosis holds an ignition delay against
+    assert tm["phase_resolution_ms"] == pytest.approx(0.2)
+    assert engine.phase_resolution_s(run) == pytest.approx(2e-4)
+    assert engine.phase_resolution_s(_through(noisy, tmp_path, rate_hz=5000.0)[0]) == 0.0
 
 
 def test_a_run_picked_up_mid_operation_starts_at_its_first_cycle(clean, tmp_path):

@@ -231,3 +231,56 @@ def test_without_other_starts_the_greedy_set_stays(monkeypatch):
     sel = _select(_mimic_script(), ["friction_factor", "wall_heat_loss", "check_valve_leak",
                                     "reservoir_leak"])
     assert "friction_factor" in sel["set"].labels and sel["restarts"] == []
+
+
+@pytest.mark.parametrize("delay_s, resolution_s, kept", [(1e-4, 2e-4, False), (1e-4, 0.0, True),
+                                                         (5e-4, 2e-4, True)])
+def test_an_ignition_delay_within_the_inferred_timings_resolution_is_dropped(delay_s, resolution_s,
+                                                                             kept):
+    """Inferred timing: a fitted ignition delay within the phase's resolution is as likely a phase
+    error of the inferred cycle starts (the DAQ misses of the seed-5501 study: a 0.1 ms delay
+    added to the right pair); it leaves the set, the set is refitted without it. Recorded timing
+    (resolution 0) or a delay beyond the resolution: it stays."""
+    plant = ("reservoir_leak", "friction_factor", "ignition_delay")
+    mem = {e: (e, None) for e in plant}
+
+    class Timed(Script):
+        def fits(self, members):
+            v = [{"delay_s": delay_s} if e == "ignition_delay" else {"x": 1.0} for e, _ in members]
+            return [{"values": list(v), "sigma": [{k: 0.1 for k in d} for d in v]} for _ in range(2)]
+
+        def single(self, e):
+            f = self.fits([mem[e]])
+            return {"op": "single", "members": [list(mem[e])],
+                    "fits": [{"values": x["values"][0], "sigma": x["sigma"][0]} for x in f],
+                    "after": self.sets[frozenset([e])]}
+
+    c = [("compression", "pumping")]
+    table = {frozenset(["reservoir_leak"]): after(0.6, cells=c),
+             frozenset(["friction_factor"]): after(0.3, cells=c),
+             frozenset(["ignition_delay"]): after(0.2, cells=c),
+             frozenset(["reservoir_leak", "ignition_delay"]): after(0.9, cells=c),
+             frozenset(["reservoir_leak", "friction_factor"]): after(0.8, cells=c),
+             frozenset(["reservoir_leak", "friction_factor", "ignition_delay"]): after(0.97)}
+    scr = {(frozenset(["reservoir_leak"]), "ignition_delay"): 0.5,
+           (frozenset(["reservoir_leak"]), "friction_factor"): 0.4,
+           (frozenset(["reservoir_leak", "ignition_delay"]), "friction_factor"): 0.3}
+    script = Timed(table, scr)
+    singles = [script.single(e) for e in plant]
+    sel = selection.select(singles, 1.0, [mem[e] for e in plant], script.run,
+                           phase_resolution_s=resolution_s)
+    assert ("ignition_delay" in sel["set"].labels) == kept
+    dropped = [b for b in sel["backward"] if b.get("why")]
+    if kept:
+        assert sel["set"].labels == ["reservoir_leak", "ignition_delay", "friction_factor"]
+        assert not dropped
+    else:
+        assert sel["set"].labels == ["reservoir_leak", "friction_factor"]
+        assert dropped[0]["dropped"] == "ignition_delay" and "0.10 ms" in dropped[0]["why"]
+    # alone it is never confident where it is unresolved
+    S = selection.SetEval([mem["ignition_delay"]], [[{"delay_s": delay_s}]] * 2,
+                          [[{"delay_s": 1e-5}]] * 2, after(0.99), 1.0)
+    v = selection.verdict({"set": S, "shares": [0.99], "swaps": [None],
+                           "phase_resolution_s": resolution_s}, 1.0, [{"z": 9.0}])
+    assert v["effects"][0]["confident"] == kept
+    assert ("inferred timing's resolution" in v["effects"][0]["reason"]) == (not kept)

@@ -533,6 +533,14 @@ def _align(d: np.ndarray, tpl: np.ndarray, a: int, b: int, reach: int) -> float:
     return s, float(costs[j])
 
 
+# How far the inferred cycle starts can lie from the controller's (the features the commands fix
+# resolve the phase to a sample or two in a run with unmodelled effects, which reshape them):
+# measured on the 18 runs without command channels of the studies on seeds 5501 and 4409, the
+# inferred starts were 0 samples off in 9, 1 in 8 and 2 in 1. An ignition delay fitted within
+# it is not named (selection.unresolved).
+PHASE_RESOLUTION_S = 2 * SAMPLE_DT_S
+
+
 def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg: Config,
                        buf: np.ndarray | None = None,
                        band: "BandLimit | None" = None) -> tuple[list[int], dict]:
@@ -671,6 +679,7 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
         "spark_rise_offset_ms": float(np.mean(jitter)) * 1e3,
         "spark_rise_spread_ms": float(np.std(jitter)) * 1e3,
         "spark_rise_max_ms": float(np.max(np.abs(jitter - np.mean(jitter)))) * 1e3,
+        "phase_resolution_ms": PHASE_RESOLUTION_S * 1e3,
         "notes": notes,
     }
     return out, report

@@ -436,6 +436,15 @@ NORMALISATION = ("gap[s][phase] = sqrt(max(0, <m^2> - <v>/|H|)) / scale_s on the
                  "RMS of the 12 cells")
 
 
+def phase_resolution_s(run: RunData) -> float:
+    """The resolution of the run's cycle phase: 0 where the commands were recorded, the
+    inferred timing's (daq.infer_cycle_starts) where they were not."""
+    timing = run.meta.get("timing")
+    if isinstance(timing, dict) and timing.get("timing") == "inferred":
+        return float(timing.get("phase_resolution_ms", 0.0)) * 1e-3
+    return 0.0
+
+
 def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=None,
              workers: int = 1, keep: bool = False, scheduler: str | None = None) -> dict:
     """The diagnosis of `run` as the JSON contract (a dict). keep=True adds '_internal' with
@@ -465,7 +474,8 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
         sel = {"set": None, "steps": [], "backward": [], "swaps": [], "shares": []}
         if sig_cells and rows:
             sel = selection.select([r["_unit"] for r in rows], before["total"], members,
-                                   runner.run, lambda msg: show(len(cands), len(cands), msg))
+                                   runner.run, lambda msg: show(len(cands), len(cands), msg),
+                                   phase_resolution_s(run))
         runtime_engine = dict(runner.stats)
     verdict = selection.verdict(sel, before["total"], sig_cells)
     S = sel["set"] if verdict["effect"] not in ("none", "unexplained") else None

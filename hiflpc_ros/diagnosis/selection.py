@@ -30,6 +30,11 @@ Runner-ups: for each member, the best other candidate at the step it was chosen;
 swap set with clearly less misfit (margin < 1 - SWAP_GAIN) replaces the set, and the backward
 pass and the swaps are repeated (at most SWAP_ROUNDS times): a greedy step can take an effect
 that mimics parts of two true ones. The runner-up set is the swap set of least margin.
+Inferred timing (no command channels: daq.infer_cycle_starts): the cycle phase is known to
+within `phase_resolution_s` only, and an effect parameter the phase moves alike (Param.phase:
+the ignition delay) fitted within it is a phase error as likely as the effect. Such a member is
+*unresolved*: the backward pass drops it from a set of two or more (the set refitted without
+it), and alone it is never confident.
 Verdict: `none` when no cell of the nominal gap is significant; the set when it explains at least
 EXPLAIN_NAME of the gap, else `unexplained`. A member is *confident* when the set is complete
 (explains >= EXPLAIN_CONFIDENT, no significant misfit cell left), its margin is >= MARGIN and
@@ -208,17 +213,35 @@ def _forward(S: SetEval, g0, members_all, run, show, alternatives, best_pair_set
     return S, stop
 
 
-def select(singles: list[dict], g0: float, members_all: list, run, show=None) -> dict:
+def unresolved(S: SetEval, i: int, phase_resolution_s: float) -> str | None:
+    """Why member i of S cannot be told from an error in the inferred cycle phase (a Param.phase
+    value within `phase_resolution_s`), or None."""
+    if phase_resolution_s <= 0:
+        return None
+    c = sets.candidate(S.members[i])
+    params, _ = _member_params(S, i)
+    for p in c.effect.params:
+        if p.phase and p.name in params and abs(params[p.name]) <= phase_resolution_s + 1e-12:
+            return (f"its {p.name} of {params[p.name] * 1e3:.2f} ms lies within the inferred "
+                    f"timing's resolution ({phase_resolution_s * 1e3:.2f} ms): a phase error "
+                    f"of the inferred cycle starts as likely")
+    return None
+
+
+def select(singles: list[dict], g0: float, members_all: list, run, show=None,
+           phase_resolution_s: float = 0.0) -> dict:
     """Forward selection, backward pass and runner-ups (module docstring).
 
     `singles`: the single-candidate units' results, best first (the contract's candidate
     ranking); `members_all`: every (effect, sensor) candidate; `run(units)`: executes units of
-    work (sets.run_unit) in order, here or on the task engine. Returns the selection record."""
+    work (sets.run_unit) in order, here or on the task engine; `phase_resolution_s`: the
+    inferred timing's resolution (0: the timing was recorded). Returns the selection record."""
     show = show or (lambda *a: None)
     ranked = [SetEval.from_unit(r, g0) for r in singles]
     trace = []
     if not ranked:
-        return {"set": None, "steps": [], "backward": [], "swaps": []}
+        return {"set": None, "steps": [], "backward": [], "swaps": [],
+                "phase_resolution_s": phase_resolution_s}
     S = ranked[0]
     alternatives = {S.labels[0]: [r for r in ranked[1:]]}       # step-1 runner-ups, in order
     trace.append({"step": 1, "added": S.labels[0], "set": S.describe(),
@@ -253,7 +276,8 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None) ->
     backward, exchanges = [], []
     singles_by = {r.labels[0]: r for r in ranked}
     for _round in range(1 + SWAP_ROUNDS):
-        S, shares = _backward(S, singles_by, best_pair_sets, run, g0, show, backward)
+        S, shares = _backward(S, singles_by, best_pair_sets, run, g0, show, backward,
+                              phase_resolution_s)
         swaps = _swaps(S, alternatives, ranked, run, g0, show)
         # a greedy step can pick an effect that mimics part of two true ones: a swap set whose
         # misfit is clearly smaller (by SWAP_GAIN) replaces the set, and the pass is repeated
@@ -270,20 +294,30 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None) ->
             best_pair_sets[tuple(sorted(w.labels))] = w
         S = w
     return {"set": S, "shares": shares, "steps": trace, "backward": backward, "swaps": swaps,
-            "exchanges": exchanges, "stop": stop, "ranked": ranked, "restarts": restarts}
+            "exchanges": exchanges, "stop": stop, "ranked": ranked, "restarts": restarts,
+            "phase_resolution_s": phase_resolution_s}
 
 
-def _backward(S, singles_by, pairs, run, g0, show, log):
-    """Drop members whose share is below DROP_MIN (the smallest first); (set, shares)."""
+def _backward(S, singles_by, pairs, run, g0, show, log, phase_resolution_s: float = 0.0):
+    """Drop unresolved members, then members whose share is below DROP_MIN (the smallest
+    first); (set, shares)."""
     while True:
         if len(S.members) < 2:
             return S, [S.m["shrink"]]     # drop-one of a single member: the nominal model
         drops = _drop_one(S, singles_by, pairs, run, g0, show)
         shares = [S.m["shrink"] - d.m["shrink"] for d in drops]
-        i = min(range(len(shares)), key=lambda k: shares[k])
-        log.append({"set": S.labels, "shares": dict(zip(S.labels, shares)),
-                    "dropped": S.labels[i] if shares[i] < DROP_MIN else None})
-        if shares[i] >= DROP_MIN:
+        why = [unresolved(S, k, phase_resolution_s) for k in range(len(S.members))]
+        if any(why):
+            i = min((k for k in range(len(shares)) if why[k]), key=lambda k: shares[k])
+        else:
+            i = min(range(len(shares)), key=lambda k: shares[k])
+        drop = bool(why[i]) or shares[i] < DROP_MIN
+        entry = {"set": S.labels, "shares": dict(zip(S.labels, shares)),
+                 "dropped": S.labels[i] if drop else None}
+        if why[i]:
+            entry["why"] = why[i]
+        log.append(entry)
+        if not drop:
             return S, shares
         S = drops[i]
 
@@ -417,6 +451,9 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
             reasons.append(f"swapped for {alt} the set leaves only {mg:.2f}x its misfit")
         if share < DROP_MIN:
             reasons.append(f"its share is {share:.3f} (< {DROP_MIN})")
+        phase = unresolved(S, i, sel.get("phase_resolution_s", 0.0))
+        if phase:
+            reasons.append(phase)
         row = {"effect": c.effect.id}
         if c.sensor:
             row["sensor"] = c.sensor

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Iterable
 
 import numpy as np
@@ -20,7 +20,10 @@ DIAGNOSED_SENSORS = PRESSURE_SENSORS  # the sensors the diagnosis compares
 @dataclass(frozen=True)
 class Param:
     """One effect parameter: bounds for the fit; `draw_lo`/`draw_hi` (default lo/hi) and
-    `log` for the harness's random magnitude; `step` > 0 for a quantised parameter."""
+    `log` for the harness's random magnitude; `step` > 0 for a quantised parameter; `phase`
+    for a time the cycle's phase moves alike (an ignition delay): where the phase is inferred
+    from the pressures, a value within the phase's resolution cannot be told from an error in
+    it (selection.unresolved)."""
     name: str
     lo: float
     hi: float
@@ -30,6 +33,7 @@ class Param:
     draw_hi: float | None = None
     log: bool = False
     step: float = 0.0
+    phase: bool = False
 
     def clip(self, v: float) -> float:
         v = min(max(float(v), self.lo), self.hi)
@@ -126,7 +130,7 @@ class ConfigEffect(PlantEffect):
             lo, hi = max(p.lo, spec.min), min(p.hi, spec.max)
             nom = cfg[self.keys[p.name][0]]
             lo, hi = min(lo, nom), max(hi, nom)
-            out.append(Param(p.name, lo, hi, p.unit, p.doc, p.draw_lo, p.draw_hi, p.log, p.step))
+            out.append(replace(p, lo=lo, hi=hi))
         return tuple(out)
 
     def nominal(self, cfg, sensor=None):

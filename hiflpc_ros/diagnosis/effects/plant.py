@@ -30,7 +30,7 @@ def plant_library() -> list[Effect]:
                      "viscous damping in the diaphragms (rubber hysteresis)", "ch. 5 Eq 33 (elastic only)"),
         ConfigEffect("ignition_delay", {"delay_s": "combustion.ignition_delay_s"},
                      [P("delay_s", 0.0, 5e-3, "s", "spark to start of heat release",
-                        draw_lo=5e-4, draw_hi=4e-3, step=SAMPLE_DT_S)],
+                        draw_lo=5e-4, draw_hi=4e-3, step=SAMPLE_DT_S, phase=True)],
                      "delay between the spark and the start of heat release", "ch. 5 Eq 22-29"),
         ConfigEffect("combustion_energy", {"c_hr": "combustion.c_hr"},
                      [P("c_hr", 0.5, 1.2, "", "fraction of the fuel's heating value released")],
