@@ -284,3 +284,41 @@ def test_an_ignition_delay_within_the_inferred_timings_resolution_is_dropped(del
                            "phase_resolution_s": resolution_s}, 1.0, [{"z": 9.0}])
     assert v["effects"][0]["confident"] == kept
     assert ("inferred timing's resolution" in v["effects"][0]["reason"]) == (not kept)
+
+
+@pytest.fixture(scope="module")
+def seed_pair_run():
+    """The seed's pair at the magnitudes of the seed-5501 study's run 83: a weak residual piston
+    motion (alone z ~ 10) under a strong compression sensor recess (alone z ~ 44)."""
+    rpm, rec = fx.get_effect("residual_piston_motion"), fx.get_effect("sensor_dead_volume")
+    block = synth.simulate_run(8, [fx.ActiveEffect(rpm, {"flow_m3_s": 7.56e-5}),
+                                   fx.ActiveEffect(rec, {"v_seal_m3": 6.46e-6,
+                                                         "squeeze_per_ml": 0.11}, "compression")],
+                               CFG, seed=5501)
+    return synth.as_run(block)
+
+
+def test_screening_lets_the_set_follow_so_an_overlapping_effect_is_seen(seed_pair_run, monkeypatch):
+    """The recess fitted alone takes up part of the residual motion's compression trace: held
+    fixed, it makes the true residual flow a worse fit than none (the screen's reduction 0, so
+    the selection took a pump-valve discharge instead); free to follow to first order it
+    leaves the flow's own signature (reduction ~0.9)."""
+    ctx = prepare(seed_pair_run, CFG)
+    g0 = ctx.gm.gap_map(ctx.nominal_cols)["total"]
+    rec, rpm = ("sensor_dead_volume", "compression"), ("residual_piston_motion", None)
+    S = selection.SetEval.from_unit(sets.run_unit(ctx, {"op": "single", "member": list(rec)}), g0)
+    base = selection._fold_mean(S.values)[0]
+    unit = {"op": "screen", "base": [list(rec)], "base_values": base, "member": list(rpm)}
+    free = sets.run_unit(ctx, unit)
+    assert free["reduction"] > 0.8                                           # 0.96 here
+    assert free["values"]["flow_m3_s"] == pytest.approx(7.56e-5, rel=0.2)    # 7.8e-5
+    monkeypatch.setattr(sets, "SCREEN_BASE_FREE", False)
+    held = sets.run_unit(ctx, unit)
+    assert held["reduction"] < 0.2                                           # 0.0 here
+    # and the diagnosis names both (held fixed: the recess, a reservoir gain and a pump-valve
+    # discharge)
+    monkeypatch.undo()
+    v = diagnose(seed_pair_run, CFG, ["residual_piston_motion", "sensor_dead_volume",
+                                      "pump_valve_discharge", "sensor_gain"], progress=False)["verdict"]
+    assert sorted(m["label"] for m in v["effects"]) == ["residual_piston_motion",
+                                                         "sensor_dead_volume:compression"]

@@ -214,26 +214,45 @@ def fit(specs: tuple[Param, ...], nominal: dict, residual: Callable[[dict], np.n
     return FitResult(values, sigma, float(r @ r), obj.cost0, obj.nfev, True, str(message))
 
 
+def _jacobian(specs, mp, u, res_of, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The cycle-mean residual's Jacobian (n, k) at unit point u by central differences, in
+    parameter units (a quantised parameter: one step either way; 2e-3 of the box else), and
+    which columns are nonzero (a parameter that cannot move, or does not move the residual)."""
+    k = len(specs)
+    J = np.zeros((n, k))
+    ok = np.zeros(k, bool)
+    du = mp.dvalue_du(u)
+    for i, p in enumerate(specs):
+        h = (p.step / du[i]) if p.step > 0 else 2e-3
+        up, dn = u.copy(), u.copy()
+        up[i] = min(1.0, u[i] + h)
+        dn[i] = max(0.0, u[i] - h)
+        vp, vn = mp.value(up)[p.name], mp.value(dn)[p.name]
+        if vp == vn:
+            continue
+        J[:, i] = (res_of(mp.value(up)) - res_of(mp.value(dn))) / (vp - vn)
+        ok[i] = bool(np.any(J[:, i]))
+    return J, ok
+
+
+def jacobian(specs: tuple[Param, ...], values: dict,
+             residual: Callable[[dict], np.ndarray]) -> np.ndarray:
+    """The Jacobian (n, k) of the cycle-mean residual mean_c E_c at `values` (parameter units;
+    zero columns where a parameter cannot move): a fitted set's local directions, which the
+    selection's screening lets the set follow (sets.unit_screen)."""
+    mp = _Map(specs)
+    obj = _Objective(specs, values, residual)
+    J, _ = _jacobian(specs, mp, mp.unit(values), obj.res_of, obj.r0.shape[0])
+    return J
+
+
 def _sigma(specs, mp, best_u, mat_of, res_of) -> dict:
     """Cycle-clustered sandwich standard errors at the optimum (module docstring)."""
     sigma = {p.name: None for p in specs}
     E = mat_of(mp.value(best_u))
     if E is None or E.shape[0] < 2:
         return sigma
-    k = len(specs)
-    J = np.zeros((E.shape[1], k))
-    ok = np.zeros(k, bool)
-    du = mp.dvalue_du(best_u)
-    for i, p in enumerate(specs):
-        h = (p.step / du[i]) if p.step > 0 else 2e-3
-        up, dn = best_u.copy(), best_u.copy()
-        up[i] = min(1.0, best_u[i] + h)
-        dn[i] = max(0.0, best_u[i] - h)
-        vp, vn = mp.value(up)[p.name], mp.value(dn)[p.name]
-        if vp == vn:
-            continue
-        J[:, i] = (res_of(mp.value(up)) - res_of(mp.value(dn))) / (vp - vn)
-        ok[i] = bool(np.any(J[:, i]))
+    J, ok = _jacobian(specs, mp, best_u, res_of, E.shape[1])
     if not ok.any():
         return sigma
     # columns scaled to unit norm first: parameters of very different units (an orifice area

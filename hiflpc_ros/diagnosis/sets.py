@@ -23,14 +23,16 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 
 from . import effects as fx
-from .fit import FitResult, fit, refine
+from .fit import FitResult, fit, jacobian, refine
 from .gap import GAP_SENSORS
 
 SEP = "|"
+SCREEN_BASE_FREE = True     # unit_screen: the base follows to first order (False: held fixed)
 
 
 def candidate(member) -> fx.Candidate:
@@ -61,8 +63,7 @@ def flat_specs(ctx, cands):
     out = []
     for c in cands:
         for p in c.effect.param_specs(ctx.cfg, c.sensor):
-            out.append(type(p)(c.label + SEP + p.name, p.lo, p.hi, p.unit, p.doc, p.draw_lo,
-                               p.draw_hi, p.log, p.step))
+            out.append(replace(p, name=c.label + SEP + p.name))
     return tuple(out)
 
 
@@ -172,11 +173,32 @@ def unit_conditional(ctx, base, base_values, member) -> dict:
             "wall_s": time.perf_counter() - t0}
 
 
+def base_directions(ctx, base, base_values, cycles, sensors) -> np.ndarray:
+    """An orthonormal basis (n, r) of the directions in which the set `base`'s parameters move
+    its cycle-mean residual at `base_values` (their Jacobian's column space, on `sensors`)."""
+    cands = [candidate(m) for m in base]
+    specs = flat_specs(ctx, cands)
+    J = jacobian(specs, flatten(cands, base_values),
+                 lambda flat: ctx.gm.fit_matrix_on(ctx.set_cols(list(zip(cands, unflatten(cands, flat)))),
+                                                   cycles, sensors))
+    norms = np.linalg.norm(J, axis=0)
+    J = J[:, norms > 0] / norms[norms > 0]
+    if J.shape[1] == 0:
+        return J
+    U, sv, _ = np.linalg.svd(J, full_matrices=False)
+    return U[:, sv > 1e-8 * sv[0]]
+
+
 def unit_screen(ctx, base, base_values, member) -> dict:
     """The selection's screening: `member` fitted on every used cycle (both folds' fit cycles)
-    with the set `base` held at `base_values` (its fold-mean values); its in-sample cost and
-    that of the base alone (a cheap ranking: the shortlist is then refitted jointly and judged
-    on held-out cycles)."""
+    on top of the set `base` at `base_values` (its fold-mean values), the base free to follow
+    to first order: the residual's components along the base's own directions
+    (base_directions) are left out, as a joint refit would take them up. Two effects can
+    overlap (a sensor recess fitted alone takes up part of a residual piston motion's
+    compression trace): held fixed, the base turns the second effect's true value into a
+    worse fit (seed-5501's seed-pair run: residual motion screened at 0 reduction; 0.96 with
+    the base free). Returns its in-sample cost reduction (relative to the base's full cost: a
+    cheap ranking; the shortlist is then refitted jointly and judged on held-out cycles)."""
     t0 = time.perf_counter()
     gm = ctx.gm
     held = list(zip([candidate(m) for m in base], base_values))
@@ -186,9 +208,11 @@ def unit_screen(ctx, base, base_values, member) -> dict:
     nominal = eff.nominal(ctx.cfg, cand.sensor)
     sensors = fit_columns([member])
     cycles = gm.used_cycles
+    Q = base_directions(ctx, base, base_values, cycles, sensors) if SCREEN_BASE_FREE else None
 
     def residual(values):
-        return gm.fit_matrix_on(ctx.set_cols(held + [(cand, values)]), cycles, sensors)
+        E = gm.fit_matrix_on(ctx.set_cols(held + [(cand, values)]), cycles, sensors)
+        return E if Q is None or Q.shape[1] == 0 else E - (E @ Q) @ Q.T
     if eff.kind == "sensor":
         res = fit(specs, nominal, residual, grid=9, max_nfev=60, tol=1e-10)
     else:
