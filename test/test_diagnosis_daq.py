@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import yaml
 
-from hiflpc_ros.core.channels import C, SENSOR_NAMES
+from hiflpc_ros.core.channels import C, SENSOR_INDEX, SENSOR_NAMES
 from hiflpc_ros.core.config import load_config
 from hiflpc_ros.diagnosis import daq, engine, synth
 from hiflpc_ros.diagnosis import effects as fx
-from hiflpc_ros.diagnosis.data import DataError
+from hiflpc_ros.diagnosis.data import DataError, RunData
 
 CFG = load_config()
 
@@ -111,6 +111,25 @@ def test_a_run_picked_up_mid_operation_starts_at_its_first_cycle(clean, tmp_path
     assert run2.t_s[0] == pytest.approx(0.5, abs=2e-4)
 
 
+def test_a_run_that_starts_its_cycle_at_sample_0_is_kept_whatever_its_first_reading(clean):
+    """Sample 0 starts a cycle when the injectors on there close as the schedule has them close,
+    however noisy the first combustion reading (it was a 20 kPa test on that one sample: crossed
+    by noise in ~2 % of null runs, which were then cut at the air injector's opening, 76 samples
+    off the controller's period grid, and the replayed buffer valve alarmed); a run that starts
+    inside an injection starts at the first cycle after its first spark, not at the next
+    injector of the cycle it started in."""
+    run = synth.as_run(clean)
+    hot = run.measured.copy()
+    hot[0, SENSOR_INDEX["combustion"]] = CFG["gas.p_atm_pa"] + 3e4       # a noisy first reading
+    noisy = RunData(run.source, run.t_s, hot, run.commands, run.has_buf_valve, run.has_draw)
+    assert daq.start_at_first_cycle(noisy, CFG).n == run.n
+    inside = RunData(run.source, run.t_s[60:], run.measured[60:], run.commands[60:],
+                     run.has_buf_valve, run.has_draw)                     # 6 ms into the propane
+    cut = daq.start_at_first_cycle(inside, CFG)
+    assert cut.t_s[0] == pytest.approx(0.25, abs=1e-9)                    # the next cycle
+    assert cut.meta["trimmed"]["why"] == "the run starts mid-operation"
+
+
 @pytest.mark.parametrize("edit, pattern", [
     ({"sensors": {"combustion": {"column": "P1", "unit": "torr"}}}, r"map\.yaml: sensors\.combustion\.unit: 'torr'"),
     ({"time": {"column": "T", "unit": "min"}}, r"map\.yaml: time\.unit"),
@@ -203,3 +222,26 @@ def test_cli_refuses_bad_input_with_exit_2_and_writes_nothing(clean, tmp_path):
     assert r.returncode == 2, r.stderr
     assert "m.yaml: not valid YAML" in r.stderr
     assert not out.exists() and not (tmp_path / "o.yaml").exists()
+
+
+def test_within_a_sample_the_sparks_rise_settles_the_inferred_phase(tmp_path, monkeypatch):
+    """A null run at 5 kHz picked up mid-operation without command channels (null_rate --form 5
+    --seed 25, run 30): the features the commands fix put the starts one sample early, the
+    spark's rise then 0.10 ms late (spread 0.02 ms), and the combustion cell alarmed (z 5.3); the
+    spark's rise puts them on the controller's to the sample. 10 of 200 such null runs alarmed
+    before, 2 after."""
+    from hiflpc_ros.diagnosis import harness, phases
+    block = synth.simulate_run(16, [], CFG, seed=2500030)
+    form = dict(harness.DAQ_FORMS[5])
+    assert not form["commands"] and form["rate_hz"] == 5000.0 and form["start_s"] > 0
+
+    def err():
+        run = harness.load_form(block, form, str(tmp_path), CFG)
+        true = np.array(phases.cycle_starts(block.commands)) - round(run.t_s[0] / 1e-4)
+        got = np.array(phases.cycle_starts(run.commands))
+        return {int(g - true[np.argmin(np.abs(true - g))]) for g in got}, run.meta["timing"]
+    e, tm = err()
+    assert e == {0} and "by the spark's rise" in tm["phase_from"]
+    assert abs(tm["spark_rise_offset_ms"]) < 0.02
+    monkeypatch.setattr(daq, "SPARK_SETTLES", False)
+    assert err()[0] == {-1}

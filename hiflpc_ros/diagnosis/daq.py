@@ -536,9 +536,12 @@ def _align(d: np.ndarray, tpl: np.ndarray, a: int, b: int, reach: int) -> float:
 # How far the inferred cycle starts can lie from the controller's (the features the commands fix
 # resolve the phase to a sample or two in a run with unmodelled effects, which reshape them):
 # measured on the 18 runs without command channels of the studies on seeds 5501 and 4409, the
-# inferred starts were 0 samples off in 9, 1 in 8 and 2 in 1. An ignition delay fitted within
-# it is not named (selection.unresolved).
+# inferred starts were 0 samples off in 9, 1 in 8 and 2 in 1 by those features alone; with the
+# spark's rise deciding within a sample (SPARK_SETTLES) 0 in 16, 0-1 in 1 and 2 in 1 (residual
+# piston motion reshaping the injection). An ignition delay fitted within it is not named
+# (selection.unresolved).
 PHASE_RESOLUTION_S = 2 * SAMPLE_DT_S
+SPARK_SETTLES = True   # infer_cycle_starts: within a sample the spark's rise decides the phase
 
 
 def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg: Config,
@@ -560,7 +563,11 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
        from the corrected starts. At the configured period the starts are whole grid samples
        (the controller's): of the rounded starts and their neighbours one sample either way,
        the one whose replay fits the three features best together is taken (the rounded
-       sub-sample estimate was one sample early in most cycles of a 5 kHz record). An
+       sub-sample estimate was one sample early in most cycles of a 5 kHz record). That
+       choice is not sure (the three features' misfits differ by a fraction of their noise
+       between neighbouring samples): where the spark's rise then lies within 1.5 samples of
+       the model's, the starts are moved by its rounded offset (an ignition delay under
+       PHASE_RESOLUTION_S is not diagnosed anyway; `phase_from` says so). An
        unmodelled effect changes the shape of the features it
        moves (a lag smooths them, offset steps jump, residual motion reshapes the injection), so
        the timing comes from a feature it leaves alone; an ignition delay moves only the
@@ -662,12 +669,34 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
         o = min(fits, key=lambda x: (fits[x][0], abs(x)))
         starts = np.array(base, float) + o
         mmeas = fits[o][1]
+    def spark_offsets(mm):
+        """The data's combustion pressure rises less the model's (samples), cycle by cycle."""
+        m_rises = _rises(mm[:, 0], p_atm, P)
+        j = np.array([r - m_rises[int(np.argmin(np.abs(m_rises - r)))] for r in rises]) \
+            if m_rises.size else np.zeros(1)
+        return j[np.abs(j) < 0.25 * P]
+    if period == float(P) and SPARK_SETTLES:
+        # within a sample either way the features the commands fix do not tell the phase
+        # (null runs at 5 kHz mid-operation: one sample early in a third of them, the spark's
+        # rise then 0.10 ms late with a spread of 0.02 ms), and an ignition delay that small is
+        # not diagnosed (PHASE_RESOLUTION_S): there the spark's rise decides, aligned as the
+        # other features are (free scale and offset: an effect on the combustion's size does
+        # not move it)
+        base = sorted({max(0, int(round(s))) for s in starts if s >= -5})
+        full = [k for k in base if k + P <= n]
+        col, (a, b) = windows["combustion: spark rise"]
+        d = pad(np.mean([measured[k:k + P, col] for k in full], axis=0))
+        m = pad(np.mean([mmeas[k:k + P, col] for k in full], axis=0))
+        sh = _align(d, m, a, b, reach)[0]
+        o = int(round(sh))
+        if o != 0 and abs(sh) <= 1.5:
+            starts = np.array([k + o for k in base if k + o >= 0], float)
+            mmeas = _replayed([int(k) for k in starts], n, measured, cfg, band)
+            best += f", moved {o:+d} sample(s) by the spark's rise"
+    jitter = spark_offsets(mmeas)
     out = sorted({max(0, int(round(s))) for s in starts if s >= -5})
     # the data's combustion pressure rises against the model's at the inferred timing
-    m_rises = _rises(mmeas[:, 0], p_atm, P)
-    jitter = np.array([r - m_rises[int(np.argmin(np.abs(m_rises - r)))] for r in rises]) \
-        if m_rises.size else np.zeros(1)
-    jitter = jitter[np.abs(jitter) < 0.25 * P] * SAMPLE_DT_S
+    jitter = jitter * SAMPLE_DT_S
     ms = lambda x: float(x) * SAMPLE_DT_S * 1e3
     report = {
         "timing": "inferred",
@@ -832,27 +861,56 @@ def to_run(rec: Recording, cfg: Config, fmt: str, extra_meta: dict | None = None
         if s in pres:
             measured[:, SENSOR_INDEX[s]] = pres[s]
     run = RunData(rec.source, tg, measured, cmds, has_buf_valve=False, has_draw=False, meta=meta)
-    run = start_at_first_cycle(run, cfg["gas.p_atm_pa"])
+    run = start_at_first_cycle(run, cfg)
     if "buffer" not in pres:
         run = _model_buffer(run, cfg)
     return run
 
 
-def start_at_first_cycle(run: RunData, p_atm_pa: float | None = None) -> RunData:
+def _starts_a_cycle(commands: np.ndarray, cfg: Config) -> bool:
+    """Whether the injectors on at sample 0 are a cycle starting there by the configured
+    schedule (controller.*): each opens at the cycle start and closes after its configured
+    duration (within 2 samples: a DAQ below 10 kHz puts an edge between two of its samples)."""
+    from ..core.controller import CycleTiming
+    tm = CycleTiming.from_config(cfg)
+    for c, on, off in (("fuel_inj", tm.fuel_on, tm.fuel_off), ("air_inj", tm.air_on, tm.air_off)):
+        x = commands[:, C[c]] > 0
+        if not x[0]:
+            continue
+        shut = np.flatnonzero(~x)
+        if on != 0 or off <= on or not shut.size or abs(int(shut[0]) - off) > 2:
+            return False
+    return True
+
+
+def start_at_first_cycle(run: RunData, cfg: Config | None = None) -> RunData:
     """A run that starts before its first cycle (mid-operation, or quiet samples first) cut at
-    its first cycle start: the first injector opening that follows an off sample. A run whose
-    injector is on at sample 0 starts its first cycle there (as `hiflpc simulate` writes it),
-    unless a spark or the exhaust is on too, or the combustion chamber is already more than
-    20 kPa above ambient (the run starts inside an injection)."""
+    its first cycle start. A run whose injector is on at sample 0 starts its first cycle there
+    (as `hiflpc simulate` writes it) if neither a spark nor the exhaust is on too and the
+    injectors on close as the configured schedule has them close (`cfg`; _starts_a_cycle);
+    otherwise it starts inside a cycle, and its first cycle starts at the first injector opening
+    after its first spark (an injector opening after an off sample can be the second injector
+    of the cycle it started in: the air injector opens 5 ms after the propane one closes). A run
+    whose injectors are off at sample 0 starts its first cycle at the first opening.
+
+    (The test of sample 0 was the combustion pressure against 20 kPa above ambient, a single
+    sample: its noise crossed it in about 2 % of the harness's null runs, which were then cut
+    at the air injector's opening, off the controller's period grid by 76 samples: the
+    replay's buffer valve then decided at the wrong times, and the reservoir misfit alarmed.)"""
     inj = (run.commands[:, C["air_inj"]] > 0) | (run.commands[:, C["fuel_inj"]] > 0)
     if not inj.any():
         return run
     busy = bool(run.commands[0, C["spark"]] > 0 or run.commands[0, C["exhaust"]] > 0)
-    if inj[0] and p_atm_pa is not None:
-        busy |= bool(run.measured[0, SENSOR_INDEX["combustion"]] > p_atm_pa + 2e4)
+    if inj[0] and cfg is not None:
+        busy |= not _starts_a_cycle(run.commands, cfg)
     if inj[0] and not busy:
         return run
     up = np.flatnonzero(inj[1:] & ~inj[:-1]) + 1
+    if inj[0]:
+        spark = run.commands[:, C["spark"]] > 0
+        sp = np.flatnonzero(spark)
+        if sp.size:
+            up = up[up > sp[0]]
     if up.size == 0:
         return run
     k = int(up[0])
@@ -1020,7 +1078,7 @@ def read_bag(path, m: DaqMap, cfg: Config) -> RunData:
                       has_draw="draw_kg_s" in idx,
                       meta={"format": "rosbag2 (map)", "map": m.source,
                             "topics": {"pressures": tp, "state": ts}})
-        return start_at_first_cycle(run, cfg["gas.p_atm_pa"])
+        return start_at_first_cycle(run, cfg)
     # one FluidPressure per sample
     series = {}
     for s, ch in m.sensors.items():

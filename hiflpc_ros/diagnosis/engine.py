@@ -453,7 +453,7 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
     t0 = time.perf_counter()
     cfg = cfg if cfg is not None else load_config()
     from .daq import start_at_first_cycle
-    run = start_at_first_cycle(run, cfg["gas.p_atm_pa"])   # mid-operation: at its first cycle
+    run = start_at_first_cycle(run, cfg)   # mid-operation: at its first cycle
     ctx = prepare(run, cfg)
     gm = ctx.gm
     before = gm.gap_map(ctx.nominal_cols)
