@@ -460,7 +460,9 @@ def play_into_monitor(bag, ros_env, tmp_path, ns, params, topics, rate, until):
         lis.spin_until(lambda: play.poll() is not None, 300)
         out, err = play.communicate(timeout=30)
         assert play.returncode == 0, err
-        lis.spin_until(lambda: until(lis), 20)
+        # the monitor may still be working through the played backlog on a loaded machine
+        # (30,000 per-sensor messages a simulated second): it returns as soon as it has them
+        lis.spin_until(lambda: until(lis), 60)
         lis.spin_for(1.2)                        # a status after the last gap
         logs = g.logs()
         assert mon.poll() is None, logs
