@@ -322,3 +322,32 @@ def test_screening_lets_the_set_follow_so_an_overlapping_effect_is_seen(seed_pai
                                       "pump_valve_discharge", "sensor_gain"], progress=False)["verdict"]
     assert sorted(m["label"] for m in v["effects"]) == ["residual_piston_motion",
                                                          "sensor_dead_volume:compression"]
+
+
+def test_two_members_that_one_other_candidate_replaces_as_well_give_way_to_it(monkeypatch):
+    """Seed-6823 run 97's shape: the greedy path takes reservoir_leak, then friction_factor and
+    wall_heat_loss, which together do what check_valve_leak alone does on top of the leak; the set
+    of two that does as well (within DROP_MIN) replaces the three. Off: the three stay."""
+    c = [("compression", "pumping")]
+    table = {frozenset(["reservoir_leak"]): after(0.6, cells=c),
+             frozenset(["friction_factor"]): after(0.3, cells=c),
+             frozenset(["wall_heat_loss"]): after(0.2, cells=c),
+             frozenset(["check_valve_leak"]): after(0.1, cells=c),
+             frozenset(["reservoir_leak", "friction_factor"]): after(0.8, cells=c),
+             frozenset(["reservoir_leak", "wall_heat_loss"]): after(0.7, cells=c),
+             frozenset(["reservoir_leak", "check_valve_leak"]): after(0.985),
+             frozenset(["friction_factor", "wall_heat_loss"]): after(0.4, cells=c),
+             frozenset(["reservoir_leak", "friction_factor", "wall_heat_loss"]): after(0.99)}
+    scr = {(frozenset(["reservoir_leak"]), "friction_factor"): 0.5,
+           (frozenset(["reservoir_leak"]), "wall_heat_loss"): 0.4,
+           (frozenset(["reservoir_leak"]), "check_valve_leak"): 0.3,
+           (frozenset(["reservoir_leak", "friction_factor"]), "wall_heat_loss"): 0.3}
+    order = ["reservoir_leak", "friction_factor", "wall_heat_loss", "check_valve_leak"]
+    monkeypatch.setattr(selection, "SHORTLIST", 2)     # the greedy step 2 never refits the check valve
+    sel = _select(Script(table, scr), order)
+    assert sel["set"].labels == ["reservoir_leak", "check_valve_leak"]
+    assert sel["merges"][0]["taken"] and sel["merges"][0]["set"] == [
+        "reservoir_leak", "friction_factor", "wall_heat_loss"]
+    monkeypatch.setattr(selection, "MERGE", False)
+    sel = _select(Script(table, scr), order)
+    assert sel["set"].labels == ["reservoir_leak", "friction_factor", "wall_heat_loss"]

@@ -528,7 +528,8 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
 def _selection_record(sel: dict) -> dict:
     """The selection's trace for the JSON: each forward step, the backward pass, the stop."""
     return {"steps": sel.get("steps", []), "backward": sel.get("backward", []),
-            "exchanges": sel.get("exchanges", []), "stop": sel.get("stop"),
+            "exchanges": sel.get("exchanges", []), "merges": sel.get("merges", []),
+            "stop": sel.get("stop"),
             "restarts": [{"start": r["start"], "set": r["set"], "taken": r["taken"]}
                          for r in sel.get("restarts", [])],
             "thresholds": {"max_effects": selection.MAX_EFFECTS, "shortlist": selection.SHORTLIST,

@@ -35,6 +35,11 @@ within `phase_resolution_s` only, and an effect parameter the phase moves alike 
 the ignition delay) fitted within it is a phase error as likely as the effect. Such a member is
 *unresolved*: the backward pass drops it from a set of two or more (the set refitted without
 it), and alone it is never confident.
+Fewer effects: a set of three is held against every set of two that keeps one of its members and
+replaces the other two by one candidate (screened on the kept member, the SHORTLIST refitted
+jointly): the best of those replaces it if its held-out shrink is within DROP_MIN of the
+three's, as the backward pass drops a member (two effects can together mimic one the greedy path passed by), and the
+backward pass and runner-ups are redone on it (`merges` in the record).
 Verdict: `none` when no cell of the nominal gap is significant; the set when it explains at least
 EXPLAIN_NAME of the gap, else `unexplained`. A member is *confident* when the set is complete
 (explains >= EXPLAIN_CONFIDENT, no significant misfit cell left), its margin is >= MARGIN and
@@ -62,6 +67,7 @@ RESTARTS = 3           # an incomplete set: forward selection again from the nex
 RESTART_MIN_EXPLAINED = 0.25   # ... that explain at least this much alone
 RESIDUAL_Z = 2.5
 SIGNIFICANT_MIN = 2e-3
+MERGE = True           # a set of three: two members replaced by one that does as well
 
 
 def metrics(after: dict, g0: float) -> dict:
@@ -293,9 +299,55 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None,
         if len(w.members) == 2:
             best_pair_sets[tuple(sorted(w.labels))] = w
         S = w
+    # --- fewer effects that do as well: two members replaced by one -------------------------
+    merges = []
+    if len(S.members) >= 3 and MERGE:
+        T, alts = _merge_two(S, members_all, run, g0, show, merges)
+        if T is not None:
+            alternatives[T.labels[-1]] = alts
+            S, shares = _backward(S=T, singles_by=singles_by, pairs=best_pair_sets, run=run,
+                                  g0=g0, show=show, log=backward,
+                                  phase_resolution_s=phase_resolution_s)
+            swaps = _swaps(S, alternatives, ranked, run, g0, show)
     return {"set": S, "shares": shares, "steps": trace, "backward": backward, "swaps": swaps,
             "exchanges": exchanges, "stop": stop, "ranked": ranked, "restarts": restarts,
-            "phase_resolution_s": phase_resolution_s}
+            "merges": merges, "phase_resolution_s": phase_resolution_s}
+
+
+def _merge_two(S: SetEval, members_all, run, g0, show, log) -> tuple[SetEval | None, list]:
+    """The best set with two of S's members replaced by one other candidate (each member kept
+    in turn, every other candidate screened on it, the SHORTLIST best refitted jointly with it),
+    if it does as well held out: its shrink within DROP_MIN of S's (as a member is dropped). Two effects can
+    together mimic one that the greedy path passed by (a wall heat loss and a combustion energy
+    for a combustion dead volume, both confident: seed-6823 run 97); the smaller set is the
+    one to name. Returns (set or None, the other refitted sets: the new member's runner-ups)."""
+    best, others = None, []
+    for k, keep in enumerate(S.members):
+        vals = [[S.values[f][k]] for f in range(len(S.values))]
+        base = _fold_mean(vals)[0]
+        screen = [m for m in members_all if tuple(m) not in S.members
+                  and not _conflicts(m, [keep])]
+        show(f"fewer effects: screening {len(screen)} candidates on {sets.label(keep)}")
+        cond = sorted(run([{"op": "screen", "base": [list(keep)], "base_values": base,
+                            "member": list(m)} for m in screen]),
+                      key=lambda r: (-r["reduction"], sets.label(r["members"][-1])))
+        units = [{"op": "joint", "members": [list(keep), list(c["members"][-1])],
+                  "start": [vals[f] + [c["values"]] for f in range(len(vals))]}
+                 for c in cond[:SHORTLIST]]
+        joint = [SetEval.from_unit(r, g0) for r in run(units)]
+        others += joint
+        for T in joint:
+            if best is None or T.rank_key() < best.rank_key():
+                best = T
+    if best is None:
+        return None, []
+    ok = best.m["shrink"] >= S.m["shrink"] - DROP_MIN      # the backward pass's own rule
+    log.append({"set": S.labels, "best_two": best.labels, "shrink": best.m["shrink"],
+                "explained": best.m["explained"], "set_shrink": S.m["shrink"],
+                "set_explained": S.m["explained"], "taken": ok})
+    if not ok:
+        return None, []
+    return best, sorted((T for T in others if T is not best), key=SetEval.rank_key)
 
 
 def _backward(S, singles_by, pairs, run, g0, show, log, phase_resolution_s: float = 0.0):
