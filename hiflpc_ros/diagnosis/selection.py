@@ -38,8 +38,8 @@ it), and alone it is never confident.
 Fewer effects: a set of three is held against every set of two that keeps one of its members and
 replaces the other two by one candidate (screened on the kept member, the SHORTLIST refitted
 jointly): the best of those replaces it if its held-out shrink is within DROP_MIN of the
-three's, as the backward pass drops a member (two effects can together mimic one the greedy path passed by), and the
-backward pass and runner-ups are redone on it (`merges` in the record).
+three's, as the backward pass drops a member (two effects can together mimic one the greedy
+path passed by), and the backward pass and runner-ups are redone on it (`merges` in the record).
 Verdict: `none` when no cell of the nominal gap is significant; the set when it explains at least
 EXPLAIN_NAME of the gap, else `unexplained`. A member is *confident* when the set is complete
 (explains >= EXPLAIN_CONFIDENT, no significant misfit cell left), its margin is >= MARGIN and
@@ -317,10 +317,10 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None,
 def _merge_two(S: SetEval, members_all, run, g0, show, log) -> tuple[SetEval | None, list]:
     """The best set with two of S's members replaced by one other candidate (each member kept
     in turn, every other candidate screened on it, the SHORTLIST best refitted jointly with it),
-    if it does as well held out: its shrink within DROP_MIN of S's (as a member is dropped). Two effects can
-    together mimic one that the greedy path passed by (a wall heat loss and a combustion energy
-    for a combustion dead volume, both confident: seed-6823 run 97); the smaller set is the
-    one to name. Returns (set or None, the other refitted sets: the new member's runner-ups)."""
+    if it does as well held out: its shrink within DROP_MIN of S's (as a member is dropped).
+    Two effects can together mimic one that the greedy path passed by (a wall heat loss and a
+    combustion energy for a combustion dead volume, both confident: seed-6823 run 97); the
+    smaller set is the one to name. Returns (set or None, the other refitted sets: the new member's runner-ups)."""
     best, others = None, []
     for k, keep in enumerate(S.members):
         vals = [[S.values[f][k]] for f in range(len(S.values))]
