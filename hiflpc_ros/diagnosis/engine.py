@@ -136,6 +136,20 @@ class Context:
     def cols(self, cand: fx.Candidate, values: dict) -> np.ndarray:
         return self.set_cols([(cand, values)])
 
+    MEMO = 8          # derived quantities kept (the units of one selection step share them)
+
+    def memo(self, key, make):
+        """`make()`, kept under the hashable `key` with the last MEMO others (a quantity every
+        unit of a step needs alike, computed once per process: sets.base_directions)."""
+        cache = self.__dict__.setdefault("_memo", OrderedDict())
+        if key in cache:
+            cache.move_to_end(key)
+            return cache[key]
+        out = cache[key] = make()
+        if len(cache) > self.MEMO:
+            cache.popitem(last=False)
+        return out
+
 
 def _progress(enabled: bool | None):
     if enabled is None:

@@ -178,22 +178,9 @@ def _forward(S: SetEval, g0, members_all, run, show, alternatives, best_pair_set
         if not remaining(S.after):
             stop = "no cell of the remaining gap is above its noise floor"
             break
-        base_vals = _fold_mean(S.values)[0]
         screen = [m for m in members_all if not _conflicts(m, S.members)]
-        units = [{"op": "screen", "base": [list(x) for x in S.members],
-                  "base_values": base_vals, "member": list(m)} for m in screen]
-        show(f"step {len(S.members) + 1}: screening {len(units)} candidates")
-        cond = sorted(run(units), key=lambda r: (-r["reduction"], sets.label(r["members"][-1])))
-        short = cond[:SHORTLIST]
-        units = []
-        for c in short:
-            new = c["members"][-1]
-            start = [S.values[f] + [c["values"]] for f in range(len(S.values))]
-            units.append({"op": "joint", "members": [list(x) for x in S.members] + [list(new)],
-                          "start": start})
-        show(f"step {len(S.members) + 1}: joint refits of "
-             f"{', '.join(sets.label(c['members'][-1]) for c in short)}")
-        joint = sorted((SetEval.from_unit(r, g0) for r in run(units)), key=SetEval.rank_key)
+        cond, joint = _screen_and_refit(S.members, S.values, screen, run, g0, show,
+                                        f"step {len(S.members) + 1}")
         best = joint[0]
         gain = best.m["shrink"] - S.m["shrink"]
         rec = {"step": len(S.members) + 1, "candidate": best.labels[-1], "set": best.describe(),
@@ -314,6 +301,21 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None,
             "merges": merges, "phase_resolution_s": phase_resolution_s}
 
 
+def _screen_and_refit(members, values, screen, run, g0, show, what) -> tuple[list, list]:
+    """Every candidate of `screen` screened on the set `members` (at the fold-mean of its
+    [fold][member] `values`), and the SHORTLIST best refitted jointly with the set: (the screen
+    results, best first; the refitted sets, best first)."""
+    units = [{"op": "screen", "base": [list(x) for x in members],
+              "base_values": _fold_mean(values)[0], "member": list(m)} for m in screen]
+    show(f"{what}: screening {len(units)} candidates")
+    cond = sorted(run(units), key=lambda r: (-r["reduction"], sets.label(r["members"][-1])))
+    short = cond[:SHORTLIST]
+    units = [{"op": "joint", "members": [list(x) for x in members] + [list(c["members"][-1])],
+              "start": [values[f] + [c["values"]] for f in range(len(values))]} for c in short]
+    show(f"{what}: joint refits of {', '.join(sets.label(c['members'][-1]) for c in short)}")
+    return cond, sorted((SetEval.from_unit(r, g0) for r in run(units)), key=SetEval.rank_key)
+
+
 def _merge_two(S: SetEval, members_all, run, g0, show, log) -> tuple[SetEval | None, list]:
     """The best set with two of S's members replaced by one other candidate (each member kept
     in turn, every other candidate screened on it, the SHORTLIST best refitted jointly with it),
@@ -323,22 +325,13 @@ def _merge_two(S: SetEval, members_all, run, g0, show, log) -> tuple[SetEval | N
     smaller set is the one to name. Returns (set or None, the other refitted sets: the new member's runner-ups)."""
     best, others = None, []
     for k, keep in enumerate(S.members):
-        vals = [[S.values[f][k]] for f in range(len(S.values))]
-        base = _fold_mean(vals)[0]
         screen = [m for m in members_all if tuple(m) not in S.members
                   and not _conflicts(m, [keep])]
-        show(f"fewer effects: screening {len(screen)} candidates on {sets.label(keep)}")
-        cond = sorted(run([{"op": "screen", "base": [list(keep)], "base_values": base,
-                            "member": list(m)} for m in screen]),
-                      key=lambda r: (-r["reduction"], sets.label(r["members"][-1])))
-        units = [{"op": "joint", "members": [list(keep), list(c["members"][-1])],
-                  "start": [vals[f] + [c["values"]] for f in range(len(vals))]}
-                 for c in cond[:SHORTLIST]]
-        joint = [SetEval.from_unit(r, g0) for r in run(units)]
+        _, joint = _screen_and_refit([keep], [[fv[k]] for fv in S.values], screen, run, g0,
+                                     show, f"fewer effects on {sets.label(keep)}")
         others += joint
-        for T in joint:
-            if best is None or T.rank_key() < best.rank_key():
-                best = T
+        if joint and (best is None or joint[0].rank_key() < best.rank_key()):
+            best = joint[0]
     if best is None:
         return None, []
     ok = best.m["shrink"] >= S.m["shrink"] - DROP_MIN      # the backward pass's own rule

@@ -175,7 +175,15 @@ def unit_conditional(ctx, base, base_values, member) -> dict:
 
 def base_directions(ctx, base, base_values, cycles, sensors) -> np.ndarray:
     """An orthonormal basis (n, r) of the directions in which the set `base`'s parameters move
-    its cycle-mean residual at `base_values` (their Jacobian's column space, on `sensors`)."""
+    its cycle-mean residual at `base_values` (their Jacobian's column space, on `sensors`); the
+    same for every candidate screened on that base, so computed once per process (ctx.memo)."""
+    key = ("base_directions", tuple(tuple(m) for m in base),
+           tuple(tuple(sorted(v.items())) for v in base_values), tuple(cycles),
+           None if sensors is None else tuple(sensors))
+    return ctx.memo(key, lambda: _base_directions(ctx, base, base_values, cycles, sensors))
+
+
+def _base_directions(ctx, base, base_values, cycles, sensors) -> np.ndarray:
     cands = [candidate(m) for m in base]
     specs = flat_specs(ctx, cands)
     J = jacobian(specs, flatten(cands, base_values),
