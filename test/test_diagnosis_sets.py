@@ -136,11 +136,40 @@ def test_the_backward_pass_drops_a_member_the_later_ones_made_redundant(monkeypa
     assert sel["backward"][0]["dropped"] == "reservoir_leak"
     assert sel["backward"][0]["shares"]["reservoir_leak"] == pytest.approx(0.01)
     monkeypatch.setattr(selection, "DROP_MIN", -1.0)                       # switched off
+    monkeypatch.setattr(selection, "NEEDED", False)                        # (both rules)
     sel = _select(Script(table, scr), order)
     assert len(sel["set"].labels) == 3
     monkeypatch.setattr(selection, "MAX_EFFECTS", 2)                       # and at most 2
     sel = _select(Script(table, scr), order)
     assert len(sel["set"].labels) == 2 and sel["stop"] == "at most 2 effects"
+
+
+def test_a_member_that_fits_only_what_lies_within_the_noise_is_dropped(monkeypatch):
+    """Seed-7307 run 6's shape: the true effect alone (friction_factor here) leaves no cell above
+    its floor but explains too little to be complete; a restart from another single
+    (reservoir_leak) finds a set that also fits the sub-floor cells, the leak's share 0.16
+    (>> DROP_MIN). The true effect alone is complete as to the noise, so the leak is dropped;
+    off, it stays and is named confident."""
+    c = [("compression", "pumping")]
+    table = {frozenset(["friction_factor"]): after(0.84, explained=0.9),
+             frozenset(["reservoir_leak"]): after(0.3, cells=c),
+             frozenset(["wall_heat_loss"]): after(0.2, cells=c),
+             frozenset(["check_valve_leak"]): after(0.1, cells=c),
+             frozenset(["reservoir_leak", "friction_factor"]): after(1.0)}
+    scr = {(frozenset(["reservoir_leak"]), "friction_factor"): 0.8}
+    order = ["friction_factor", "reservoir_leak", "wall_heat_loss", "check_valve_leak"]
+    monkeypatch.setattr(selection, "EXPLAIN_CONFIDENT", 0.95)   # the single is incomplete
+    monkeypatch.setattr(selection, "NEEDED", False)
+    sel = _select(Script(table, scr), order)
+    assert sorted(sel["set"].labels) == ["friction_factor", "reservoir_leak"]
+    assert dict(zip(sel["set"].labels, sel["shares"]))["reservoir_leak"] == pytest.approx(0.16)
+    v = selection.verdict(sel, 1.0, [{"sensor": "compression", "phase": "pumping", "z": 9.0}])
+    assert all(m["confident"] for m in v["effects"])
+    monkeypatch.setattr(selection, "NEEDED", True)
+    sel = _select(Script(table, scr), order)
+    assert sel["set"].labels == ["friction_factor"]
+    assert sel["backward"][0]["dropped"] == "reservoir_leak"
+    assert "within the noise" in sel["backward"][0]["why"]
 
 
 def test_unexplained_beside_a_high_shrink_says_why():
@@ -351,3 +380,30 @@ def test_two_members_that_one_other_candidate_replaces_as_well_give_way_to_it(mo
     monkeypatch.setattr(selection, "MERGE", False)
     sel = _select(Script(table, scr), order)
     assert sel["set"].labels == ["reservoir_leak", "friction_factor", "wall_heat_loss"]
+
+
+def test_a_sensor_lag_is_screened_on_the_whole_residual_not_its_own_column():
+    """The issue's example: a 1.5 ms ignition delay plus a 0.4 ms compression sensor lag. The
+    delay moves the compression trace much as the lag does; with the base's directions taken on
+    the compression column alone the lag's signature was projected out (screen reduction 0.04,
+    the selection took a combustion dead volume instead). On every column the joint refit sees,
+    the combustion trace pins the delay and the lag is the best second effect."""
+    block = synth.simulate_run(8, [
+        fx.ActiveEffect(fx.get_effect("ignition_delay"), {"delay_s": 1.5e-3}),
+        fx.ActiveEffect(fx.get_effect("sensor_lag"), {"tau_s": 4e-4}, "compression")], CFG, seed=7)
+    run = synth.as_run(block)
+    ctx = prepare(run, CFG)
+    g0 = ctx.gm.gap_map(ctx.nominal_cols)["total"]
+    ign = ["ignition_delay", None]
+    S = selection.SetEval.from_unit(sets.run_unit(ctx, {"op": "single", "member": ign}), g0)
+    base = selection._fold_mean(S.values)[0]
+    red = {m[0]: sets.run_unit(ctx, {"op": "screen", "base": [ign], "base_values": base,
+                                     "member": m})
+           for m in (["sensor_lag", "compression"], ["combustion_dead_volume", None])}
+    assert red["sensor_lag"]["reduction"] > 0.6                               # 0.75 here
+    assert red["sensor_lag"]["reduction"] > red["combustion_dead_volume"]["reduction"]  # 0.44
+    assert red["sensor_lag"]["values"]["tau_s"] == pytest.approx(4e-4, rel=0.25)  # 0.45 ms
+    v = diagnose(run, CFG, ["ignition_delay", "sensor_lag", "combustion_dead_volume",
+                            "combustion_energy", "sensor_gain", "diaphragm_damping",
+                            "friction_factor"], progress=False)["verdict"]
+    assert sorted(m["label"] for m in v["effects"]) == ["ignition_delay", "sensor_lag:compression"]

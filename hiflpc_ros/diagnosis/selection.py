@@ -24,7 +24,12 @@ the set); a set with clearly less misfit (by SWAP_GAIN, and explaining ADD_MIN m
 it; this stops at a complete set.
 Backward pass: each member's *share* is the held-out shrink it adds when added last, i.e.
 shrink(S) - shrink(S without it, refitted); while the smallest share is below DROP_MIN and the set
-has two or more members, that member is dropped (the set refitted without it).
+has two or more members, that member is dropped (the set refitted without it). A member is also
+dropped, whatever its share, when the set refitted without it leaves no significant misfit cell
+(`needless`): the rule that makes a run with no effect `none` says the data do not ask for it.
+The shares count sub-floor cells too; the 16 cycles' own draw of combustion energy (2 % a cycle)
+leaves such cells, and a combustion dead volume fitted them beside a true combustion sensor lag
+with share 0.16, confident (seed-7307 run 6).
 Runner-ups: for each member, the best other candidate at the step it was chosen; the *swap set*
 (the member replaced by it, refitted) gives the member's margin, misfit(swap) / misfit(S). A
 swap set with clearly less misfit (margin < 1 - SWAP_GAIN) replaces the set, and the backward
@@ -68,6 +73,7 @@ RESTART_MIN_EXPLAINED = 0.25   # ... that explain at least this much alone
 RESIDUAL_Z = 2.5
 SIGNIFICANT_MIN = 2e-3
 MERGE = True           # a set of three: two members replaced by one that does as well
+NEEDED = True          # a member the set without it does not need (no cell left) is dropped
 
 
 def metrics(after: dict, g0: float) -> dict:
@@ -343,15 +349,26 @@ def _merge_two(S: SetEval, members_all, run, g0, show, log) -> tuple[SetEval | N
     return best, sorted((T for T in others if T is not best), key=SetEval.rank_key)
 
 
+def needless(without: SetEval) -> str | None:
+    """Why a member is not needed, given the set refitted `without` it: that set leaves no cell
+    of the gap above its noise floor (the rule by which a run with no effect is `none`), so the
+    member fits only what lies within the noise; or None."""
+    if not NEEDED or remaining(without.after):
+        return None
+    return ("without it no cell of the remaining gap is above its noise floor: what it adds "
+            "lies within the noise")
+
+
 def _backward(S, singles_by, pairs, run, g0, show, log, phase_resolution_s: float = 0.0):
-    """Drop unresolved members, then members whose share is below DROP_MIN (the smallest
-    first); (set, shares)."""
+    """Drop unresolved members and members the set does not need (needless), then members whose
+    share is below DROP_MIN (the smallest first); (set, shares)."""
     while True:
         if len(S.members) < 2:
             return S, [S.m["shrink"]]     # drop-one of a single member: the nominal model
         drops = _drop_one(S, singles_by, pairs, run, g0, show)
         shares = [S.m["shrink"] - d.m["shrink"] for d in drops]
-        why = [unresolved(S, k, phase_resolution_s) for k in range(len(S.members))]
+        why = [unresolved(S, k, phase_resolution_s) or needless(drops[k])
+               for k in range(len(S.members))]
         if any(why):
             i = min((k for k in range(len(shares)) if why[k]), key=lambda k: shares[k])
         else:

@@ -214,9 +214,17 @@ def unit_screen(ctx, base, base_values, member) -> dict:
     eff = cand.effect
     specs = eff.param_specs(ctx.cfg, cand.sensor)
     nominal = eff.nominal(ctx.cfg, cand.sensor)
-    sensors = fit_columns([member])
     cycles = gm.used_cycles
-    Q = base_directions(ctx, base, base_values, cycles, sensors) if SCREEN_BASE_FREE else None
+    if SCREEN_BASE_FREE:
+        # the columns the joint refit sees: the base's directions are those of its whole
+        # residual, not of the candidate's columns alone (an ignition delay moves the
+        # compression trace much as a compression sensor lag does, but the combustion
+        # trace pins it: on the compression column alone the lag's signature would be
+        # projected out)
+        sensors = fit_columns(list(base) + [member])
+        Q = base_directions(ctx, base, base_values, cycles, sensors)
+    else:
+        sensors, Q = fit_columns([member]), None
 
     def residual(values):
         E = gm.fit_matrix_on(ctx.set_cols(held + [(cand, values)]), cycles, sensors)
@@ -227,8 +235,9 @@ def unit_screen(ctx, base, base_values, member) -> dict:
         res = fit(specs, nominal, residual, grid=7, max_nfev=8, tol=1e-6)
     E = gm.fit_matrix_on(ctx.set_cols(held), cycles, None).mean(axis=0)
     full = float(E @ E)               # the base's cost over every column
-    # a sensor effect's fit sees its own column only: its cost *reduction* is the same on
-    # every column, so candidates are ranked by the reduction (relative to `full`)
+    # a fit may see fewer columns than `full` (a sensor effect on a sensor-only base: the
+    # other columns do not move): its cost *reduction* is the same on every column, so
+    # candidates are ranked by the reduction (relative to `full`)
     return {"op": "screen", "members": [list(m) for m in base] + [list(member)],
             "values": {k: float(v) for k, v in res.values.items()},
             "reduction": (res.cost_nominal - res.cost) / max(full, 1e-300),
