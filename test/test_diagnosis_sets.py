@@ -34,19 +34,21 @@ class Script:
     """Canned unit results: the held-out map of each set, the screening reduction of each
     candidate on top of each base."""
 
-    def __init__(self, sets_, screens):
+    def __init__(self, sets_, screens, members=M, values=None):
         self.sets, self.screens, self.calls = sets_, screens, []
+        self.members = members
+        self.values = values or (lambda e: {"area_m2": 1e-8} if e == "reservoir_leak"
+                                 else {"x": 1.0})
 
     def fits(self, members):
-        v = [{"area_m2": 1e-8} if e == "reservoir_leak" else {"x": 1.0} for e, _ in members]
+        v = [self.values(e) for e, _ in members]
         return [{"values": list(v), "sigma": [{k: 0.1 for k in d} for d in v]} for _ in range(2)]
 
     def single(self, e):
-        key = frozenset([e])
-        f = self.fits([M[e]])
-        return {"op": "single", "members": [list(M[e])],
+        f = self.fits([self.members[e]])
+        return {"op": "single", "members": [list(self.members[e])],
                 "fits": [{"values": x["values"][0], "sigma": x["sigma"][0]} for x in f],
-                "after": self.sets[key]}
+                "after": self.sets[frozenset([e])]}
 
     def run(self, units):
         out = []
@@ -273,17 +275,6 @@ def test_an_ignition_delay_within_the_inferred_timings_resolution_is_dropped(del
     plant = ("reservoir_leak", "friction_factor", "ignition_delay")
     mem = {e: (e, None) for e in plant}
 
-    class Timed(Script):
-        def fits(self, members):
-            v = [{"delay_s": delay_s} if e == "ignition_delay" else {"x": 1.0} for e, _ in members]
-            return [{"values": list(v), "sigma": [{k: 0.1 for k in d} for d in v]} for _ in range(2)]
-
-        def single(self, e):
-            f = self.fits([mem[e]])
-            return {"op": "single", "members": [list(mem[e])],
-                    "fits": [{"values": x["values"][0], "sigma": x["sigma"][0]} for x in f],
-                    "after": self.sets[frozenset([e])]}
-
     c = [("compression", "pumping")]
     table = {frozenset(["reservoir_leak"]): after(0.6, cells=c),
              frozenset(["friction_factor"]): after(0.3, cells=c),
@@ -294,7 +285,8 @@ def test_an_ignition_delay_within_the_inferred_timings_resolution_is_dropped(del
     scr = {(frozenset(["reservoir_leak"]), "ignition_delay"): 0.5,
            (frozenset(["reservoir_leak"]), "friction_factor"): 0.4,
            (frozenset(["reservoir_leak", "ignition_delay"]), "friction_factor"): 0.3}
-    script = Timed(table, scr)
+    script = Script(table, scr, members=mem,
+                    values=lambda e: {"delay_s": delay_s} if e == "ignition_delay" else {"x": 1.0})
     singles = [script.single(e) for e in plant]
     sel = selection.select(singles, 1.0, [mem[e] for e in plant], script.run,
                            phase_resolution_s=resolution_s)

@@ -633,7 +633,7 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
     tied = tuple(list(windows)[:3])
     total = 0.0
     for _ in range(2):
-        ks = sorted({max(0, int(round(s))) for s in starts if s >= -5})
+        ks = _whole(starts)
         full = [s for s in ks if s >= 0 and s + P <= n]
         if len(full) < 2:
             raise DataError("fewer than two complete cycles in the run to infer the timing from")
@@ -663,38 +663,32 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
         # replayed, not shifted: a record below 10 kHz shifted by an odd number of grid
         # samples compares interpolated with sampled values, which biased the sub-sample
         # estimate by about half a sample at 5 kHz)
-        base = sorted({max(0, int(round(s))) for s in starts if s >= -5})
+        base = _whole(starts)
         fits = {o: _feature_fit(base, o, {f: windows[f] for f in tied}, noises, measured, n,
                                 P, reach, cfg, band) for o in (0, -1, 1)}
         o = min(fits, key=lambda x: (fits[x][0], abs(x)))
         starts = np.array(base, float) + o
         mmeas = fits[o][1]
-    def spark_offsets(mm):
-        """The data's combustion pressure rises less the model's (samples), cycle by cycle."""
-        m_rises = _rises(mm[:, 0], p_atm, P)
-        j = np.array([r - m_rises[int(np.argmin(np.abs(m_rises - r)))] for r in rises]) \
-            if m_rises.size else np.zeros(1)
-        return j[np.abs(j) < 0.25 * P]
-    if period == float(P) and SPARK_SETTLES:
-        # within a sample either way the features the commands fix do not tell the phase
-        # (null runs at 5 kHz mid-operation: one sample early in a third of them, the spark's
-        # rise then 0.10 ms late with a spread of 0.02 ms), and an ignition delay that small is
-        # not diagnosed (PHASE_RESOLUTION_S): there the spark's rise decides, aligned as the
-        # other features are (free scale and offset: an effect on the combustion's size does
-        # not move it)
-        base = sorted({max(0, int(round(s))) for s in starts if s >= -5})
-        full = [k for k in base if k + P <= n]
-        col, (a, b) = windows["combustion: spark rise"]
-        d = pad(np.mean([measured[k:k + P, col] for k in full], axis=0))
-        m = pad(np.mean([mmeas[k:k + P, col] for k in full], axis=0))
-        sh = _align(d, m, a, b, reach)[0]
-        o = int(round(sh))
-        if o != 0 and abs(sh) <= 1.5:
-            starts = np.array([k + o for k in base if k + o >= 0], float)
-            mmeas = _replayed([int(k) for k in starts], n, measured, cfg, band)
-            best += f", moved {o:+d} sample(s) by the spark's rise"
-    jitter = spark_offsets(mmeas)
-    out = sorted({max(0, int(round(s))) for s in starts if s >= -5})
+        if SPARK_SETTLES:
+            # within a sample either way the features the commands fix do not tell the phase
+            # (null runs at 5 kHz mid-operation: one sample early in a third of them, the
+            # spark's rise then 0.10 ms late with a spread of 0.02 ms), and an ignition delay
+            # that small is not diagnosed (PHASE_RESOLUTION_S): there the spark's rise
+            # decides, aligned as the other features are (free scale and offset: an effect on
+            # the combustion's size does not move it)
+            base = _whole(starts)
+            full = [k for k in base if k + P <= n]
+            col, (a, b) = windows["combustion: spark rise"]
+            d = pad(np.mean([measured[k:k + P, col] for k in full], axis=0))
+            m = pad(np.mean([mmeas[k:k + P, col] for k in full], axis=0))
+            sh = _align(d, m, a, b, reach)[0]
+            o = int(round(sh))
+            if o != 0 and abs(sh) <= 1.5:
+                starts = np.array([k + o for k in base if k + o >= 0], float)
+                mmeas = _replayed([int(k) for k in starts], n, measured, cfg, band)
+                best += f", moved {o:+d} sample(s) by the spark's rise"
+    jitter = _spark_offsets(mmeas[:, 0], rises, p_atm, P)
+    out = _whole(starts)
     # the data's combustion pressure rises against the model's at the inferred timing
     jitter = jitter * SAMPLE_DT_S
     ms = lambda x: float(x) * SAMPLE_DT_S * 1e3
@@ -712,6 +706,20 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
         "notes": notes,
     }
     return out, report
+
+
+def _whole(starts) -> list[int]:
+    """Cycle starts as whole grid samples, in order (a start up to 5 samples before the run's
+    first sample is taken as sample 0)."""
+    return sorted({max(0, int(round(s))) for s in starts if s >= -5})
+
+
+def _spark_offsets(model_comb, rises, p_atm: float, P: int) -> np.ndarray:
+    """The data's combustion pressure rises less the model's (samples), cycle by cycle."""
+    m_rises = _rises(model_comb, p_atm, P)
+    j = np.array([r - m_rises[int(np.argmin(np.abs(m_rises - r)))] for r in rises]) \
+        if m_rises.size else np.zeros(1)
+    return j[np.abs(j) < 0.25 * P]
 
 
 def _replayed(starts, n, measured, cfg, band):
