@@ -172,6 +172,11 @@ def test_a_member_that_fits_only_what_lies_within_the_noise_is_dropped(monkeypat
     assert sel["set"].labels == ["friction_factor"]
     assert sel["backward"][0]["dropped"] == "reservoir_leak"
     assert "within the noise" in sel["backward"][0]["why"]
+    # named alone it is not confident (it explains 90 % < 95 % here), and the reason says why
+    # although no cell is left
+    v = selection.verdict(sel, 1.0, [{"sensor": "compression", "phase": "pumping", "z": 9.0}])
+    assert not v["confident"]
+    assert "no cell is above its noise floor, but together" in v["effects"][0]["reason"]
 
 
 def test_unexplained_beside_a_high_shrink_says_why():

@@ -505,6 +505,9 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
         reasons = []
         if not complete:
             reasons.append("the set " + (f"explains {_pct(e)} (< {_pct(EXPLAIN_CONFIDENT)})"
+                                         + ("" if left else ": no cell is above its noise "
+                                            "floor, but together the cells below their floors "
+                                            "hold the rest")
                                          if e < EXPLAIN_CONFIDENT else
                                          "leaves a significant gap in " +
                                          ", ".join(f"{x['sensor']}/{x['phase']}" for x in left)))
