@@ -179,6 +179,33 @@ def test_a_member_that_fits_only_what_lies_within_the_noise_is_dropped(monkeypat
     assert "no cell is above its noise floor, but together" in v["effects"][0]["reason"]
 
 
+def test_a_member_is_held_against_several_alternatives_not_only_the_first(monkeypatch):
+    """Seed-9241 runs 63/66's shape: step 1 ranks near-alike effects close together (wall heat
+    loss, friction factor, reservoir leak here), and beside the second member the one that does
+    as well is not step 1's next (friction does badly, the leak as well as the member). Swapped
+    for one alternative only, the member looked certain (margin 1000); against the next
+    SWAP_ALTS it is not (margin 1, the leak its runner-up)."""
+    c = [("compression", "pumping")]
+    table = {frozenset(["wall_heat_loss"]): after(0.66, cells=c),
+             frozenset(["friction_factor"]): after(0.64, cells=c),
+             frozenset(["reservoir_leak"]): after(0.63, cells=c),
+             frozenset(["check_valve_leak"]): after(0.3, cells=c),
+             frozenset(["wall_heat_loss", "check_valve_leak"]): after(1.0),
+             frozenset(["check_valve_leak", "reservoir_leak"]): after(1.0)}
+    scr = {(frozenset(["wall_heat_loss"]), "check_valve_leak"): 0.9}
+    order = ["wall_heat_loss", "friction_factor", "reservoir_leak", "check_valve_leak"]
+    verdict = lambda: selection.verdict(_select(Script(table, scr), order), 1.0,
+                                        [{"sensor": "compression", "phase": "pumping", "z": 9.0}])
+    v = verdict()
+    assert [m["label"] for m in v["effects"]] == ["wall_heat_loss", "check_valve_leak"]
+    whl, cvl = v["effects"]
+    assert not whl["confident"] and whl["runner_up"] == "reservoir_leak"
+    assert whl["margin"] == pytest.approx(1.0) and cvl["confident"]
+    monkeypatch.setattr(selection, "SWAP_ALTS", 1)
+    whl = verdict()["effects"][0]
+    assert whl["confident"] and whl["runner_up"] == "friction_factor"
+
+
 def test_unexplained_beside_a_high_shrink_says_why():
     c = [("reservoir", "pumping")]
     S = Script({frozenset([e]): after(0.9 if e == "reservoir_leak" else 0.1, explained=0.3,

@@ -30,8 +30,13 @@ dropped, whatever its share, when the set refitted without it leaves no signific
 The shares count sub-floor cells too; the 16 cycles' own draw of combustion energy (2 % a cycle)
 leaves such cells, and a combustion dead volume fitted them beside a true combustion sensor lag
 with share 0.16, confident (seed-7307 run 6).
-Runner-ups: for each member, the best other candidate at the step it was chosen; the *swap set*
-(the member replaced by it, refitted) gives the member's margin, misfit(swap) / misfit(S). A
+Runner-ups: for each member, the next SWAP_ALTS other candidates of the step it was chosen at;
+the *swap set* (the member replaced by one of them, refitted; the one of least misfit) gives the
+member's margin, misfit(swap) / misfit(S) (1 when both explain everything). One alternative was
+not enough: step 1's ranking of near-alike effects (diaphragm stiffness, diaphragm damping,
+friction factor within 0.05 of each other alone) is not their ranking beside a second member, and
+a damping was named confident for a true friction because only the stiffness was tried in its
+place (seed-9241 runs 63 and 66). A
 swap set with clearly less misfit (margin < 1 - SWAP_GAIN) replaces the set, and the backward
 pass and the swaps are repeated (at most SWAP_ROUNDS times): a greedy step can take an effect
 that mimics parts of two true ones. The runner-up set is the swap set of least margin.
@@ -73,6 +78,7 @@ RESTART_MIN_EXPLAINED = 0.25   # ... that explain at least this much alone
 RESIDUAL_Z = 2.5
 SIGNIFICANT_MIN = 2e-3
 MERGE = True           # a set of three: two members replaced by one that does as well
+SWAP_ALTS = 3          # each member of a set of two or more: swapped for the next 3 candidates
 NEEDED = True          # a member the set without it does not need (no cell left) is dropped
 
 
@@ -413,39 +419,52 @@ def _drop_one(S: SetEval, singles_by, pairs, run, g0, show) -> list[SetEval]:
 
 
 def _swaps(S: SetEval, alternatives, ranked, run, g0, show) -> list[dict]:
-    """For each member, the set with it replaced by its step's best alternative."""
-    out, units, where = [], [], []
+    """For each member, the best set (least misfit) with it replaced by one of its step's next
+    SWAP_ALTS alternatives, refitted (a set of one: the alternative's own fit)."""
+    out, units, where = [None] * len(S.members), [], []
     taken = set(S.labels)
     for i, lab in enumerate(S.labels):
         alts = alternatives.get(lab)
         if alts is None:   # a member that came in at another step's place (after a drop)
             alts = ranked
-        alt = next((a for a in alts if a.labels[-1] not in taken), None)
-        if alt is None:
-            out.append(None)
+        seen, picked = set(), []
+        for a in alts:
+            if a.labels[-1] not in taken and a.labels[-1] not in seen:
+                seen.add(a.labels[-1])
+                picked.append(a)
+            if len(picked) == (1 if len(S.members) == 1 else SWAP_ALTS):
+                break
+        if not picked:
             continue
-        new = alt.members[-1]
-        if len(S.members) == 1:
-            out.append(alt)
+        if len(S.members) == 1:         # the singles are ranked: the first is the best
+            out[i] = picked[0]
             continue
         mem, vals = S.without(i)
-        j = alt.index_of(new)
-        start = [vals[f] + [alt.values[f][j]] for f in range(len(vals))]
-        units.append({"op": "joint", "members": [list(m) for m in mem] + [list(new)],
-                      "start": start})
-        where.append(i)
-        out.append(None)
+        for alt in picked:
+            new = alt.members[-1]
+            j = alt.index_of(new)
+            start = [vals[f] + [alt.values[f][j]] for f in range(len(vals))]
+            units.append({"op": "joint", "members": [list(m) for m in mem] + [list(new)],
+                          "start": start})
+            where.append(i)
     if units:
         show(f"runner-ups: {len(units)} refits")
         for i, r in zip(where, run(units)):
-            out[i] = SetEval.from_unit(r, g0)
+            w = SetEval.from_unit(r, g0)
+            if out[i] is None or w.rank_key() < out[i].rank_key():
+                out[i] = w
     return out
 
 
 def margin_of(S: SetEval, swap: SetEval | None) -> float:
+    """misfit(swap set) / misfit(S), as 1 - explained; two sets that both explain everything
+    do equally well (1)."""
     if swap is None:
         return math.inf
-    return (1.0 - swap.m["explained"]) / max(1.0 - S.m["explained"], 1e-9)
+    a, b = 1.0 - swap.m["explained"], 1.0 - S.m["explained"]
+    if a <= 1e-9 and b <= 1e-9:
+        return 1.0
+    return a / max(b, 1e-9)
 
 
 # --- the verdict ---------------------------------------------------------------------------
