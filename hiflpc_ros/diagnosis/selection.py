@@ -427,13 +427,14 @@ def _swaps(S: SetEval, alternatives, ranked, run, g0, show) -> list[dict]:
         alts = alternatives.get(lab)
         if alts is None:   # a member that came in at another step's place (after a drop)
             alts = ranked
-        seen, picked = set(), []
+        limit = 1 if len(S.members) == 1 else SWAP_ALTS
+        picked, names = [], set(taken)
         for a in alts:
-            if a.labels[-1] not in taken and a.labels[-1] not in seen:
-                seen.add(a.labels[-1])
+            if a.labels[-1] not in names:
+                names.add(a.labels[-1])
                 picked.append(a)
-            if len(picked) == (1 if len(S.members) == 1 else SWAP_ALTS):
-                break
+                if len(picked) == limit:
+                    break
         if not picked:
             continue
         if len(S.members) == 1:         # the singles are ranked: the first is the best
@@ -523,13 +524,15 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
         share = sel["shares"][i]
         reasons = []
         if not complete:
-            reasons.append("the set " + (f"explains {_pct(e)} (< {_pct(EXPLAIN_CONFIDENT)})"
-                                         + ("" if left else ": no cell is above its noise "
-                                            "floor, but together the cells below their floors "
-                                            "hold the rest")
-                                         if e < EXPLAIN_CONFIDENT else
-                                         "leaves a significant gap in " +
-                                         ", ".join(f"{x['sensor']}/{x['phase']}" for x in left)))
+            if e < EXPLAIN_CONFIDENT:
+                why = f"explains {_pct(e)} (< {_pct(EXPLAIN_CONFIDENT)})"
+                if not left:
+                    why += (": no cell is above its noise floor, but together the cells below "
+                            "their floors hold the rest")
+            else:
+                why = "leaves a significant gap in " + ", ".join(
+                    f"{x['sensor']}/{x['phase']}" for x in left)
+            reasons.append("the set " + why)
         if mg < MARGIN:
             alt = swap.labels[-1] if swap is not None else "?"
             reasons.append(f"swapped for {alt} the set leaves only {mg:.2f}x its misfit")
