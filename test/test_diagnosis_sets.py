@@ -206,6 +206,37 @@ def test_a_member_is_held_against_several_alternatives_not_only_the_first(monkey
     assert whl["confident"] and whl["runner_up"] == "friction_factor"
 
 
+def test_a_small_share_counts_for_less_in_a_set_that_leaves_a_gap(monkeypatch):
+    """Seed-3863 runs 61/91's shape (an out-of-library transducer nonlinearity): beside a first
+    member that explains 77 %, a second adds 0.03 of the held-out gap (> ADD_MIN), fitting part
+    of the gap the library cannot represent; the set still leaves a significant cell, so the
+    share must reach DROP_MIN_INCOMPLETE and the member is dropped. The same share in a set
+    that it makes complete keeps its place (DROP_MIN); off, the small member stays."""
+    c = [("compression", "pumping")]
+    order = ["reservoir_leak", "friction_factor", "wall_heat_loss", "check_valve_leak"]
+
+    def table(pair):
+        t = {frozenset([e]): after(0.1, cells=c) for e in order[1:]}
+        t[frozenset(["reservoir_leak"])] = after(0.76, explained=0.77, cells=c)
+        t[frozenset(["reservoir_leak", "friction_factor"])] = pair
+        return t
+    scr = {(frozenset(["reservoir_leak"]), "friction_factor"): 0.5}
+    gap_left = table(after(0.79, explained=0.80, cells=c))
+    sel = _select(Script(gap_left, scr), order)
+    assert sel["steps"][1]["added"] == "friction_factor"
+    assert sel["set"].labels == ["reservoir_leak"]
+    drop = sel["backward"][0]
+    assert drop["dropped"] == "friction_factor"
+    assert drop["shares"]["friction_factor"] == pytest.approx(0.03)
+    assert "below 0.05 in a set that explains only 80 %" in drop["why"]
+    # a set the member makes complete: the same 0.03 share keeps it (DROP_MIN)
+    sel = _select(Script(table(after(0.79, explained=0.9)), scr), order)
+    assert sel["set"].labels == ["reservoir_leak", "friction_factor"]
+    monkeypatch.setattr(selection, "DROP_MIN_INCOMPLETE", 0.0)            # switched off
+    sel = _select(Script(gap_left, scr), order)
+    assert sel["set"].labels == ["reservoir_leak", "friction_factor"]
+
+
 def test_unexplained_beside_a_high_shrink_says_why():
     c = [("reservoir", "pumping")]
     S = Script({frozenset([e]): after(0.9 if e == "reservoir_leak" else 0.1, explained=0.3,

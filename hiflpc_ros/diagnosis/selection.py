@@ -27,6 +27,15 @@ shrink(S) - shrink(S without it, refitted); while the smallest share is below DR
 has two or more members, that member is dropped (the set refitted without it). A member is also
 dropped, whatever its share, when the set refitted without it leaves no significant misfit cell
 (`needless`): the rule that makes a run with no effect `none` says the data do not ask for it.
+In a set that is not complete (it explains < EXPLAIN_CONFIDENT or leaves a significant cell)
+the least share is DROP_MIN_INCOMPLETE, not DROP_MIN: held-out cycles guard a share against
+fitted noise, but not against a candidate that fits part of a repeatable gap the library cannot
+represent (that part is the same on every cycle, so fitting it also shrinks the held-out gap).
+Out-of-library runs gave such members shares of 0.023-0.044 beside an unconfident first member
+(seed 3863 runs 61 and 91, a compression transducer's quadratic term: an offset jump or a wall
+heat loss at 0.023 and 0.028 named in one of a run's forms and not in the other; seed 7307 runs
+61, 62, 87, 91: 0.031-0.044), while the true second members of two-effect runs that share less
+than 0.05 were in complete sets (0.022-0.048).
 The shares count sub-floor cells too; the 16 cycles' own draw of combustion energy (2 % a cycle)
 leaves such cells, and a combustion dead volume fitted them beside a true combustion sensor lag
 with share 0.16, confident (seed-7307 run 6).
@@ -80,6 +89,7 @@ SIGNIFICANT_MIN = 2e-3
 MERGE = True           # a set of three: two members replaced by one that does as well
 SWAP_ALTS = 3          # each member of a set of two or more: swapped for the next 3 candidates
 NEEDED = True          # a member the set without it does not need (no cell left) is dropped
+DROP_MIN_INCOMPLETE = 0.05   # ... and in a set that is not complete, one whose share is < 5 %
 
 
 def metrics(after: dict, g0: float) -> dict:
@@ -365,9 +375,17 @@ def needless(without: SetEval) -> str | None:
             "lies within the noise")
 
 
+def share_min(S: SetEval) -> float:
+    """The least share a member of S keeps its place with: DROP_MIN in a complete set, the
+    larger DROP_MIN_INCOMPLETE in one that leaves part of the gap unexplained (module
+    docstring: held-out cycles guard against fitting noise, not against fitting a repeatable
+    gap the library cannot represent)."""
+    return DROP_MIN if _complete(S) else max(DROP_MIN, DROP_MIN_INCOMPLETE)
+
+
 def _backward(S, singles_by, pairs, run, g0, show, log, phase_resolution_s: float = 0.0):
     """Drop unresolved members and members the set does not need (needless), then members whose
-    share is below DROP_MIN (the smallest first); (set, shares)."""
+    share is below share_min(S) (the smallest first); (set, shares)."""
     while True:
         if len(S.members) < 2:
             return S, [S.m["shrink"]]     # drop-one of a single member: the nominal model
@@ -379,11 +397,15 @@ def _backward(S, singles_by, pairs, run, g0, show, log, phase_resolution_s: floa
             i = min((k for k in range(len(shares)) if why[k]), key=lambda k: shares[k])
         else:
             i = min(range(len(shares)), key=lambda k: shares[k])
-        drop = bool(why[i]) or shares[i] < DROP_MIN
+        drop = bool(why[i]) or shares[i] < share_min(S)
         entry = {"set": S.labels, "shares": dict(zip(S.labels, shares)),
                  "dropped": S.labels[i] if drop else None}
         if why[i]:
             entry["why"] = why[i]
+        elif drop and shares[i] >= DROP_MIN:
+            entry["why"] = (f"its share {shares[i]:.3f} is below {share_min(S)} in a set that "
+                            f"explains only {_pct(S.m['explained'])}"
+                            + (" and leaves a significant gap" if remaining(S.after) else ""))
         log.append(entry)
         if not drop:
             return S, shares
