@@ -272,3 +272,41 @@ def test_effect_entry_points_are_loaded(tmp_path):
     assert a.read_bytes() == b.read_bytes()
     r = hiflpc("simulate", "--cycles", "1", "--quiet", "--effect", "ep_object=area_m2=2e-5")
     assert r.returncode == 2 and "unknown effect 'ep_object'" in r.stderr   # not installed here
+
+
+RES_SENSOR_VALUES = {"sensor_offset_jump": {"spark_step_pa": 1e4, "inj_step_pa": -5.5e3, "tau_s": 1.35},
+                     "sensor_gain": {"gain": 0.91, "offset_pa": 3.5e3},
+                     "sensor_lag": {"tau_s": 0.014}}
+
+
+@pytest.mark.parametrize("eid", sorted(RES_SENSOR_VALUES))
+def test_a_reservoir_sensor_effect_at_its_true_values_reproduces_the_data(eid):
+    """The replay reads the run's initial reservoir pressure from the reservoir sensor, so a
+    reservoir sensor effect must undo itself there too. An offset jump steps at the fuel
+    injector's opening at sample 0, inside the readings the level is averaged over: the level
+    read 5.5 kPa low and the true effect at its true values left a gap (held-out shrink 0.967,
+    the reservoir/combustion cell at 115 floors, noise-free: seed-3863 and 6151 run 1, a
+    reservoir gain named beside the true jump). Noise-free, the model at the true values is the
+    data to within the integrator's tolerance."""
+    e = fx.get_effect(eid)
+    vals = e.check(RES_SENSOR_VALUES[eid], CFG, "reservoir")
+    block = synth.simulate_run(6, [fx.ActiveEffect(e, vals, "reservoir")], CFG, noise={}, c2c=0.0)
+    ctx = prepare(synth.as_run(block), CFG)
+    cols = ctx.set_cols([(fx.Candidate(e, "reservoir"), vals)])
+    i = SENSOR_NAMES.index("reservoir")
+    assert np.abs(cols[:, 2] - block.measured[:, i]).max() < 20.0      # Pa (noise: 100 Pa)
+    assert np.abs(cols[:, :2] - block.measured[:, :2]).max() < 500.0   # as without the effect
+
+
+def test_configured_reservoir_offset_steps_are_undone_in_the_initial_state():
+    """The same through the config (`--emit-config` writes the fitted steps as sensors.* keys):
+    the replay of a run made with configured reservoir offset steps, on that config, starts
+    the reservoir where the run did."""
+    cfg = CFG.with_values({"sensors.reservoir_jump_spark_pa": 1e4,
+                           "sensors.reservoir_jump_inj_pa": -5.5e3,
+                           "sensors.reservoir_jump_tau_s": 1.35})
+    block = synth.simulate_run(6, [], cfg, noise={}, c2c=0.0)
+    ctx = prepare(synth.as_run(block), cfg)
+    assert ctx.replay.p_res0 == pytest.approx(cfg["initial.p_res_pa"], abs=1.0)
+    i = SENSOR_NAMES.index("reservoir")
+    assert np.abs(ctx.nominal_cols[:, 2] - block.measured[:, i]).max() < 20.0

@@ -174,10 +174,23 @@ def sensor_keys(sensor: str) -> dict[str, str]:
     return keys
 
 
-def static_inverse(cfg, sensor: str, reading: float) -> float:
-    """The pressure a configured sensor reads as `reading` on a steady signal before any spark
-    or injection (the calibration stage undone; the lags and an open recess read it as it is)."""
+def window_offset(spark_pa: float, inj_pa: float, tau_s: float, commands, samples: int) -> float:
+    """The mean over the first `samples` samples (at least one) of the offset steps jumps_stage
+    adds from a fresh state: a tank's reading averaged there holds the steps of any spark or
+    injector opening within it (the first cycle's fuel injection opens at sample 0)."""
+    n = max(1, min(int(samples), len(commands)))
+    return float(np.mean(jumps_stage(np.zeros(n), spark_pa, inj_pa, tau_s, commands[:n], {})))
+
+
+def static_inverse(cfg, sensor: str, reading: float, commands=None, samples: int = 0) -> float:
+    """The pressure a configured sensor reads as `reading` on a steady signal: the mean of its
+    first `samples` readings (0: its reading at sample 0) of a run driven by `commands`. The
+    configured offset steps within that window and the calibration stage are undone; the lags
+    and an open recess read a steady signal as it is. Without commands: no steps."""
     k = sensor_keys(sensor)
+    if commands is not None:
+        reading -= window_offset(cfg[k["jump_spark_pa"]], cfg[k["jump_inj_pa"]],
+                                 cfg[k["jump_tau_s"]], commands, samples)
     return (reading - cfg[k["offset_pa"]]) / cfg[k["gain"]]
 
 

@@ -113,10 +113,10 @@ class Context:
         key = tuple(sorted(ov.items()))
         on_res = [(c, v) for c, v in sens if c.sensor == "reservoir"]
         if on_res:
-            x = self.replay.level_res0
+            x, n0 = self.replay.level_res0, self.replay.res0_samples
             for c, v in reversed(on_res):
-                x = c.effect.initial_level(v, self.cfg, x)
-            entry = self._base(static_inverse(self.cfg, "reservoir", x), key)
+                x = c.effect.initial_level(v, self.cfg, x, self.commands, n0)
+            entry = self._base(static_inverse(self.cfg, "reservoir", x, self.commands, n0), key)
         else:
             entry = self._sim(key, 0)
         true, raw = entry[0], entry[1]

@@ -132,15 +132,22 @@ def _opening_before(p_buf: np.ndarray, i: int, cfg: Config, window: int = 200) -
     return min(ks, key=lambda k: (float(p_buf[k - 1]), k)) if ks else period
 
 
+def quiet_samples(draining: np.ndarray, most: int, n: int) -> int:
+    """How many first samples initial_level averages: those before the draining valve first
+    opens, at most `most`; 0 when it opens within 5 samples (the intercept at sample 0)."""
+    opens = np.flatnonzero(draining > 0)
+    n_quiet = int(opens[0]) if opens.size else n
+    return min(n_quiet, most) if n_quiet >= 5 else 0
+
+
 def initial_level(x: np.ndarray, draining: np.ndarray, most: int) -> float:
     """A tank's pressure at sample 0: the mean of its samples before the valve that drains it
-    first opens (at most `most` of them), or, if it opens at once, the intercept at sample 0 of
-    a quadratic through the first 2 ms (the valve opens as a second-order lag, so the drain
-    starts quadratically)."""
-    opens = np.flatnonzero(draining > 0)
-    n_quiet = int(opens[0]) if opens.size else x.shape[0]
-    if n_quiet >= 5:
-        return float(np.mean(x[:min(n_quiet, most)]))
+    first opens (at most `most` of them: quiet_samples), or, if it opens at once, the intercept
+    at sample 0 of a quadratic through the first 2 ms (the valve opens as a second-order lag,
+    so the drain starts quadratically)."""
+    k = quiet_samples(draining, most, x.shape[0])
+    if k:
+        return float(np.mean(x[:k]))
     m = min(20, x.shape[0])
     if m < 4:
         return float(x[0])
@@ -155,10 +162,16 @@ class Replay:
         self.n = run.n
         # the tanks' readings at the start, and the pressures a configured (calibrated) sensor
         # reads as them (core.sensors.static_inverse: identity on the default config)
-        self.level_res0 = initial_level(run.measured[:, _RES], run.commands[:, C["air_inj"]], 100)
-        self.p_res0 = static_inverse(cfg, "reservoir", self.level_res0)
-        p_buf0 = static_inverse(cfg, "buffer", initial_level(run.measured[:, _BUF],
-                                                             run.commands[:, C["fuel_inj"]], 50))
+        # (res0_samples: how many first readings level_res0 is the mean of; the offset steps of
+        # an injector opening within them are undone with the level: the fuel injector opens
+        # at sample 0 of a run from rest)
+        air, fuel = run.commands[:, C["air_inj"]], run.commands[:, C["fuel_inj"]]
+        self.level_res0 = initial_level(run.measured[:, _RES], air, 100)
+        self.res0_samples = quiet_samples(air, 100, run.n)
+        self.p_res0 = static_inverse(cfg, "reservoir", self.level_res0, run.commands,
+                                     self.res0_samples)
+        p_buf0 = static_inverse(cfg, "buffer", initial_level(run.measured[:, _BUF], fuel, 50),
+                                run.commands, quiet_samples(fuel, 50, run.n))
         spec = cfg.specs["initial.p_buf_pa"]
         quiet = {f"sensors.{s}_noise_pa": 0.0 for s in SENSOR_NAMES}
         quiet["initial.p_buf_pa"] = min(max(p_buf0, spec.min), spec.max)

@@ -165,11 +165,12 @@ class SensorEffect(Effect):
         when no config key can (an effect of one's own: it lives in its plugin)."""
         return None
 
-    def initial_level(self, values, cfg, x: float) -> float:
-        """The pressure this sensor reads as x on a steady signal before any event (the
-        inverse of the transform there). The replay takes the run's initial reservoir
-        pressure from the reservoir sensor, so a reservoir sensor effect changes that initial
-        state too (identity by default)."""
+    def initial_level(self, values, cfg, x: float, commands=None, samples: int = 0) -> float:
+        """The pressure this sensor reads as x on a steady signal: the mean of its first
+        `samples` readings (0: its reading at sample 0) of a run driven by `commands` (the
+        inverse of the transform there). The replay takes the run's initial reservoir pressure
+        from the reservoir sensor, so a reservoir sensor effect changes that initial state too
+        (identity by default)."""
         return x
 
     def apply(self, values, cfg, x, true, commands, t_s=None) -> np.ndarray:

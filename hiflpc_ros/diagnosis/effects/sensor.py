@@ -5,7 +5,7 @@ import math
 
 from ...core.channels import O
 from ...core.sensors import (STAGE_ORDER, calibration_stage, jumps_stage, lag_stage,
-                             recess_stage, sensor_keys)
+                             recess_stage, sensor_keys, window_offset)
 from .base import REFERENCE_PA, Param, SensorEffect
 
 # The transforms are core.sensors' stages, so that a fitted effect written back as the
@@ -42,6 +42,13 @@ class SensorOffsetJump(SensorEffect):
     def transform(self, v, cfg, x, true, commands, t_s, state):
         return jumps_stage(x, v["spark_step_pa"], v["inj_step_pa"], v["tau_s"], commands, state)
 
+    def initial_level(self, v, cfg, x, commands=None, samples=0):
+        # the steps within the averaged first readings (the fuel injector opens at sample 0)
+        if commands is None:
+            return x
+        return x - window_offset(v["spark_step_pa"], v["inj_step_pa"], v["tau_s"], commands,
+                                 samples)
+
     def config_values(self, v, cfg, sensor):
         k = sensor_keys(sensor)
         s0, i0 = cfg[k["jump_spark_pa"]], cfg[k["jump_inj_pa"]]
@@ -76,7 +83,7 @@ class SensorGain(SensorEffect):
     def transform(self, v, cfg, x, true, commands, t_s, state):
         return calibration_stage(x, v["gain"], v["offset_pa"])
 
-    def initial_level(self, v, cfg, x):
+    def initial_level(self, v, cfg, x, commands=None, samples=0):
         return (x - v["offset_pa"]) / v["gain"]
 
     def config_values(self, v, cfg, sensor):
