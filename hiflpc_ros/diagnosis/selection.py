@@ -397,13 +397,14 @@ def _backward(S, singles_by, pairs, run, g0, show, log, phase_resolution_s: floa
             i = min((k for k in range(len(shares)) if why[k]), key=lambda k: shares[k])
         else:
             i = min(range(len(shares)), key=lambda k: shares[k])
-        drop = bool(why[i]) or shares[i] < share_min(S)
+        least = share_min(S)
+        drop = bool(why[i]) or shares[i] < least
         entry = {"set": S.labels, "shares": dict(zip(S.labels, shares)),
                  "dropped": S.labels[i] if drop else None}
         if why[i]:
             entry["why"] = why[i]
         elif drop and shares[i] >= DROP_MIN:
-            entry["why"] = (f"its share {shares[i]:.3f} is below {share_min(S)} in a set that "
+            entry["why"] = (f"its share {shares[i]:.3f} is below {least} in a set that "
                             f"explains only {_pct(S.m['explained'])}"
                             + (" and leaves a significant gap" if remaining(S.after) else ""))
         log.append(entry)
