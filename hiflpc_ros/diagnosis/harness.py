@@ -48,15 +48,17 @@ WHERE_TOLERANCE = 0.8
 # --- effects outside the library -------------------------------------------------------------
 
 def _ool_exhaust(rng, cfg):
-    f = rng.uniform(0.1, 0.3)
-    return {"overrides": {"valves.exh_area_m2": cfg["valves.exh_area_m2"] * f},
-            "params": {"area_factor": f}}
+    return {"area_factor": float(rng.uniform(0.1, 0.3))}
 
 
 def _ool_intake(rng, cfg):
-    f = rng.uniform(0.04, 0.15)
-    return {"overrides": {"valves.int_area_m2": cfg["valves.int_area_m2"] * f},
-            "params": {"area_factor": f}}
+    return {"area_factor": float(rng.uniform(0.04, 0.15))}
+
+
+def _ool_nonlinear(rng, cfg):
+    sensor = str(rng.choice(["combustion", "compression"]))
+    k = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.15, 0.3))
+    return {"sensor": sensor, "k": k}
 
 
 def _nonlinearity(sensor, k, p_atm):
@@ -71,19 +73,32 @@ def _nonlinearity(sensor, k, p_atm):
     return fn
 
 
-def _ool_nonlinear(rng, cfg):
-    sensor = str(rng.choice(["combustion", "compression"]))
-    k = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.15, 0.3))
-    return {"transforms": [_nonlinearity(sensor, k, cfg["gas.p_atm_pa"])],
-            "params": {"sensor": sensor, "k": k}}
+class OutOfLibrary:
+    """An effect the library does not contain: `draw(rng, cfg)` its parameters, `build(params,
+    cfg)` the run's config overrides and sensor transforms; `nearest(params)`: the in-library
+    candidate that represents most of it (or None), whose misfit must be significant (the draw is
+    redone until it is: draw_out_of_library)."""
+
+    def __init__(self, draw, build, text, nearest=None):
+        self.draw, self.build, self.text, self.nearest = draw, build, text, nearest
 
 
 OUT_OF_LIBRARY = {
-    "exhaust_restriction": (_ool_exhaust, "exhaust valve area 10-30 % of nominal"),
-    "intake_restriction": (_ool_intake, "intake check valve area 4-15 % of nominal"),
-    "sensor_nonlinearity": (_ool_nonlinear, "quadratic transducer nonlinearity, 15-30 % of the "
-                            "reference pressure at (p - p_atm) = reference (weaker ones are "
-                            "within the noise of a calibration gain: docs/diagnosis.md)"),
+    "exhaust_restriction": OutOfLibrary(
+        _ool_exhaust, lambda v, cfg: {"overrides": {"valves.exh_area_m2":
+                                                    cfg["valves.exh_area_m2"] * v["area_factor"]}},
+        "exhaust valve area 10-30 % of nominal"),
+    "intake_restriction": OutOfLibrary(
+        _ool_intake, lambda v, cfg: {"overrides": {"valves.int_area_m2":
+                                                   cfg["valves.int_area_m2"] * v["area_factor"]}},
+        "intake check valve area 4-15 % of nominal"),
+    "sensor_nonlinearity": OutOfLibrary(
+        _ool_nonlinear,
+        lambda v, cfg: {"transforms": [_nonlinearity(v["sensor"], v["k"], cfg["gas.p_atm_pa"])]},
+        "quadratic transducer nonlinearity, 15-30 % of the reference pressure at (p - p_atm) = "
+        "reference, redrawn until what the sensor's calibration gain and offset leave of it is "
+        "significant (docs/diagnosis.md)",
+        nearest=lambda v: ("sensor_gain", v["sensor"])),
 }
 
 
@@ -241,14 +256,23 @@ def active_effects(members, cfg) -> list:
 
 
 def _build(spec: dict, cfg):
-    """(effects, overrides, transforms, reported params) of a planned run (pairs: drawn)."""
+    """(effects, overrides, transforms, reported params) of a planned run (pairs and
+    out-of-library runs: drawn)."""
     if spec["kind"] in ("library", "pair"):
         return active_effects(spec["members"], cfg), {}, [], spec["params"]
     if spec["kind"] == "null":
         return [], {}, [], {}
-    rng = np.random.default_rng(spec["params"]["draw_seed"])
-    d = OUT_OF_LIBRARY[spec["effect"]][0](rng, cfg)
-    return [], d.get("overrides", {}), d.get("transforms", []), d["params"]
+    ool = OUT_OF_LIBRARY[spec["effect"]]
+    v = spec.get("ool") or ool.draw(np.random.default_rng(spec["params"]["draw_seed"]), cfg)
+    d = ool.build(v, cfg)
+    return [], d.get("overrides", {}), d.get("transforms", []), v
+
+
+def _max_z(g: dict, floor: dict) -> float:
+    """The largest cell of a gap map in units of the study's noise floor (cells above 0.2 % of
+    the swing)."""
+    zs = [g[s][p] / max(floor[s][p], 1e-12) for s in g for p in g[s] if g[s][p] > 2e-3]
+    return max(zs) if zs else 0.0
 
 
 def _null_floor(cycles: int, cfg, seed: int) -> dict:
@@ -263,30 +287,115 @@ def _alone_significant(member: dict, cycles: int, cfg, seed: int, floor: dict) -
     above 2.5 x the study's noise floor (and 0.2 % of the swing): (yes, largest z)."""
     block = synth.simulate_run(cycles, active_effects([member], cfg), cfg, seed=seed, noise={})
     ctx = prepare(synth.as_run(block), cfg)
-    g = ctx.gm.gap_map(ctx.nominal_cols)["gap"]
-    z = max(g[s][p] / max(floor[s][p], 1e-12) for s in g for p in g[s] if g[s][p] > 2e-3) \
-        if any(v > 2e-3 for row in g.values() for v in row.values()) else 0.0
+    z = _max_z(ctx.gm.gap_map(ctx.nominal_cols)["gap"], floor)
     return z > 2.5, z
 
 
+def _beyond_nearest(spec: dict, v: dict, cycles: int, cfg, floor: dict) -> float:
+    """What the library leaves of an out-of-library draw `v` near its nearest candidate: the
+    least, over that candidate alone and beside each other candidate of the library (refitted
+    jointly, as `diagnose` refits a set), of the largest z (study's noise floor) of the held-out
+    gap, noise-free. A quadratic compression transducer at k = 0.17 leaves z 2.9 beside its
+    calibration gain alone and 1.7 with a pump valve discharge beside the gain (seed 4271 run 60;
+    named confident as gain + combustion energy at the study's noise)."""
+    from . import sets
+    ool = OUT_OF_LIBRARY[spec["effect"]]
+    d = ool.build(v, cfg)
+    block = synth.simulate_run(cycles, [], cfg, seed=spec["seed"], noise={},
+                               overrides=d.get("overrides", {}), transforms=d.get("transforms", []))
+    ctx = prepare(synth.as_run(block), cfg)
+    near = ool.nearest(v)
+    alone = sets.unit_single(ctx, near)
+    z = _max_z(alone["after"]["gap"], floor)
+    start = [f.values for f in alone["fits"]]
+    for c in fx.candidates():
+        other = (c.effect.id, c.sensor)
+        if other == tuple(near) or z <= 2.5:
+            continue
+        nom = c.effect.nominal(cfg, c.sensor)
+        joint = sets.unit_joint(ctx, [near, other], [[s0, nom] for s0 in start])
+        z = min(z, _max_z(joint["after"]["gap"], floor))
+    return z
+
+
+def draw_out_of_library(spec: dict, cycles: int, cfg) -> dict:
+    """The out-of-library effect's parameters (OutOfLibrary.draw), redrawn (up to 6 times) until
+    what its nearest in-library candidate leaves is significant at the study's noise (z > 2.5),
+    as a pair is redrawn until each member alone is: a draw that a library effect represents to
+    within the noise is not out of the library for these data. The params carry that z."""
+    ool = OUT_OF_LIBRARY[spec["effect"]]
+    rng = np.random.default_rng(spec["params"]["draw_seed"])
+    if ool.nearest is None:
+        return ool.draw(rng, cfg)
+    floor = _null_floor(cycles, cfg, spec["seed"])
+    best = None
+    for i in range(6):
+        v = ool.draw(rng, cfg)
+        z = _beyond_nearest(spec, v, cycles, cfg, floor)
+        if best is None or z > best[1]:
+            best = ({**v, "beyond_nearest_z": z, "draws": i + 1}, z)
+        if z > 2.5:
+            break
+    return best[0]
+
+
+def _run_floor(cycles: int, effects, cfg, seed: int, overrides=None, transforms=None) -> dict:
+    """The noise floor map of the run itself (its effects, the study's noise and seed): an effect
+    can raise the cycle-to-cycle scatter of the cells it shows in above a null run's."""
+    block = synth.simulate_run(cycles, effects, cfg, seed=seed, overrides=overrides or {},
+                               transforms=transforms or [])
+    ctx = prepare(synth.as_run(block), cfg)
+    return ctx.gm.gap_map(ctx.nominal_cols)["floor"]
+
+
+def _beside_z(members: list[dict], cycles: int, cfg, seed: int) -> list[float]:
+    """For each member of a pair: the largest z of the gap between the pair's noise-free data
+    and the model with only the other member at its true values (what the member shows of
+    itself beside the other), in units of the pair run's own noise floor (_run_floor)."""
+    effs = active_effects(members, cfg)
+    floor = _run_floor(cycles, effs, cfg, seed)
+    block = synth.simulate_run(cycles, effs, cfg, seed=seed, noise={})
+    ctx = prepare(synth.as_run(block), cfg)
+    out = []
+    for i in range(len(members)):
+        rest = [(fx.Candidate(fx.get_effect(m["effect"]), m["sensor"]),
+                 fx.get_effect(m["effect"]).check(m["params"], cfg, m["sensor"]))
+                for j, m in enumerate(members) if j != i]
+        out.append(_max_z(ctx.gm.gap_map(ctx.set_cols(rest))["gap"], floor))
+    return out
+
+
 def draw_pair_magnitudes(spec: dict, cycles: int, cfg) -> list[dict]:
-    """Magnitudes for a pair (Effect.draw), redrawn (up to 6 times) until each effect alone
-    is significant at the study's noise; the members with params and their z."""
+    """Magnitudes for a pair (Effect.draw): each member redrawn (up to 6 times) until it alone is
+    significant at the study's noise, and the pair redrawn (up to 4 times) until each member is
+    also significant beside the other at its true values (a member the other hides cannot be
+    named from any data: seed 4271 run 74, a compression recess at z 52 alone, z 2.7 beside a
+    wall heat loss at its true value on a null run's floor, 1.0 +- 0.6 on the floors of twelve
+    noise draws of the pair run itself). The members with params, alone_z, beside_z and
+    pair_draws (the attempt kept)."""
     rng = np.random.default_rng(spec["draw_seed"])
     floor = _null_floor(cycles, cfg, spec["seed"])
-    out = []
-    for m in spec["members"]:
-        eff = fx.get_effect(m["effect"])
-        best = None
-        for _ in range(6):
-            vals = eff.draw(rng, cfg, m["sensor"])
-            ok, z = _alone_significant({**m, "params": vals}, cycles, cfg, spec["seed"], floor)
-            if best is None or z > best[1]:
-                best = (vals, z)
-            if ok:
-                break
-        out.append({**m, "params": best[0], "alone_z": best[1]})
-    return out
+    pick = None
+    for attempt in range(4):
+        out = []
+        for m in spec["members"]:
+            eff = fx.get_effect(m["effect"])
+            best = None
+            for _ in range(6):
+                vals = eff.draw(rng, cfg, m["sensor"])
+                ok, z = _alone_significant({**m, "params": vals}, cycles, cfg, spec["seed"], floor)
+                if best is None or z > best[1]:
+                    best = (vals, z)
+                if ok:
+                    break
+            out.append({**m, "params": best[0], "alone_z": best[1]})
+        beside = _beside_z(out, cycles, cfg, spec["seed"])
+        out = [{**m, "beside_z": z, "pair_draws": attempt + 1} for m, z in zip(out, beside)]
+        if pick is None or min(beside) > min(m["beside_z"] for m in pick):
+            pick = out
+        if min(beside) > 2.5:
+            break
+    return pick
 
 
 def signature_where(spec: dict, cycles: int, cfg) -> tuple[str, str, dict]:
@@ -320,6 +429,8 @@ def run_one(spec: dict, cycles: int = 16, workdir: str | None = None) -> dict:
     spec = dict(spec)
     if spec["kind"] == "pair" and any("params" not in m for m in spec["members"]):
         spec["members"] = draw_pair_magnitudes(spec, cycles, cfg)
+    if spec["kind"] == "out_of_library" and "ool" not in spec:
+        spec["ool"] = draw_out_of_library(spec, cycles, cfg)
     effs, ov, tr, params = _build(spec, cfg)
     with tempfile.TemporaryDirectory(dir=workdir) as d:
         block = synth.simulate_run(cycles, effs, cfg, seed=spec["seed"], overrides=ov,
@@ -338,7 +449,8 @@ def run_one(spec: dict, cycles: int = 16, workdir: str | None = None) -> dict:
                                     "seed_case", "base")}
     rec["form"] = spec["form"]["name"] if spec.get("form") else None
     rec["params_true"] = params if spec["kind"] != "pair" else \
-        [{"effect": _lab(m), "params": m["params"], "alone_z": m.get("alone_z")}
+        [{"effect": _lab(m), "params": m["params"], "alone_z": m.get("alone_z"),
+          "beside_z": m.get("beside_z")}
          for m in spec["members"]]
     rec["truth_set"] = sorted(_lab(m) for m in spec.get("members", []))
     rec["verdict"] = v["effect"]
@@ -475,6 +587,8 @@ def summarise(recs: list[dict]) -> dict:
     lib = [r for r in plain if r["kind"] == "library"]
     pairs = [r for r in plain if r["kind"] == "pair" and r.get("pair_type") != "seed pair"]
     seedp = [r for r in plain if r.get("pair_type") == "seed pair"]
+    # pairs whose members each show beside the other at its true values (draw_pair_magnitudes)
+    apart = [r for r in pairs if all((m.get("beside_z") or 0) > 2.5 for m in r["params_true"])]
     null = [r for r in recs if r["kind"] == "null"]
     ool = [r for r in recs if r["kind"] == "out_of_library"]
     forms = [r for r in recs if r["form"]]
@@ -519,6 +633,8 @@ def summarise(recs: list[dict]) -> dict:
         "pair_both_confident": frac([r["correct"] and all(
             c for lab, c in zip(r["verdict_set"], r["members_confident"]) if lab in r["truth_set"])
             for r in pairs]),
+        "pairs_apart": len(apart),
+        "pair_apart_both_in_set": frac([r["correct"] for r in apart]),
         "seed_pair_both_named": frac([r["correct"] for r in seedp]),
         "seed_pairs": len(seedp),
         "daq_runs": len(forms),
@@ -598,7 +714,9 @@ def targets_table(s: dict) -> list[str]:
         f"| `where` right in every run | {pct(s['where_ok_tolerant'])} (strictly the largest "
         f"noise-free cell: {pct(s['where_ok'])}) |",
         f"| two effects: both in the set in >= 80 % | {pct(s['pair_both_in_set'])} of "
-        f"{s['pairs']} runs (both confident: {pct(s['pair_both_confident'])}) |",
+        f"{s['pairs']} runs (both confident: {pct(s['pair_both_confident'])}; of the "
+        f"{s['pairs_apart']} whose members each show beside the other at its true values: "
+        f"{pct(s['pair_apart_both_in_set'])}) |",
         f"| two effects: no confident wrong member in >= 95 % | "
         f"{pct(s['pair_no_confident_wrong_member'])} |",
         f"| two effects: held-out shrink of the set >= 0.7 in >= 90 % | {pct(s['pair_shrink_ge_0.7'])} |",
@@ -623,7 +741,9 @@ def markdown(recs: list[dict], summary: dict, command: str, wall_s: float) -> st
     L = ["# Diagnosis validation: the withheld-effect study", "",
          f"Produced by `{command}` ({len(recs)} runs of 16 cycles, {wall_s / 60:.1f} min on this "
          f"2-core machine). Each run: one or two effects switched on at a random magnitude within "
-         f"their bounds (pairs: redrawn until each alone is significant), sensor noise ~0.5 % of "
+         f"their bounds (pairs: redrawn until each alone, and each beside the other, is significant; "
+         f"out-of-library effects: until what the library represents of them leaves a significant "
+         f"cell), sensor noise ~0.5 % of "
          f"each sensor's swing, 2 % cycle-to-cycle variation of the combustion energy, written as "
          f"the rig's CSV (or through a DAQ's format) and diagnosed without the effects' names "
          f"(`hiflpc_ros/diagnosis/harness.py`).", "", "## Targets", ""]
