@@ -237,6 +237,35 @@ def test_a_small_share_counts_for_less_in_a_set_that_leaves_a_gap(monkeypatch):
     assert sel["set"].labels == ["reservoir_leak", "friction_factor"]
 
 
+def test_a_second_effect_is_named_by_the_cells_it_closes_when_the_total_is_closed(monkeypatch):
+    """Seed-4271 run 77's shape (a recess at z 82 beside a combustion offset jump at z 5): the
+    first member brings the held-out total within the noise (clipped: shrink 1.00 for every set
+    beside it) while a cell stays significant. The totals tie, so the step ranks the sets by
+    what they leave of that cell and adds the one that closes it (CELL_ADD); the backward pass
+    keeps it (its share of the total is 0) and the verdict says why (ranked by the totals
+    alone, the tie would go to the first label, check_valve_leak, which closes nothing). Off
+    (CELL_ADD out of reach), the selection stops at the first member."""
+    c = [("combustion", "pumping")]
+    t = {frozenset([e]): after(0.1, cells=c) for e in PLANT[1:]}
+    t[frozenset(["reservoir_leak"])] = after(1.0, cells=c)
+    t[frozenset(["reservoir_leak", "friction_factor"])] = after(1.0)
+    for e in ("wall_heat_loss", "check_valve_leak"):
+        t[frozenset(["reservoir_leak", e])] = after(1.0, cells=c)
+    scr = {(frozenset(["reservoir_leak"]), e): 0.5 for e in PLANT[1:]}
+    sel = _select(Script(t, scr), list(PLANT))
+    step = sel["steps"][1]
+    assert step["candidate"] == "friction_factor" and step["added"] == "friction_factor"
+    assert step["adds_shrink"] == pytest.approx(0.0) and step["adds_cells"] == pytest.approx(1.0)
+    assert sel["set"].labels == ["reservoir_leak", "friction_factor"]
+    assert sel["backward"][-1]["cell_shares"]["friction_factor"] == pytest.approx(1.0)
+    v = selection.verdict(sel, 1.0, [{"sensor": "combustion", "phase": "pumping", "z": 100.0}])
+    fr = v["effects"][1]
+    assert not fr["confident"] and "closes 100 % of the misfit of the cells" in fr["reason"]
+    monkeypatch.setattr(selection, "CELL_ADD", 2.0)            # switched off
+    sel = _select(Script(t, scr), list(PLANT))
+    assert sel["set"].labels == ["reservoir_leak"]
+
+
 def test_unexplained_beside_a_high_shrink_says_why():
     c = [("reservoir", "pumping")]
     S = Script({frozenset([e]): after(0.9 if e == "reservoir_leak" else 0.1, explained=0.3,

@@ -39,6 +39,20 @@ than 0.05 were in complete sets (0.022-0.048).
 The shares count sub-floor cells too; the 16 cycles' own draw of combustion energy (2 % a cycle)
 leaves such cells, and a combustion dead volume fitted them beside a true combustion sensor lag
 with share 0.16, confident (seed-7307 run 6).
+Saturated totals: every threshold above is a fraction of g0, and once a set brings the held-out
+total within ADD_MIN of closed (`saturated`: the signed cell sums clip at zero, shrink 1.00 for
+every candidate beside it) while single cells are still significant, the totals no longer tell
+candidates apart (a compression recess at z 82 beside a combustion offset jump at z 5, seed 4271
+run 77; the seed's pair, 6151 runs 83/97: a combustion energy ranked above the true residual
+piston motion on sub-noise totals). Then, all three rules together: a step's saturated refits
+are ranked by the RMS (in floors) of their misfit over the cells the set leaves significant
+(`cells_rms`), and the best is added if it closes CELL_ADD of it (`cells_gain`) though it adds
+less than ADD_MIN to the total; in the backward pass a member of a saturated set is kept, whatever
+its share, if it closes CELL_ADD of the cells the set without it leaves significant; a swap set
+replaces a saturated set only with clearly less misfit over the cells either leaves significant,
+and two members are merged into one only if the three do not close CELL_ADD of what the two leave.
+Such a member's share of the total is about 0, so it is never confident (its reason says what it
+closes).
 Runner-ups: for each member, the next SWAP_ALTS other candidates of the step it was chosen at;
 the *swap set* (the member replaced by one of them, refitted; the one of least misfit) gives the
 member's margin, misfit(swap) / misfit(S) (1 when both explain everything). One alternative was
@@ -90,6 +104,8 @@ MERGE = True           # a set of three: two members replaced by one that does a
 SWAP_ALTS = 3          # each member of a set of two or more: swapped for the next 3 candidates
 NEEDED = True          # a member the set without it does not need (no cell left) is dropped
 DROP_MIN_INCOMPLETE = 0.05   # ... and in a set that is not complete, one whose share is < 5 %
+CELL_ADD = 0.5         # a held-out total within ADD_MIN of closed: a candidate is added (kept)
+                       # if it closes half of the cells the set leaves (leaves without it)
 
 
 def metrics(after: dict, g0: float) -> dict:
@@ -109,6 +125,55 @@ def remaining(after: dict) -> list[dict]:
                 out.append({"sensor": s, "phase": p, "nrmse": m, "floor": f,
                             "z": m / max(f, 1e-12)})
     return sorted(out, key=lambda c: -c["nrmse"])
+
+
+def saturated(T) -> bool:
+    """The set's held-out total is within ADD_MIN of closed: the totals (signed cell sums,
+    clipped at zero) no longer tell candidates apart, though single cells may still be
+    significant."""
+    return T.m["shrink"] >= 1.0 - ADD_MIN
+
+
+def cells_rms(T, cells: list[dict]) -> float:
+    """The RMS over `cells` (remaining()'s records) of set T's misfit in units of each cell's
+    noise floor (cells of different floors weigh by their significance, not their size)."""
+    if not cells:
+        return 0.0
+    a, f = T.after["misfit"], T.after["floor"]
+    return math.sqrt(sum((a[c["sensor"]][c["phase"]] / max(f[c["sensor"]][c["phase"]], 1e-12)) ** 2
+                         for c in cells) / len(cells))
+
+
+def cells_gain(base, T) -> float:
+    """The fraction of the misfit (in floors) of the cells `base` leaves significant that T
+    closes."""
+    cells = remaining(base.after)
+    r0 = cells_rms(base, cells)
+    return 1.0 - cells_rms(T, cells) / r0 if r0 > 0 else 0.0
+
+
+def _by_cells(joint: list, S) -> list:
+    """A step's refitted sets, best first: when the best saturates the total, the saturated
+    ones ranked by what they leave of the cells S leaves significant (then by misfit)."""
+    if not joint or not saturated(joint[0]):
+        return joint
+    cells = remaining(S.after)
+    tied = sorted((T for T in joint if saturated(T)),
+                  key=lambda T: (cells_rms(T, cells), T.rank_key()))
+    return tied + [T for T in joint if not saturated(T)]
+
+
+def _replaces(S, w) -> bool:
+    """A swap set w replaces S: clearly less misfit (margin < 1 - SWAP_GAIN); when both totals
+    are saturated, clearly less misfit (in floors) over the cells either leaves significant."""
+    if saturated(S) and saturated(w):
+        seen, cells = set(), []
+        for c in remaining(S.after) + remaining(w.after):
+            if (c["sensor"], c["phase"]) not in seen:
+                seen.add((c["sensor"], c["phase"]))
+                cells.append(c)
+        return bool(cells) and cells_rms(w, cells) < (1.0 - SWAP_GAIN) * cells_rms(S, cells)
+    return margin_of(S, w) < 1.0 - SWAP_GAIN
 
 
 def _rank_key(ev: dict):
@@ -203,8 +268,10 @@ def _forward(S: SetEval, g0, members_all, run, show, alternatives, best_pair_set
         screen = [m for m in members_all if not _conflicts(m, S.members)]
         cond, joint = _screen_and_refit(S.members, S.values, screen, run, g0, show,
                                         f"step {len(S.members) + 1}")
+        joint = _by_cells(joint, S)
         best = joint[0]
         gain = best.m["shrink"] - S.m["shrink"]
+        cell_gain = cells_gain(S, best) if saturated(best) else None
         rec = {"step": len(S.members) + 1, "candidate": best.labels[-1], "set": best.describe(),
                "adds_shrink": gain,
                "adds_explained": best.m["explained"] - S.m["explained"],
@@ -212,11 +279,16 @@ def _forward(S: SetEval, g0, members_all, run, show, alternatives, best_pair_set
                "screened": [{"effect": sets.label(c["members"][-1]),
                              "in_sample_reduction": c["reduction"]}
                             for c in cond[:8]]}
-        if gain < ADD_MIN:
+        if cell_gain is not None:
+            rec["adds_cells"] = cell_gain
+        if gain < ADD_MIN and (cell_gain is None or cell_gain < CELL_ADD):
             rec["added"] = None
             trace.append(rec)
             stop = (f"the next effect ({best.labels[-1]}) adds {gain:.3f} of the held-out gap "
                     f"(< {ADD_MIN})")
+            if cell_gain is not None:
+                stop += (f" and closes {cell_gain:.2f} of the cells the set leaves significant "
+                         f"(< {CELL_ADD})")
             break
         rec["added"] = best.labels[-1]
         trace.append(rec)
@@ -297,7 +369,7 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None,
         # a greedy step can pick an effect that mimics part of two true ones: a swap set whose
         # misfit is clearly smaller (by SWAP_GAIN) replaces the set, and the pass is repeated
         better = [(w.rank_key(), i, w) for i, w in enumerate(swaps) if w is not None
-                  and margin_of(S, w) < 1.0 - SWAP_GAIN]
+                  and _replaces(S, w)]
         if not better or _round == SWAP_ROUNDS:
             break
         _, i, w = min(better)
@@ -318,7 +390,9 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None,
                                   g0=g0, show=show, log=backward,
                                   phase_resolution_s=phase_resolution_s)
             swaps = _swaps(S, alternatives, ranked, run, g0, show)
-    return {"set": S, "shares": shares, "steps": trace, "backward": backward, "swaps": swaps,
+    last = backward[-1] if backward and backward[-1]["set"] == S.labels else {}
+    return {"set": S, "shares": shares, "cell_shares": last.get("cell_shares", {}),
+            "steps": trace, "backward": backward, "swaps": swaps,
             "exchanges": exchanges, "stop": stop, "ranked": ranked, "restarts": restarts,
             "merges": merges, "phase_resolution_s": phase_resolution_s}
 
@@ -357,6 +431,8 @@ def _merge_two(S: SetEval, members_all, run, g0, show, log) -> tuple[SetEval | N
     if best is None:
         return None, []
     ok = best.m["shrink"] >= S.m["shrink"] - DROP_MIN      # the backward pass's own rule
+    if ok and saturated(S) and cells_gain(best, S) >= CELL_ADD:
+        ok = False     # ... and its cell rule: the three close what the two leave significant
     log.append({"set": S.labels, "best_two": best.labels, "shrink": best.m["shrink"],
                 "explained": best.m["explained"], "set_shrink": S.m["shrink"],
                 "set_explained": S.m["explained"], "taken": ok})
@@ -393,14 +469,19 @@ def _backward(S, singles_by, pairs, run, g0, show, log, phase_resolution_s: floa
         shares = [S.m["shrink"] - d.m["shrink"] for d in drops]
         why = [unresolved(S, k, phase_resolution_s) or needless(drops[k])
                for k in range(len(S.members))]
+        # a saturated total: a member is held by the cells it closes (cells_gain)
+        held = [cells_gain(drops[k], S) if saturated(S) else 0.0 for k in range(len(S.members))]
         if any(why):
             i = min((k for k in range(len(shares)) if why[k]), key=lambda k: shares[k])
         else:
-            i = min(range(len(shares)), key=lambda k: shares[k])
+            free = [k for k in range(len(shares)) if held[k] < CELL_ADD] or list(range(len(shares)))
+            i = min(free, key=lambda k: shares[k])
         least = share_min(S)
-        drop = bool(why[i]) or shares[i] < least
+        drop = bool(why[i]) or (shares[i] < least and held[i] < CELL_ADD)
         entry = {"set": S.labels, "shares": dict(zip(S.labels, shares)),
                  "dropped": S.labels[i] if drop else None}
+        if saturated(S):
+            entry["cell_shares"] = dict(zip(S.labels, held))
         if why[i]:
             entry["why"] = why[i]
         elif drop and shares[i] >= DROP_MIN:
@@ -560,7 +641,12 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
             alt = swap.labels[-1] if swap is not None else "?"
             reasons.append(f"swapped for {alt} the set leaves only {mg:.2f}x its misfit")
         if share < DROP_MIN:
-            reasons.append(f"its share is {share:.3f} (< {DROP_MIN})")
+            why = f"its share is {share:.3f} (< {DROP_MIN})"
+            cs = sel.get("cell_shares", {}).get(c.label, 0.0)
+            if cs >= CELL_ADD:
+                why += (f": the total without it is within {ADD_MIN} of closed, but it closes "
+                        f"{_pct(cs)} of the misfit of the cells left significant without it")
+            reasons.append(why)
         phase = unresolved(S, i, sel.get("phase_resolution_s", 0.0))
         if phase:
             reasons.append(phase)
