@@ -245,3 +245,43 @@ def test_within_a_sample_the_sparks_rise_settles_the_inferred_phase(tmp_path, mo
     assert abs(tm["spark_rise_offset_ms"]) < 0.02
     monkeypatch.setattr(daq, "SPARK_SETTLES", False)
     assert err()[0] == {-1}
+
+
+def test_without_a_buffer_sensor_the_models_buffer_starts_from_the_replays_reservoir(clean, monkeypatch):
+    """The model's own buffer (no buffer sensor) runs from the reservoir pressure the replay
+    starts from: a configured (calibrated) reservoir sensor's reading undone, as Replay does,
+    not the raw reading (the two were written twice and had drifted apart)."""
+    from hiflpc_ros.core import model
+    from hiflpc_ros.diagnosis.replay import Replay
+    cfg = CFG.with_values({"sensors.reservoir_gain": 1.05, "sensors.reservoir_offset_pa": 2000.0})
+    run = synth.as_run(clean)
+    seen = []
+    real = model.Simulator
+
+    class Spy(real):
+        def __init__(self, *a, **kw):
+            seen.append(kw.get("p_res0"))
+            super().__init__(*a, **kw)
+    monkeypatch.setattr(model, "Simulator", Spy)
+    daq._model_buffer(run, cfg)
+    level = float(np.mean(run.measured[:5, SENSOR_INDEX["reservoir"]]))
+    assert seen[0] == pytest.approx(Replay(run, cfg).p_res0)
+    # by hand: the reading undone through the configured gain and offset (within the noise-free
+    # reservoir's drift over its first quiet samples)
+    assert seen[0] == pytest.approx((level - 2000.0) / 1.05, rel=2e-3)
+    assert abs(seen[0] - level) > 0.04 * level
+
+
+def test_a_map_without_a_buffer_sensor_reads_and_the_models_buffer_follows_the_rig(clean, tmp_path):
+    """A DAQ that logs no buffer pressure (the map's buffer is optional): the run is read, and
+    the model's own buffer stands in, close to the buffer the rig had (here the run's own,
+    withheld from the file)."""
+    m = synth.write_daq_csv(clean, tmp_path / "daq.csv", p_atm_pa=CFG["gas.p_atm_pa"],
+                            rate_hz=10000.0, commands=True)
+    del m["sensors"]["buffer"]
+    (tmp_path / "map.yaml").write_text(yaml.safe_dump(m))
+    run = daq.load_run(tmp_path / "daq.csv", tmp_path / "map.yaml", CFG)
+    assert "no buffer sensor" in run.meta["buffer"]
+    b = SENSOR_INDEX["buffer"]
+    got, true = run.measured[:, b], clean.measured[:run.n, b]
+    assert np.sqrt(np.mean((got - true) ** 2)) < 0.01 * np.ptp(true) + 1.0

@@ -934,27 +934,29 @@ def start_at_first_cycle(run: RunData, cfg: Config | None = None) -> RunData:
 
 def _model_buffer(run: RunData, cfg: Config) -> RunData:
     """No buffer sensor: the model's own buffer pressure (the commands, the controller's
-    regulator on the model's buffer sensor, from initial.p_buf_pa) stands in for it."""
+    regulator on the model's buffer sensor, from initial.p_buf_pa) stands in for it. The run's
+    commands are scheduled period by period, in time order with the regulator's decisions (the
+    plant refuses a command before one already scheduled)."""
+    from ..core import model
     from ..core.controller import BufferRegulator
     from ..core.channels import sample_index
-    from ..core.model import Simulator
-    from .replay import command_events, initial_level
-    res0 = initial_level(run.measured[:, SENSOR_INDEX["reservoir"]], run.commands[:, C["air_inj"]], 100)
-    spec = cfg.specs["initial.p_res_pa"]
+    from .replay import command_events, start_pressure
     quiet = cfg.with_values({f"sensors.{s}_noise_pa": 0.0 for s in SENSOR_NAMES})
-    sim = Simulator(quiet, p_res0=min(max(res0, spec.min), spec.max))
-    for e in command_events(run.commands, LOGGED_COMMANDS):
-        sim.push(*e)
+    sim = model.Simulator(quiet, p_res0=start_pressure(run, cfg, "reservoir"))
+    events = sorted(command_events(run.commands, LOGGED_COMMANDS), key=lambda e: e[0])
     reg = BufferRegulator(cfg["controller.buf_on_pa"], cfg["controller.buf_off_pa"])
     period = max(1, sample_index(cfg["controller.period_s"]))
     out = np.empty(run.n)
-    k, last = 0, None
+    k, last, j = 0, None, 0
     while k < run.n:
         end = min(k + period, run.n)
         if last is not None:
             v = reg.decide(last)
             if v is not None:
                 sim.push(k, "buf_valve", v)
+        while j < len(events) and events[j][0] < end:
+            sim.push(*events[j])
+            j += 1
         b = sim.advance(end - k)
         out[k:end] = b.measured[:, SENSOR_INDEX["buffer"]]
         last = float(out[end - 1])

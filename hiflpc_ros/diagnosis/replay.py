@@ -154,29 +154,43 @@ def initial_level(x: np.ndarray, draining: np.ndarray, most: int) -> float:
     return float(np.polyval(np.polyfit(np.arange(m, dtype=float), x[:m], 2), 0.0))
 
 
+# the tank sensors the initial state is read from: (the valve that first drains the tank, how
+# many first readings at most its level is the mean of)
+_START = {"reservoir": ("air_inj", 100, "initial.p_res_pa"),
+          "buffer": ("fuel_inj", 50, "initial.p_buf_pa")}
+
+
+def start_reading(run: RunData, sensor: str) -> tuple[float, int]:
+    """A tank sensor's reading at sample 0 (initial_level) and how many first readings it is
+    the mean of (quiet_samples)."""
+    valve, most, _ = _START[sensor]
+    d = run.commands[:, C[valve]]
+    return (initial_level(run.measured[:, SENSOR_INDEX[sensor]], d, most),
+            quiet_samples(d, most, run.n))
+
+
+def start_pressure(run: RunData, cfg: Config, sensor: str) -> float:
+    """The tank's pressure at sample 0: what a sensor configured as in `cfg` reads as
+    start_reading (core.sensors.static_inverse: identity on the default config; the offset steps
+    of an injector opening within the averaged readings undone with the level: the fuel injector
+    opens at sample 0 of a run from rest), within its initial.* range."""
+    level, k = start_reading(run, sensor)
+    spec = cfg.specs[_START[sensor][2]]
+    return min(max(static_inverse(cfg, sensor, level, run.commands, k), spec.min), spec.max)
+
+
 class Replay:
     """A recorded run's commands and initial state, ready to drive the model many times."""
 
     def __init__(self, run: RunData, cfg: Config):
         self.run = run
         self.n = run.n
-        # the tanks' readings at the start, and the pressures a configured (calibrated) sensor
-        # reads as them (core.sensors.static_inverse: identity on the default config)
-        # (res0_samples: how many first readings level_res0 is the mean of; the offset steps of
-        # an injector opening within them are undone with the level: the fuel injector opens
-        # at sample 0 of a run from rest)
-        air, fuel = run.commands[:, C["air_inj"]], run.commands[:, C["fuel_inj"]]
-        self.level_res0 = initial_level(run.measured[:, _RES], air, 100)
-        self.res0_samples = quiet_samples(air, 100, run.n)
-        self.p_res0 = static_inverse(cfg, "reservoir", self.level_res0, run.commands,
-                                     self.res0_samples)
-        p_buf0 = static_inverse(cfg, "buffer", initial_level(run.measured[:, _BUF], fuel, 50),
-                                run.commands, quiet_samples(fuel, 50, run.n))
-        spec = cfg.specs["initial.p_buf_pa"]
+        # the reservoir's reading at the start (and how many first readings it is the mean of:
+        # a reservoir sensor effect's initial_level reads it back) and the tanks' pressures
+        self.level_res0, self.res0_samples = start_reading(run, "reservoir")
+        self.p_res0 = start_pressure(run, cfg, "reservoir")
         quiet = {f"sensors.{s}_noise_pa": 0.0 for s in SENSOR_NAMES}
-        quiet["initial.p_buf_pa"] = min(max(p_buf0, spec.min), spec.max)
-        spec = cfg.specs["initial.p_res_pa"]
-        self.p_res0 = min(max(self.p_res0, spec.min), spec.max)
+        quiet["initial.p_buf_pa"] = start_pressure(run, cfg, "buffer")
         quiet["initial.p_res_pa"] = self.p_res0
         self.cfg = cfg.with_values(quiet)
         self.warnings: list[str] = []
