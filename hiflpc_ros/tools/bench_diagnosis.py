@@ -1,9 +1,12 @@
 """Speed of the gap diagnosis: `hiflpc diagnose` on a 16-cycle run against the whole library
 with the whole selection (forward steps, joint refits, backward pass, runner-up sets), timed as
 a whole process (start-up, CSV reading, the local Dask cluster, JSON written), after a warm-up
-that fills numba's on-disk cache. Two runs: the issue's example (a 1.5 ms ignition delay plus a
-0.4 ms compression sensor lag: two forward steps) and an out-of-library run (an intake check
-valve at 6 % of its area: the selection goes to its three effects, the longest it runs).
+that fills numba's on-disk cache. Three runs: the issue's example (a 1.5 ms ignition delay plus a
+0.4 ms compression sensor lag: two forward steps), an out-of-library run (an intake check
+valve at 6 % of its area: the selection goes to its three effects) and the study's slowest kind
+(seed 5843 run 89: a reservoir sensor lag beside a combustion calibration gain, written through
+the DAQ form at 5 kHz without command channels and starting mid-operation: every model trace is
+taken at the DAQ's sample times and band-limited, and the phase is inferred).
 `make bench` calls `run()`; the target is 2 minutes each on this 2-core machine.
 
     python -m hiflpc_ros.tools.bench_diagnosis
@@ -26,9 +29,16 @@ def _hiflpc() -> list[str]:
 CASES = {
     "two effects (ignition delay 1.5 ms + compression sensor lag 0.4 ms)": (
         [("ignition_delay", None, {"delay_s": 1.5e-3}),
-         ("sensor_lag", "compression", {"tau_s": 4e-4})], {}),
+         ("sensor_lag", "compression", {"tau_s": 4e-4})], {}, None, 7),
     "out of library (intake check valve at 6 % of its area)": (
-        [], {"valves.int_area_m2": 0.06 * 2.801e-5}),
+        [], {"valves.int_area_m2": 0.06 * 2.801e-5}, None, 7),
+    # the study's run, its magnitudes and its noise seed as docs/diagnosis_validation.json has them
+    "DAQ form (seed 5843 run 89: reservoir lag 4.4 ms + combustion gain 1.106, 5 kHz, no "
+    "commands, mid-operation)": (
+        [("sensor_lag", "reservoir", {"tau_s": 0.004363904141356937}),
+         ("sensor_gain", "combustion", {"gain": 1.1056672890035846,
+                                        "offset_pa": 7582.079512550785})], {},
+        "5 kHz, kPa, no command channels, mid-operation", 584317608),
 }
 
 
@@ -36,6 +46,8 @@ def run(cycles: int = 16, target_s: float = 120.0) -> dict:
     from ..core.config import load_config
     from ..diagnosis import effects as fx
     from ..diagnosis import synth
+    from ..diagnosis.harness import DAQ_FORMS
+    import yaml
     cfg = load_config()
     out_all = {}
     with tempfile.TemporaryDirectory() as d:
@@ -46,12 +58,23 @@ def run(cycles: int = 16, target_s: float = 120.0) -> dict:
         subprocess.run(_hiflpc() + ["diagnose", str(short), "--json", str(out), "--quiet",
                                     "--effects", "sensor_offset_jump,sensor_lag,sensor_dead_volume"],
                        check=True, stdout=subprocess.DEVNULL)
-        for name, (effects, overrides) in CASES.items():
+        for name, (effects, overrides, form, seed) in CASES.items():
             csv = Path(d) / "run.csv"
             act = [fx.ActiveEffect(fx.get_effect(e), v, s) for e, s, v in effects]
-            synth.make_run(csv, cycles=cycles, effects=act, cfg=cfg, seed=7, overrides=overrides)
+            extra = []
+            if form is None:
+                synth.make_run(csv, cycles=cycles, effects=act, cfg=cfg, seed=seed, overrides=overrides)
+            else:
+                f = next(f for f in DAQ_FORMS if f["name"] == form)
+                kw = {k: f[k] for k in ("rate_hz", "units", "gauge", "time_unit", "commands",
+                                        "start_s", "volts") if k in f}
+                block = synth.simulate_run(cycles, act, cfg, seed=seed, overrides=overrides)
+                mapping = synth.write_daq_csv(block, csv, p_atm_pa=cfg["gas.p_atm_pa"], **kw)
+                mpath = Path(d) / "map.yaml"
+                mpath.write_text(yaml.safe_dump(mapping))
+                extra = ["--map", str(mpath)]
             t0 = time.perf_counter()
-            subprocess.run(_hiflpc() + ["diagnose", str(csv), "--json", str(out), "--quiet"],
+            subprocess.run(_hiflpc() + ["diagnose", str(csv), "--json", str(out), "--quiet"] + extra,
                            check=True, stdout=subprocess.DEVNULL)
             wall = time.perf_counter() - t0
             res = json.loads(out.read_text())
