@@ -43,6 +43,28 @@ def test_units_gauge_renamed_columns_and_ms_give_the_pa_run(clean, tmp_path):
     np.testing.assert_array_equal(run.commands[:, :4], clean.commands[:, :4])
 
 
+def test_the_band_limits_row_spline_is_scipys_not_a_knot_spline():
+    """A model trace taken at a 5, 2.5 or 1 kHz DAQ's sample times and put back on the grid:
+    the factorised spline (daq._RowSpline, kept per trace length) gives scipy's CubicSpline
+    through the same samples, head and tail rows extrapolated alike, 1-D and 2-D."""
+    from scipy.interpolate import CubicSpline
+    rng = np.random.default_rng(5)
+    for n, first, k in ((30001, 0, 2), (30000, 1, 2), (20000, 3, 4), (1003, 7, 10), (29, 0, 5)):
+        x = np.cumsum(rng.standard_normal((n, 3)), axis=0) * 1e3 + 2e5
+        rows = np.arange(first, n, k)
+        ref = CubicSpline(rows.astype(float), x[rows], axis=0)(np.arange(n, dtype=float))
+        sp = daq._RowSpline(n, first, k)
+        np.testing.assert_allclose(sp(x[rows]), ref, rtol=0, atol=1e-9 * np.ptp(ref))
+        np.testing.assert_allclose(sp(x[rows, 1]), ref[:, 1], rtol=0, atol=1e-9 * np.ptp(ref))
+    # through BandLimit at 5 kHz: the same as sampling, scipy's spline back, then the FIR
+    spec = dict(daq.band_spec(5000.0), daq_t0_s=0.0)
+    band = daq.BandLimit(spec, t_first_s=0.0003)     # the DAQ's samples on odd rows
+    x = np.cumsum(rng.standard_normal((4001, 3)), axis=0) * 1e3
+    rows = np.arange(1, 4001, 2)
+    ref = band.filter(CubicSpline(rows.astype(float), x[rows], axis=0)(np.arange(4001.0)))
+    np.testing.assert_allclose(band(x), ref, rtol=0, atol=1e-9 * np.ptp(ref))
+
+
 def test_other_rates_are_resampled_without_aliasing(clean, tmp_path):
     for rate in (5000.0, 20000.0):
         run, _ = _through(clean, tmp_path, rate_hz=rate)

@@ -421,9 +421,73 @@ class BandLimit:
             return x
         grid = np.arange(n, dtype=float)
         whole = np.allclose(u, np.rint(u), atol=1e-9)
+        k = int(round(step))
+        if whole and abs(step - k) < 1e-9 and u.size >= 4:
+            # the DAQ's samples fall on grid rows a whole number of rows apart (5, 2.5, 2, 1
+            # kHz): the same not-a-knot spline, its factorisation kept per trace length
+            rows = np.rint(u).astype(np.int64)
+            sp = self.__dict__.setdefault("_splines", {})
+            key = (n, int(rows[0]), k, rows.size)
+            if key not in sp:
+                sp[key] = _RowSpline(n, *key[1:])
+            return sp[key](x[rows])
         xs = x[np.rint(u).astype(np.int64)] if whole else CubicSpline(grid, x, axis=0)(u)
         y = CubicSpline(u, xs, axis=0)(grid)
         return y
+
+
+class _RowSpline:
+    """The not-a-knot cubic spline through values at rows first, first + k, ... (k a whole
+    number of rows) evaluated at every row 0..n-1, as scipy's CubicSpline(knots, y)(rows) is
+    (to rounding: test_diagnosis_daq checks it), with the knot slopes' tridiagonal system
+    factorised once. Slopes s (per knot spacing) solve s[i-1] + 4 s[i] + s[i+1] =
+    3 (y[i+1] - y[i-1]) inside and, not-a-knot at both ends, s[0] + 2 s[1] =
+    (-5 y[0] + 4 y[1] + y[2]) / 2 and its mirror; each row is the cubic Hermite of its interval
+    (before the first knot and after the last: the end intervals' cubics, extrapolated)."""
+
+    def __init__(self, n: int, first: int, k: int, m: int | None = None):
+        from scipy.linalg import lapack
+        m = (n - 1 - first) // k + 1 if m is None else m
+        if m < 4 or first + (m - 1) * k > n - 1:
+            raise ValueError(f"{m} knots {k} rows apart from row {first} in {n} rows")
+        self.n, self.first, self.k, self.m = n, first, k, m
+        dl, d, du = np.ones(m - 1), np.full(m, 4.0), np.ones(m - 1)
+        d[0] = d[-1] = 1.0
+        du[0] = dl[-1] = 2.0
+        self._lu = lapack.dgttrf(dl, d, du)[:5]
+        self._solve = lapack.dgttrs
+        self.w_body = self._weights(np.arange(k) / k)               # (4, k)
+        self.t_head = (np.arange(first) - first) / k                 # rows before the first knot
+        last = first + (m - 1) * k
+        self.t_tail = (np.arange(last, n) - (last - k)) / k          # last knot and after
+        self.w_head, self.w_tail = self._weights(self.t_head), self._weights(self.t_tail)
+
+    @staticmethod
+    def _weights(t: np.ndarray) -> np.ndarray:
+        t2, t3 = t * t, t * t * t
+        return np.stack([2 * t3 - 3 * t2 + 1, t3 - 2 * t2 + t, 3 * t2 - 2 * t3, t3 - t2])
+
+    def __call__(self, y: np.ndarray) -> np.ndarray:
+        y2 = y if y.ndim == 2 else y[:, None]
+        rhs = np.empty_like(y2)
+        rhs[1:-1] = 3.0 * (y2[2:] - y2[:-2])
+        rhs[0] = 0.5 * (-5.0 * y2[0] + 4.0 * y2[1] + y2[2])
+        rhs[-1] = 0.5 * (5.0 * y2[-1] - 4.0 * y2[-2] - y2[-3])
+        s, info = self._solve(*self._lu, rhs)
+        if info != 0:
+            raise ValueError(f"spline system: LAPACK dgttrs info {info}")
+        w = self.w_body[:, None, :, None]                            # (4, 1, k, 1)
+        body = (w[0] * y2[:-1, None] + w[1] * s[:-1, None]
+                + w[2] * y2[1:, None] + w[3] * s[1:, None]).reshape(-1, y2.shape[1])
+        out = np.empty((self.n, y2.shape[1]))
+        f, nb = self.first, body.shape[0]
+        out[f:f + nb] = body
+        for t, wt, (a, b), rows in ((self.t_head, self.w_head, (0, 1), slice(0, f)),
+                                    (self.t_tail, self.w_tail, (-2, -1), slice(f + nb, self.n))):
+            if t.size:
+                wt = wt[:, :, None]
+                out[rows] = wt[0] * y2[a] + wt[1] * s[a] + wt[2] * y2[b] + wt[3] * s[b]
+        return out if y.ndim == 2 else out[:, 0]
 
 
 def band_spec(rate_hz: float) -> dict:
