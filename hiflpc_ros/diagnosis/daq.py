@@ -397,6 +397,7 @@ class BandLimit:
         self.taps = _fir(spec["cutoff_hz"], SAMPLE_RATE_HZ, spec["transition_hz"])
         fs = float(spec.get("data_rate_hz", SAMPLE_RATE_HZ))
         self._resample = None
+        self._splines: dict = {}     # (rows, first knot row, knot spacing, knots) -> _RowSpline
         if fs < SAMPLE_RATE_HZ and t_first_s is not None and "daq_t0_s" in spec:
             # the DAQ's sample times as positions on the trace's grid (rows)
             off = ((float(t_first_s) - float(spec["daq_t0_s"])) * fs) % 1.0
@@ -421,19 +422,17 @@ class BandLimit:
             return x
         grid = np.arange(n, dtype=float)
         whole = np.allclose(u, np.rint(u), atol=1e-9)
+        rows = np.rint(u).astype(np.int64) if whole else None
         k = int(round(step))
-        if whole and abs(step - k) < 1e-9 and u.size >= 4:
+        if whole and abs(step - k) < 1e-9:
             # the DAQ's samples fall on grid rows a whole number of rows apart (5, 2.5, 2, 1
             # kHz): the same not-a-knot spline, its factorisation kept per trace length
-            rows = np.rint(u).astype(np.int64)
-            sp = self.__dict__.setdefault("_splines", {})
             key = (n, int(rows[0]), k, rows.size)
-            if key not in sp:
-                sp[key] = _RowSpline(n, *key[1:])
-            return sp[key](x[rows])
-        xs = x[np.rint(u).astype(np.int64)] if whole else CubicSpline(grid, x, axis=0)(u)
-        y = CubicSpline(u, xs, axis=0)(grid)
-        return y
+            if key not in self._splines:
+                self._splines[key] = _RowSpline(*key)
+            return self._splines[key](x[rows])
+        xs = x[rows] if whole else CubicSpline(grid, x, axis=0)(u)
+        return CubicSpline(u, xs, axis=0)(grid)
 
 
 class _RowSpline:
@@ -450,17 +449,19 @@ class _RowSpline:
         m = (n - 1 - first) // k + 1 if m is None else m
         if m < 4 or first + (m - 1) * k > n - 1:
             raise ValueError(f"{m} knots {k} rows apart from row {first} in {n} rows")
-        self.n, self.first, self.k, self.m = n, first, k, m
+        self.n, self.first = n, first
         dl, d, du = np.ones(m - 1), np.full(m, 4.0), np.ones(m - 1)
         d[0] = d[-1] = 1.0
         du[0] = dl[-1] = 2.0
         self._lu = lapack.dgttrf(dl, d, du)[:5]
         self._solve = lapack.dgttrs
-        self.w_body = self._weights(np.arange(k) / k)               # (4, k)
-        self.t_head = (np.arange(first) - first) / k                 # rows before the first knot
+        self.w_body = self._weights(np.arange(k) / k)                       # (4, k)
         last = first + (m - 1) * k
-        self.t_tail = (np.arange(last, n) - (last - k)) / k          # last knot and after
-        self.w_head, self.w_tail = self._weights(self.t_head), self._weights(self.t_tail)
+        # rows before the first knot (on the first interval's cubic), and from the last knot on
+        # (on the last interval's): (weights, the interval's knots, the rows)
+        self.ends = [(self._weights((np.arange(first) - first) / k), (0, 1), slice(0, first)),
+                     (self._weights((np.arange(last, n) - (last - k)) / k), (-2, -1),
+                      slice(last, n))]
 
     @staticmethod
     def _weights(t: np.ndarray) -> np.ndarray:
@@ -480,11 +481,9 @@ class _RowSpline:
         body = (w[0] * y2[:-1, None] + w[1] * s[:-1, None]
                 + w[2] * y2[1:, None] + w[3] * s[1:, None]).reshape(-1, y2.shape[1])
         out = np.empty((self.n, y2.shape[1]))
-        f, nb = self.first, body.shape[0]
-        out[f:f + nb] = body
-        for t, wt, (a, b), rows in ((self.t_head, self.w_head, (0, 1), slice(0, f)),
-                                    (self.t_tail, self.w_tail, (-2, -1), slice(f + nb, self.n))):
-            if t.size:
+        out[self.first:self.first + body.shape[0]] = body
+        for wt, (a, b), rows in self.ends:
+            if wt.shape[1]:
                 wt = wt[:, :, None]
                 out[rows] = wt[0] * y2[a] + wt[1] * s[a] + wt[2] * y2[b] + wt[3] * s[b]
         return out if y.ndim == 2 else out[:, 0]

@@ -410,17 +410,23 @@ def signature_where(spec: dict, cycles: int, cfg) -> tuple[str, str, dict]:
     return s, p, gm["gap"]
 
 
-def load_form(block, form: dict, d: str, cfg):
-    """The run `block` written through a DAQ form (DAQ_FORMS) into directory d, read back."""
+def write_form(block, form: dict, d: str, cfg) -> tuple[str, str]:
+    """The run `block` written through a DAQ form (DAQ_FORMS) into directory d: the paths of
+    the DAQ's CSV and of its map."""
     import yaml
-    from . import daq
     kw = {k: form[k] for k in ("rate_hz", "units", "gauge", "time_unit", "commands", "start_s",
                                "volts") if k in form}
     path, mpath = os.path.join(d, "daq.csv"), os.path.join(d, "map.yaml")
     m = synth.write_daq_csv(block, path, p_atm_pa=cfg["gas.p_atm_pa"], **kw)
     with open(mpath, "w", encoding="utf-8") as fh:
         yaml.safe_dump(m, fh)
-    return daq.load_run(path, mpath, cfg)
+    return path, mpath
+
+
+def load_form(block, form: dict, d: str, cfg):
+    """The run `block` written through a DAQ form (DAQ_FORMS) into directory d, read back."""
+    from . import daq
+    return daq.load_run(*write_form(block, form, d, cfg), cfg)
 
 
 def run_one(spec: dict, cycles: int = 16, workdir: str | None = None) -> dict:

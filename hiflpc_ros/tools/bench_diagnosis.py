@@ -46,8 +46,7 @@ def run(cycles: int = 16, target_s: float = 120.0) -> dict:
     from ..core.config import load_config
     from ..diagnosis import effects as fx
     from ..diagnosis import synth
-    from ..diagnosis.harness import DAQ_FORMS
-    import yaml
+    from ..diagnosis.harness import DAQ_FORMS, write_form
     cfg = load_config()
     out_all = {}
     with tempfile.TemporaryDirectory() as d:
@@ -65,14 +64,10 @@ def run(cycles: int = 16, target_s: float = 120.0) -> dict:
             if form is None:
                 synth.make_run(csv, cycles=cycles, effects=act, cfg=cfg, seed=seed, overrides=overrides)
             else:
-                f = next(f for f in DAQ_FORMS if f["name"] == form)
-                kw = {k: f[k] for k in ("rate_hz", "units", "gauge", "time_unit", "commands",
-                                        "start_s", "volts") if k in f}
                 block = synth.simulate_run(cycles, act, cfg, seed=seed, overrides=overrides)
-                mapping = synth.write_daq_csv(block, csv, p_atm_pa=cfg["gas.p_atm_pa"], **kw)
-                mpath = Path(d) / "map.yaml"
-                mpath.write_text(yaml.safe_dump(mapping))
-                extra = ["--map", str(mpath)]
+                csv, mpath = write_form(block, next(f for f in DAQ_FORMS if f["name"] == form),
+                                        d, cfg)
+                extra = ["--map", mpath]
             t0 = time.perf_counter()
             subprocess.run(_hiflpc() + ["diagnose", str(csv), "--json", str(out), "--quiet"] + extra,
                            check=True, stdout=subprocess.DEVNULL)
