@@ -20,6 +20,8 @@ makes a mixed cluster agree as well).
 - `setup`: a module-level function run once in every worker before its first task (default:
   `warm_kernel`, which compiles the simulator's numba kernel or loads it from numba's on-disk
   cache), so no task pays for compilation and none is timed with it.
+- Every worker is set to reuse the memory it frees (`keep_freed_memory`: dask's own default
+  makes a worker map and fault in every large array afresh, twice the time of this process).
 - `progress`: True for a progress bar of tasks done on stderr (tqdm), False for none, a callable
   `progress(done, total)` for one's own display, None for a bar only when stderr is a terminal.
 
@@ -65,6 +67,55 @@ def warm_kernel() -> None:
     from .core.model import Simulator
     sim = Simulator(load_config())
     sim.advance(sim.period)
+
+
+# glibc's malloc parameters (mallopt): freed memory kept for reuse up to TRIM_KEEP_B per arena,
+# and blocks below MMAP_ABOVE_B served from the heap rather than mapped afresh
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+TRIM_KEEP_B = 256 << 20
+MMAP_ABOVE_B = 32 << 20          # glibc's largest mmap threshold on 64-bit
+
+
+def keep_freed_memory() -> bool:
+    """Let a worker reuse the memory it frees (glibc only; elsewhere nothing is done, False).
+
+    A dask Nanny starts its worker with MALLOC_TRIM_THRESHOLD_=65536 (distributed's
+    `nanny.pre-spawn-environ`, against fragmentation), which also switches off glibc's
+    adaptive mmap threshold: every array above 128 kB (one sensor trace of a 16-cycle run is
+    0.3 MB, the model's state history 6 MB) is then mapped afresh and its pages faulted in,
+    and freeing anything returns it to the kernel. Measured on the gap diagnosis' units: twice
+    the time in the worker than in this process, half of it system time (README, speed). Raising
+    both thresholds in the worker (mallopt, at setup) gives the in-process speed back; a worker
+    then keeps at most TRIM_KEEP_B of freed memory per arena."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+    import ctypes.util
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (e.g. musl has no mallopt)
+        return False
+    return bool(mallopt(_M_TRIM_THRESHOLD, TRIM_KEEP_B)) and bool(mallopt(_M_MMAP_THRESHOLD,
+                                                                          MMAP_ABOVE_B))
+
+
+def reuse_faults(task: dict) -> float:
+    """Page faults of one allocate-fill-free cycle of a `task["bytes"]` array in the calling
+    thread, the median of 20 (a probe of keep_freed_memory: about 0 where freed memory is
+    reused, bytes / 4096 where each array is mapped afresh)."""
+    import resource
+
+    import numpy as np
+    n = int(task.get("bytes", 1 << 20)) // 8
+    counts = []
+    for _ in range(21):
+        f0 = resource.getrusage(resource.RUSAGE_THREAD).ru_minflt
+        a = np.empty(n)
+        a.fill(1.0)
+        del a
+        counts.append(resource.getrusage(resource.RUSAGE_THREAD).ru_minflt - f0)
+    return float(np.median(counts[1:]))
 
 
 def check_address(address: str) -> str:
@@ -182,6 +233,7 @@ def _on_dask(fn, tasks, workers, scheduler, setup, update, connect_timeout_s, st
             cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                    dashboard_address=None, silence_logs=logging.CRITICAL)
             client = Client(cluster, set_as_default=False)
+        _register(client, _worker_plugin(keep_freed_memory))
         if setup is not None:
             _register(client, _worker_plugin(setup))
         where = address if scheduler is not None else "local"
@@ -239,4 +291,4 @@ def _register(client, plugin):
 
 
 __all__ = ["run_tasks", "SchedulerUnreachable", "TaskFailed", "warm_kernel", "cores",
-           "check_address", "local_cluster"]
+           "check_address", "local_cluster", "keep_freed_memory", "reuse_faults"]

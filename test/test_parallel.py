@@ -8,7 +8,7 @@ import pytest
 
 from hiflpc_ros.core.config import load_config
 from hiflpc_ros.parallel import (SchedulerUnreachable, TaskFailed, check_address, cores,
-                                 run_tasks)
+                                 reuse_faults, run_tasks)
 from hiflpc_ros.study import Sweep, run_study
 from hiflpc_ros.study.report import json_text
 
@@ -21,6 +21,16 @@ def test_results_come_back_in_task_order_on_a_local_cluster():
     assert out == list(range(12))
     assert stats["workers"] == 2 and stats["scheduler"] == "local"
     assert stats["compute_wall_s"] > 0
+
+
+def test_a_worker_reuses_the_memory_it_frees():
+    # dask starts a worker with MALLOC_TRIM_THRESHOLD_=65536: without keep_freed_memory every
+    # 1 MB array in a task is mapped afresh and each of its 256 pages faulted in (measured: 256
+    # a cycle); with it the freed block is reused (0). In this process glibc adapts by itself.
+    mb = {"bytes": 1 << 20}
+    assert reuse_faults(mb) < 16
+    assert all(f < 16 for f in run_tasks(reuse_faults, [mb, mb], workers=1, setup=None,
+                                         progress=False))
 
 
 def _study(workers):
