@@ -12,7 +12,7 @@ import yaml
 
 from hiflpc_ros.core.channels import C, SENSOR_INDEX, SENSOR_NAMES
 from hiflpc_ros.core.config import load_config
-from hiflpc_ros.diagnosis import daq, engine, synth
+from hiflpc_ros.diagnosis import daq, engine, harness, synth
 from hiflpc_ros.diagnosis import effects as fx
 from hiflpc_ros.diagnosis.data import DataError, RunData
 
@@ -252,7 +252,7 @@ def test_within_a_sample_the_sparks_rise_settles_the_inferred_phase(tmp_path, mo
     spark's rise then 0.10 ms late (spread 0.02 ms), and the combustion cell alarmed (z 5.3); the
     spark's rise puts them on the controller's to the sample. 10 of 200 such null runs alarmed
     before, 2 after."""
-    from hiflpc_ros.diagnosis import harness, phases
+    from hiflpc_ros.diagnosis import phases
     block = synth.simulate_run(16, [], CFG, seed=2500030)
     form = dict(harness.DAQ_FORMS[5])
     assert not form["commands"] and form["rate_hz"] == 5000.0 and form["start_s"] > 0
@@ -292,6 +292,19 @@ def test_without_a_buffer_sensor_the_models_buffer_starts_from_the_replays_reser
     # reservoir's drift over its first quiet samples)
     assert seen[0] == pytest.approx((level - 2000.0) / 1.05, rel=2e-3)
     assert abs(seen[0] - level) > 0.04 * level
+
+
+def test_the_studys_form_without_a_buffer_sensor_logs_none_and_reads_back(clean, tmp_path):
+    """The harness's DAQ form without a buffer sensor: no P4 column in the file nor in the map,
+    and the run reads back with the model's own buffer standing in."""
+    form = next(f for f in harness.DAQ_FORMS if "no buffer sensor" in f["name"])
+    path, mpath = harness.write_form(clean, form, str(tmp_path), CFG)
+    header = open(path, encoding="utf-8").readline().strip().split(",")
+    assert [h for h in header if h.startswith("P")] == ["P1 [kPa]", "P2 [kPa]", "P3 [kPa]"]
+    assert "buffer" not in yaml.safe_load(open(mpath, encoding="utf-8"))["sensors"]
+    run = daq.load_run(path, mpath, CFG)
+    assert "no buffer sensor" in run.meta["buffer"]
+    assert run.meta["data_rate_hz"] == pytest.approx(5000.0)
 
 
 def test_a_map_without_a_buffer_sensor_reads_and_the_models_buffer_follows_the_rig(clean, tmp_path):

@@ -121,6 +121,9 @@ DAQ_FORMS = (
      "gauge": ["combustion"], "time_unit": "ms", "commands": True, "start_s": 0.61},
     {"name": "5 kHz, kPa, no command channels, mid-operation", "rate_hz": 5000.0,
      "time_unit": "s", "commands": False, "start_s": 0.13},
+    {"name": "5 kHz, kPa, commands 0/1, no buffer sensor", "rate_hz": 5000.0,
+     "time_unit": "ms", "commands": True,
+     "sensors": ("combustion", "compression", "reservoir")},
 )
 
 PAIR_TYPES = ("plant x plant", "plant x sensor", "sensor x sensor")
@@ -415,7 +418,7 @@ def write_form(block, form: dict, d: str, cfg) -> tuple[str, str]:
     the DAQ's CSV and of its map."""
     import yaml
     kw = {k: form[k] for k in ("rate_hz", "units", "gauge", "time_unit", "commands", "start_s",
-                               "volts") if k in form}
+                               "volts", "sensors") if k in form}
     path, mpath = os.path.join(d, "daq.csv"), os.path.join(d, "map.yaml")
     m = synth.write_daq_csv(block, path, p_atm_pa=cfg["gas.p_atm_pa"], **kw)
     with open(mpath, "w", encoding="utf-8") as fh:

@@ -78,13 +78,15 @@ DAQ_UNITS = {"Pa": 1.0, "kPa": 1e3, "bar": 1e5, "psi": 6894.757293168361, "MPa":
 
 def write_daq_csv(block: SampleBlock, path, rate_hz: float = 5000.0, units=None,
                   gauge=(), time_unit: str = "ms", commands: bool = True,
-                  start_s: float = 0.0, p_atm_pa: float = 101353.0, volts: bool = False) -> dict:
+                  start_s: float = 0.0, p_atm_pa: float = 101353.0, volts: bool = False,
+                  sensors=("combustion", "compression", "reservoir", "buffer")) -> dict:
     """Write `block` as a rig's DAQ would have logged it and return the map (a dict for
     daq.parse_map): renamed columns ("Time [ms]", "P1 [kPa]", ...), pressures in `units`
     (sensor -> unit; kPa by default), `gauge` sensors relative to p_atm_pa, at `rate_hz`
     (below 10 kHz: every k-th sample, as a DAQ without an anti-alias filter samples the signal;
     above: band-limited interpolation of the 10 kHz record), commands as 0/5 V levels (volts)
-    or 0/1, or none, from `start_s` on (a run picked up mid-operation), plus a spare column."""
+    or 0/1, or none, from `start_s` on (a run picked up mid-operation), plus a spare column; only
+    the `sensors` listed are logged (the buffer is optional to the map)."""
     from scipy.signal import resample_poly
     from fractions import Fraction
     units = dict(units or {})
@@ -120,6 +122,8 @@ def write_daq_csv(block: SampleBlock, path, rate_hz: float = 5000.0, units=None,
     if gauge:
         m["ambient_pa"] = p_atm_pa
     for i, s in enumerate(("combustion", "compression", "reservoir", "buffer")):
+        if s not in sensors:
+            continue
         u = units.get(s, "kPa")
         g = s in gauge
         h = f"{names[s]} [{u}{'g' if g else ''}]"
@@ -136,7 +140,7 @@ def write_daq_csv(block: SampleBlock, path, rate_hz: float = 5000.0, units=None,
     header.append("Spare [V]")
     cols.append(np.zeros_like(tt))
     a = np.column_stack(cols)
-    fmt = ["%.6f" if time_unit == "ms" else "%.9f"] + ["%.6f"] * 4 + \
+    fmt = ["%.6f" if time_unit == "ms" else "%.9f"] + ["%.6f"] * len(m["sensors"]) + \
           (["%g"] * 4 if commands else []) + ["%g"]
     with open(path, "w", encoding="utf-8") as fh:
         fh.write(",".join(header) + "\n")
