@@ -276,6 +276,37 @@ def test_unexplained_beside_a_high_shrink_says_why():
     assert "does not mean it closes the gap" in v["reason"] and "z = 2.7" in v["reason"]
 
 
+def _three_script(last_shrink, last_cells):
+    """Three effects taken one after another; the set of three closes `last_shrink` and leaves
+    `last_cells`."""
+    c = [("reservoir", "return")]
+    t = {frozenset([e]): after(0.4 - 0.05 * i, cells=c) for i, e in enumerate(PLANT)}
+    t[frozenset(PLANT[:2])] = after(0.55, cells=c)
+    t[frozenset(PLANT[:3])] = after(last_shrink, cells=last_cells)
+    scr = {(frozenset(PLANT[:1]), PLANT[1]): 0.5, (frozenset(PLANT[:2]), PLANT[2]): 0.5}
+    return Script(t, scr)
+
+
+def test_a_set_that_spends_every_effect_and_leaves_a_gap_is_unexplained(monkeypatch):
+    monkeypatch.setattr(selection, "RESTARTS", 0)
+    cells = [{"sensor": "reservoir", "phase": "return", "z": 9.0}]
+    sel = _select(_three_script(0.7, [("reservoir", "return")]), list(PLANT))
+    assert sel["set"].labels == list(PLANT[:3]) and sel["stop"] == "at most 3 effects"
+    v = selection.verdict(sel, 1.0, cells)
+    assert v["effect"] == "unexplained" and v["effects"] == [] and not v["confident"]
+    assert v["best_set"] == list(PLANT[:3]) and v["shrink"] == pytest.approx(0.7)
+    assert "uses all 3 effects" in v["reason"] and "reservoir/return" in v["reason"]
+    # switched off, the same set is named (three unconfident members)
+    monkeypatch.setattr(selection, "SPENT", False)
+    v = selection.verdict(sel, 1.0, cells)
+    assert [m["label"] for m in v["effects"]] == list(PLANT[:3]) and not v["confident"]
+    # a set of three that closes the gap is named as before
+    monkeypatch.setattr(selection, "SPENT", True)
+    sel = _select(_three_script(0.95, []), list(PLANT))
+    v = selection.verdict(sel, 1.0, cells)
+    assert v["effect"] == PLANT[0] and len(v["effects"]) == 3
+
+
 @pytest.fixture(scope="module")
 def pair_run():
     leak, gain = fx.get_effect("reservoir_leak"), fx.get_effect("sensor_gain")

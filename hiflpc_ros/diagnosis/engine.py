@@ -552,6 +552,7 @@ def _selection_record(sel: dict) -> dict:
                            "add_min_shrink": selection.ADD_MIN, "drop_min_share": selection.DROP_MIN,
                            "drop_min_share_incomplete": selection.DROP_MIN_INCOMPLETE,
                            "cell_add": selection.CELL_ADD,
+                           "spent_unexplained": selection.SPENT,
                            "explain_name": selection.EXPLAIN_NAME,
                            "explain_confident": selection.EXPLAIN_CONFIDENT,
                            "margin": selection.MARGIN, "swap_gain": selection.SWAP_GAIN,

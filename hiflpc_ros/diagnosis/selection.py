@@ -74,7 +74,16 @@ jointly): the best of those replaces it if its held-out shrink is within DROP_MI
 three's, as the backward pass drops a member (two effects can together mimic one the greedy
 path passed by), and the backward pass and runner-ups are redone on it (`merges` in the record).
 Verdict: `none` when no cell of the nominal gap is significant; the set when it explains at least
-EXPLAIN_NAME of the gap, else `unexplained`. A member is *confident* when the set is complete
+EXPLAIN_NAME of the gap, else `unexplained`. A set that has spent the whole budget of effects
+(MAX_EFFECTS members) and is still not complete is `unexplained` too (SPENT), its labels kept as
+`best_set`: the selection stopped at the cap, not because the gap closed or the next effect added
+too little, and none of its members can be confident (each is held to a complete set). In the
+eight studies reported before (seeds 3863-9241, 834 runs), the sets of three named without a
+confident member were out-of-library runs' (17) and wrong pairs' (6) but one: an effect outside
+the library spread over three candidates; named, such a set sat on either side of EXPLAIN_NAME
+by the form of the same run (seed 5843 runs 57/87 and 59/99, 4271 runs 57/87: `unexplained` on
+the CSV, three unconfident members through a DAQ form). The one in-library set of three held
+both true effects and a third (9241 run 83, shrink 0.91). A member is *confident* when the set is complete
 (explains >= EXPLAIN_CONFIDENT, no significant misfit cell left), its margin is >= MARGIN and
 its share >= DROP_MIN; with one member this is the single-effect rule of before.
 """
@@ -103,6 +112,7 @@ SIGNIFICANT_MIN = 2e-3
 MERGE = True           # a set of three: two members replaced by one that does as well
 SWAP_ALTS = 3          # each member of a set of two or more: swapped for the next 3 candidates
 NEEDED = True          # a member the set without it does not need (no cell left) is dropped
+SPENT = True           # a set of MAX_EFFECTS that is not complete: unexplained, not named
 DROP_MIN_INCOMPLETE = 0.05   # ... and in a set that is not complete, one whose share is < 5 %
 CELL_ADD = 0.5         # a held-out total within ADD_MIN of closed: a candidate is added (kept)
                        # if it closes half of the cells the set leaves (leaves without it)
@@ -619,6 +629,18 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
                 "remaining_where": left or nominal_cells, "gap_after": S.m["gap_after"], **base,
                 "reason": why}
     complete = e >= EXPLAIN_CONFIDENT and not left
+    if SPENT and not complete and len(S.members) >= MAX_EFFECTS:
+        gap = ("leaves a significant gap in " + ", ".join(f"{x['sensor']}/{x['phase']}"
+                                                          for x in left)) if left else \
+            f"explains {_pct(e)} (< {_pct(EXPLAIN_CONFIDENT)})"
+        return {"effect": "unexplained", "shrink": sh, "explained": e, "confident": False,
+                "effects": [], "best_set": S.labels, "best_candidate": S.labels[0],
+                "remaining_where": left or nominal_cells, "gap_after": S.m["gap_after"], **base,
+                "stop": sel.get("stop"),
+                "reason": f"the best set found uses all {MAX_EFFECTS} effects the selection "
+                          f"allows ({' + '.join(S.labels)}, held-out shrink {sh:.2f}) and still "
+                          f"{gap}: the library does not hold what the data show, or not within "
+                          f"{MAX_EFFECTS} effects"}
     members = []
     for i, m in enumerate(S.members):
         c = sets.candidate(m)
