@@ -57,3 +57,22 @@ def test_a_member_the_other_hides_is_measured_beside_it(cfg):
     assert [m["pair_draws"] for m in got] == [2, 2]
     assert min(m["beside_z"] for m in got) > 2.5 and min(m["alone_z"] for m in got) > 2.5
     assert [m["beside_z"] for m in got] == pytest.approx(harness._beside_z(got, CYCLES, cfg, 9011))
+
+
+def test_a_pair_that_cancels_is_redrawn(cfg):
+    # seed 6607 run 63: a diaphragm damping and a friction factor below the nominal one, each
+    # significant alone and beside the other, together leave no significant cell (`none`)
+    damping = {"effect": "diaphragm_damping", "sensor": None,
+               "params": {"damping_pa_s_m3": 52225514.56265933}}
+    friction = {"effect": "friction_factor", "sensor": None, "params": {"f": 0.09684973312576353}}
+    seed = 6607 * 100003 + 63 + 1
+    beside, together = harness._pair_z([damping, friction], CYCLES, cfg, seed)
+    assert min(beside) > 10 and together < 2.5
+    spec = {"members": [{"effect": "diaphragm_damping", "sensor": None},
+                        {"effect": "friction_factor", "sensor": None}],
+            "seed": seed, "draw_seed": 36}
+    # draw seed 36: the first draw shows each member beside the other, but not the two together
+    got = harness.draw_pair_magnitudes(spec, CYCLES, cfg)
+    assert [m["pair_draws"] for m in got] == [2, 2]
+    assert min(m["together_z"] for m in got) > 2.5 and min(m["beside_z"] for m in got) > 2.5
+    assert got[0]["together_z"] == pytest.approx(harness._pair_z(got, CYCLES, cfg, seed)[1])

@@ -351,10 +351,12 @@ def _run_floor(cycles: int, effects, cfg, seed: int, overrides=None, transforms=
     return ctx.gm.gap_map(ctx.nominal_cols)["floor"]
 
 
-def _beside_z(members: list[dict], cycles: int, cfg, seed: int) -> list[float]:
-    """For each member of a pair: the largest z of the gap between the pair's noise-free data
-    and the model with only the other member at its true values (what the member shows of
-    itself beside the other), in units of the pair run's own noise floor (_run_floor)."""
+def _pair_z(members: list[dict], cycles: int, cfg, seed: int) -> tuple[list[float], float]:
+    """(beside, together) of a pair, in units of the pair run's own noise floor (_run_floor),
+    noise-free: for each member the largest z of the gap between the pair's data and the model
+    with only the other member at its true values (what the member shows of itself beside the
+    other), and the largest z of the pair's gap against the nominal model (what the two show
+    together: two effects can cancel where each alone and each beside the other shows)."""
     effs = active_effects(members, cfg)
     floor = _run_floor(cycles, effs, cfg, seed)
     block = synth.simulate_run(cycles, effs, cfg, seed=seed, noise={})
@@ -365,7 +367,12 @@ def _beside_z(members: list[dict], cycles: int, cfg, seed: int) -> list[float]:
                  fx.get_effect(m["effect"]).check(m["params"], cfg, m["sensor"]))
                 for j, m in enumerate(members) if j != i]
         out.append(_max_z(ctx.gm.gap_map(ctx.set_cols(rest))["gap"], floor))
-    return out
+    return out, _max_z(ctx.gm.gap_map(ctx.nominal_cols)["gap"], floor)
+
+
+def _beside_z(members: list[dict], cycles: int, cfg, seed: int) -> list[float]:
+    """For each member of a pair: what it shows of itself beside the other (_pair_z)."""
+    return _pair_z(members, cycles, cfg, seed)[0]
 
 
 def draw_pair_magnitudes(spec: dict, cycles: int, cfg) -> list[dict]:
@@ -374,8 +381,10 @@ def draw_pair_magnitudes(spec: dict, cycles: int, cfg) -> list[dict]:
     also significant beside the other at its true values (a member the other hides cannot be
     named from any data: seed 4271 run 74, a compression recess at z 52 alone, z 2.7 beside a
     wall heat loss at its true value on a null run's floor, 1.0 +- 0.6 on the floors of twelve
-    noise draws of the pair run itself). The members with params, alone_z, beside_z and
-    pair_draws (the attempt kept)."""
+    noise draws of the pair run itself), and until the two together show against the nominal
+    model (a diaphragm damping and a lower friction factor cancelled to no significant cell,
+    each at z 25 and 18 beside the other: seed 6607 run 63, `none`). The members with params,
+    alone_z, beside_z, together_z and pair_draws (the attempt kept)."""
     rng = np.random.default_rng(spec["draw_seed"])
     floor = _null_floor(cycles, cfg, spec["seed"])
     pick = None
@@ -392,13 +401,15 @@ def draw_pair_magnitudes(spec: dict, cycles: int, cfg) -> list[dict]:
                 if ok:
                     break
             out.append({**m, "params": best[0], "alone_z": best[1]})
-        beside = _beside_z(out, cycles, cfg, spec["seed"])
-        out = [{**m, "beside_z": z, "pair_draws": attempt + 1} for m, z in zip(out, beside)]
-        if pick is None or min(beside) > min(m["beside_z"] for m in pick):
-            pick = out
-        if min(beside) > 2.5:
+        beside, together = _pair_z(out, cycles, cfg, spec["seed"])
+        out = [{**m, "beside_z": z, "together_z": together, "pair_draws": attempt + 1}
+               for m, z in zip(out, beside)]
+        score = min(min(beside), together)
+        if pick is None or score > pick[0]:
+            pick = (score, out)
+        if score > 2.5:
             break
-    return pick
+    return pick[1]
 
 
 def signature_where(spec: dict, cycles: int, cfg) -> tuple[str, str, dict]:
@@ -459,7 +470,7 @@ def run_one(spec: dict, cycles: int = 16, workdir: str | None = None) -> dict:
     rec["form"] = spec["form"]["name"] if spec.get("form") else None
     rec["params_true"] = params if spec["kind"] != "pair" else \
         [{"effect": _lab(m), "params": m["params"], "alone_z": m.get("alone_z"),
-          "beside_z": m.get("beside_z")}
+          "beside_z": m.get("beside_z"), "together_z": m.get("together_z")}
          for m in spec["members"]]
     rec["truth_set"] = sorted(_lab(m) for m in spec.get("members", []))
     rec["verdict"] = v["effect"]
@@ -596,8 +607,9 @@ def summarise(recs: list[dict]) -> dict:
     lib = [r for r in plain if r["kind"] == "library"]
     pairs = [r for r in plain if r["kind"] == "pair" and r.get("pair_type") != "seed pair"]
     seedp = [r for r in plain if r.get("pair_type") == "seed pair"]
-    # pairs whose members each show beside the other at its true values (draw_pair_magnitudes)
-    apart = [r for r in pairs if all((m.get("beside_z") or 0) > 2.5 for m in r["params_true"])]
+    # pairs whose members each show beside the other, and the two together (draw_pair_magnitudes)
+    apart = [r for r in pairs if all((m.get("beside_z") or 0) > 2.5 and
+                                     (m.get("together_z") or 0) > 2.5 for m in r["params_true"])]
     null = [r for r in recs if r["kind"] == "null"]
     ool = [r for r in recs if r["kind"] == "out_of_library"]
     forms = [r for r in recs if r["form"]]
@@ -724,7 +736,7 @@ def targets_table(s: dict) -> list[str]:
         f"noise-free cell: {pct(s['where_ok'])}) |",
         f"| two effects: both in the set in >= 80 % | {pct(s['pair_both_in_set'])} of "
         f"{s['pairs']} runs (both confident: {pct(s['pair_both_confident'])}; of the "
-        f"{s['pairs_apart']} whose members each show beside the other at its true values: "
+        f"{s['pairs_apart']} whose members each show beside the other and together: "
         f"{pct(s['pair_apart_both_in_set'])}) |",
         f"| two effects: no confident wrong member in >= 95 % | "
         f"{pct(s['pair_no_confident_wrong_member'])} |",
