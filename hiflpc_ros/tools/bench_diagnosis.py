@@ -32,7 +32,7 @@ CASES = {
          ("sensor_lag", "compression", {"tau_s": 4e-4})], {}, None, 7),
     "out of library (intake check valve at 6 % of its area)": (
         [], {"valves.int_area_m2": 0.06 * 2.801e-5}, None, 7),
-    # the study's run, its magnitudes and its noise seed as docs/diagnosis_validation.json has them
+    # the study's run, its magnitudes and noise seed (docs/diagnosis_validation_5843.json)
     "DAQ form (seed 5843 run 89: reservoir lag 4.4 ms + combustion gain 1.106, 5 kHz, no "
     "commands, mid-operation)": (
         [("sensor_lag", "reservoir", {"tau_s": 0.004363904141356937}),
