@@ -42,12 +42,12 @@ def test_a_member_the_other_hides_is_measured_beside_it(cfg):
     floor = harness._null_floor(CYCLES, cfg, 9011)
     ok, z_alone = harness._alone_significant(recess, CYCLES, cfg, 9011, floor)
     assert ok and z_alone > 20
-    z_heat, z_recess = harness._beside_z([heat, recess], CYCLES, cfg, 9011)
+    z_heat, z_recess = harness._pair_z([heat, recess], CYCLES, cfg, 9011)[0]
     assert z_heat > 10 and z_recess < 2.5
     # two effects on different sensors and phases stay apart
     leak = {"effect": "reservoir_leak", "sensor": None, "params": {"area_m2": 8e-8}}
     lag = {"effect": "sensor_lag", "sensor": "combustion", "params": {"tau_s": 1e-3}}
-    assert min(harness._beside_z([leak, lag], CYCLES, cfg, 9011)) > 2.5
+    assert min(harness._pair_z([leak, lag], CYCLES, cfg, 9011)[0]) > 2.5
     # the pair's magnitudes are redrawn until each shows beside the other (draw seed 0: the
     # first draw's recess is hidden, the second's is not)
     spec = {"members": [{"effect": "wall_heat_loss", "sensor": None},
@@ -56,7 +56,8 @@ def test_a_member_the_other_hides_is_measured_beside_it(cfg):
     got = harness.draw_pair_magnitudes(spec, CYCLES, cfg)
     assert [m["pair_draws"] for m in got] == [2, 2]
     assert min(m["beside_z"] for m in got) > 2.5 and min(m["alone_z"] for m in got) > 2.5
-    assert [m["beside_z"] for m in got] == pytest.approx(harness._beside_z(got, CYCLES, cfg, 9011))
+    assert [m["beside_z"] for m in got] == pytest.approx(
+        harness._pair_z(got, CYCLES, cfg, 9011)[0])
 
 
 def test_a_pair_that_cancels_is_redrawn(cfg):

@@ -397,7 +397,7 @@ class BandLimit:
         self.taps = _fir(spec["cutoff_hz"], SAMPLE_RATE_HZ, spec["transition_hz"])
         fs = float(spec.get("data_rate_hz", SAMPLE_RATE_HZ))
         self._resample = None
-        self._splines: dict = {}     # (rows, first knot row, knot spacing, knots) -> _RowSpline
+        self._plans: dict = {}       # trace rows -> its sampling plan (_plan)
         if fs < SAMPLE_RATE_HZ and t_first_s is not None and "daq_t0_s" in spec:
             # the DAQ's sample times as positions on the trace's grid (rows)
             off = ((float(t_first_s) - float(spec["daq_t0_s"])) * fs) % 1.0
@@ -414,25 +414,33 @@ class BandLimit:
 
     def _daq_sampled(self, x: np.ndarray) -> np.ndarray:
         from scipy.interpolate import CubicSpline
-        fs, first = self._resample
         n = x.shape[0]
+        if n not in self._plans:
+            self._plans[n] = self._plan(n)
+        u, rows, spline = self._plans[n]
+        if u.size < 4:
+            return x
+        if spline is not None:
+            return spline(x[rows])
+        grid = np.arange(n, dtype=float)
+        xs = x[rows] if rows is not None else CubicSpline(grid, x, axis=0)(u)
+        return CubicSpline(u, xs, axis=0)(grid)
+
+    def _plan(self, n: int) -> tuple:
+        """(the DAQ's sample times as grid positions, the rows they fall on or None, the
+        factorised spline or None) for a trace of n rows. When the samples fall on grid rows a
+        whole number of rows apart (5, 2.5, 2, 1 kHz) the not-a-knot spline back onto the grid
+        is the factorised _RowSpline; otherwise scipy's, the same spline."""
+        fs, first = self._resample
         step = SAMPLE_RATE_HZ / fs
         u = first + np.arange(int(np.floor((n - 1 - first) / step)) + 1) * step
         if u.size < 4:
-            return x
-        grid = np.arange(n, dtype=float)
-        whole = np.allclose(u, np.rint(u), atol=1e-9)
-        rows = np.rint(u).astype(np.int64) if whole else None
+            return u, None, None
+        rows = np.rint(u).astype(np.int64) if np.allclose(u, np.rint(u), atol=1e-9) else None
         k = int(round(step))
-        if whole and abs(step - k) < 1e-9:
-            # the DAQ's samples fall on grid rows a whole number of rows apart (5, 2.5, 2, 1
-            # kHz): the same not-a-knot spline, its factorisation kept per trace length
-            key = (n, int(rows[0]), k, rows.size)
-            if key not in self._splines:
-                self._splines[key] = _RowSpline(*key)
-            return self._splines[key](x[rows])
-        xs = x[rows] if whole else CubicSpline(grid, x, axis=0)(u)
-        return CubicSpline(u, xs, axis=0)(grid)
+        spline = (_RowSpline(n, int(rows[0]), k, rows.size)
+                  if rows is not None and abs(step - k) < 1e-9 else None)
+        return u, rows, spline
 
 
 class _RowSpline:

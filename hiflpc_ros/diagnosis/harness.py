@@ -370,11 +370,6 @@ def _pair_z(members: list[dict], cycles: int, cfg, seed: int) -> tuple[list[floa
     return out, _max_z(ctx.gm.gap_map(ctx.nominal_cols)["gap"], floor)
 
 
-def _beside_z(members: list[dict], cycles: int, cfg, seed: int) -> list[float]:
-    """For each member of a pair: what it shows of itself beside the other (_pair_z)."""
-    return _pair_z(members, cycles, cfg, seed)[0]
-
-
 def draw_pair_magnitudes(spec: dict, cycles: int, cfg) -> list[dict]:
     """Magnitudes for a pair (Effect.draw): each member redrawn (up to 6 times) until it alone is
     significant at the study's noise, and the pair redrawn (up to 4 times) until each member is

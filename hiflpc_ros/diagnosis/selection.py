@@ -599,6 +599,10 @@ def _pct(x: float) -> str:
     return f"{100 * max(x, 0.0):.0f} %"
 
 
+def _gap_left(cells: list[dict]) -> str:
+    return "leaves a significant gap in " + ", ".join(f"{x['sensor']}/{x['phase']}" for x in cells)
+
+
 def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
     """The verdict of a selection record (module docstring); `nominal_cells`: the nominal
     gap's significant cells (none: the verdict is `none`)."""
@@ -615,6 +619,13 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
                 "reason": "no candidates were evaluated"}
     e, sh = S.m["explained"], S.m["shrink"]
     left = remaining(S.after)
+
+    def unexplained(reason: str) -> dict:
+        return {"effect": "unexplained", "shrink": sh, "explained": e, "confident": False,
+                "effects": [], "best_set": S.labels, "best_candidate": S.labels[0],
+                "remaining_where": left or nominal_cells, "gap_after": S.m["gap_after"], **base,
+                "reason": reason}
+
     if e < EXPLAIN_NAME:
         why = (f"the best set found ({' + '.join(S.labels)}) explains only {_pct(e)} of the "
                f"held-out gap")
@@ -624,23 +635,15 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
                     f"{max(c['z'] for c in nominal_cells):.1f}) that the noise-corrected gap "
                     f"after the fit is clipped at zero while the part of it both folds agree "
                     f"on (the misfit) is still {_pct(1 - e)} of the gap")
-        return {"effect": "unexplained", "shrink": sh, "explained": e, "confident": False,
-                "effects": [], "best_set": S.labels, "best_candidate": S.labels[0],
-                "remaining_where": left or nominal_cells, "gap_after": S.m["gap_after"], **base,
-                "reason": why}
+        return unexplained(why)
     complete = e >= EXPLAIN_CONFIDENT and not left
     if SPENT and not complete and len(S.members) >= MAX_EFFECTS:
-        gap = ("leaves a significant gap in " + ", ".join(f"{x['sensor']}/{x['phase']}"
-                                                          for x in left)) if left else \
-            f"explains {_pct(e)} (< {_pct(EXPLAIN_CONFIDENT)})"
-        return {"effect": "unexplained", "shrink": sh, "explained": e, "confident": False,
-                "effects": [], "best_set": S.labels, "best_candidate": S.labels[0],
-                "remaining_where": left or nominal_cells, "gap_after": S.m["gap_after"], **base,
-                "stop": sel.get("stop"),
-                "reason": f"the best set found uses all {MAX_EFFECTS} effects the selection "
-                          f"allows ({' + '.join(S.labels)}, held-out shrink {sh:.2f}) and still "
-                          f"{gap}: the library does not hold what the data show, or not within "
-                          f"{MAX_EFFECTS} effects"}
+        gap = _gap_left(left) if left else f"explains {_pct(e)} (< {_pct(EXPLAIN_CONFIDENT)})"
+        return dict(unexplained(
+            f"the best set found uses all {MAX_EFFECTS} effects the selection allows "
+            f"({' + '.join(S.labels)}, held-out shrink {sh:.2f}) and still {gap}: the library "
+            f"does not hold what the data show, or not within {MAX_EFFECTS} effects"),
+            stop=sel.get("stop"))
     members = []
     for i, m in enumerate(S.members):
         c = sets.candidate(m)
@@ -656,8 +659,7 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
                     why += (": no cell is above its noise floor, but together the cells below "
                             "their floors hold the rest")
             else:
-                why = "leaves a significant gap in " + ", ".join(
-                    f"{x['sensor']}/{x['phase']}" for x in left)
+                why = _gap_left(left)
             reasons.append("the set " + why)
         if mg < MARGIN:
             alt = swap.labels[-1] if swap is not None else "?"
