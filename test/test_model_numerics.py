@@ -138,3 +138,20 @@ def test_rosenbrock_w_coefficients_have_their_orders():
         ref = solve_ivp(lambda t, y: f(y), (0, h), y0, method="DOP853", rtol=1e-13, atol=1e-13)
         local.append(np.linalg.norm(step(y0, h)[1] - ref.y[:, -1]))
     assert np.log2(local[0] / local[1]) == pytest.approx(3.0, abs=0.15)
+
+
+def test_the_kernel_and_cvode_agree_on_the_same_model():
+    """The hand-written integrator against SUNDIALS CVODE (tools/cvode_ref.py) on the same
+    right-hand side, commands and end stops, one prototype cycle: CVODE reaches rtol 1e-10 (it
+    stopped at the minimum step at the first pump stroke while the check valve rested on its seat
+    with a corrector's residual speed), and the two meet at every sample to 1e-6 of the
+    reservoir's and 1e-5 of the chambers' peak pressures (measured 1.0e-7, 8.9e-7 and 2.3e-6; a
+    reference that held the piston on its stop past its release was 1.2e-4 and 9.4e-3 apart)."""
+    from hiflpc_ros.tools.cvode_ref import run_cvode, run_kernel
+    base = load_config()
+    ref, _, st = run_cvode(base, 1, 1e-10)
+    assert st["stop_events"] > 0
+    out, _, _ = run_kernel(base.with_values({"numerics.rtol": 1e-6, "numerics.h_max_s": 1e-4}), 1)
+    for name, tol in (("p_res_pa", 1e-6), ("p_comb_pa", 1e-5), ("p_comp_pa", 1e-5)):
+        err = np.max(np.abs(out[:, O[name]] - ref[:, O[name]])) / np.max(np.abs(ref[:, O[name]]))
+        assert err < tol, (name, err)

@@ -141,6 +141,24 @@ class _StopModel:
     def rhs(self, t, yy, yp):
         self._ybuf[:] = yy
         K.rhs(self._ybuf, self.u, self.p, yp, self._dg, self._wl, False)
+        # A body resting on a stop and still pressed onto it stays there: the kernel's rhs
+        # holds it only while its speed is not into the stop, and CVODE's corrector leaves a
+        # speed of ~1e-12 m/s of either sign on a resting poppet, which at rtol 1e-10 and below
+        # switched its acceleration between 0 and ~60 m/s^2 from one iterate to the next (the
+        # error test then failed down to the minimum step at the first pump stroke, t = 0.0574
+        # s). Once the force lets go, the kernel's rhs moves it (a release root CVODE misses,
+        # one that is zero at a restart, cannot keep it on the stop).
+        rest = self.resting
+        if rest[0] or rest[1]:
+            f = K.piston_net_pressure(self._ybuf, self.p)
+            if (rest[0] and f <= 0.0) or (rest[1] and f >= 0.0):
+                yp[K.VC] = 0.0
+                yp[K.Q] = 0.0
+        if rest[2] or rest[3]:
+            fk = K.check_valve_force(self._ybuf, self.p)
+            if (rest[2] and fk <= 0.0) or (rest[3] and fk >= 0.0):
+                yp[K.XK] = 0.0
+                yp[K.VK] = 0.0
 
     def _roots(self):
         """The root function: a stop reached (position), or a resting body released (force)."""
