@@ -276,12 +276,12 @@ def test_unexplained_beside_a_high_shrink_says_why():
     assert "does not mean it closes the gap" in v["reason"] and "z = 2.7" in v["reason"]
 
 
-def _three_script(last_shrink, last_cells):
+def _three_script(last_shrink, last_cells, two_shrink=0.55):
     """Three effects taken one after another; the set of three closes `last_shrink` and leaves
-    `last_cells`."""
+    `last_cells`, the first two close `two_shrink`."""
     c = [("reservoir", "return")]
     t = {frozenset([e]): after(0.4 - 0.05 * i, cells=c) for i, e in enumerate(PLANT)}
-    t[frozenset(PLANT[:2])] = after(0.55, cells=c)
+    t[frozenset(PLANT[:2])] = after(two_shrink, cells=c)
     t[frozenset(PLANT[:3])] = after(last_shrink, cells=last_cells)
     scr = {(frozenset(PLANT[:1]), PLANT[1]): 0.5, (frozenset(PLANT[:2]), PLANT[2]): 0.5}
     return Script(t, scr)
@@ -305,6 +305,25 @@ def test_a_set_that_spends_every_effect_and_leaves_a_gap_is_unexplained(monkeypa
     sel = _select(_three_script(0.95, []), list(PLANT))
     v = selection.verdict(sel, 1.0, cells)
     assert v["effect"] == PLANT[0] and len(v["effects"]) == 3
+
+
+def test_a_third_member_that_closes_little_is_not_confident(monkeypatch):
+    """Seed 7741 run 61's shape: an out-of-library transducer curvature named as a complete set
+    of three whose third member (a wall heat loss) shares 0.026. In a set that spends every
+    effect, a member needs DROP_MIN_INCOMPLETE to be confident, not DROP_MIN (in ten studies, 7
+    of the 9 members of sets of three with a share in [0.02, 0.05) were wrong). Kept in the set,
+    it is named without confidence, and so is the set."""
+    cells = [{"sensor": "reservoir", "phase": "return", "z": 9.0}]
+    sel = _select(_three_script(0.95, [], two_shrink=0.92), list(PLANT))
+    assert sel["set"].labels == list(PLANT[:3])
+    v = selection.verdict(sel, 1.0, cells)
+    third = v["effects"][2]
+    assert third["share"] == pytest.approx(0.03) and not third["confident"]
+    assert "uses all 3 effects" in third["reason"] and "0.030 (< 0.05)" in third["reason"]
+    assert not v["confident"] and all(m["confident"] for m in v["effects"][:2])
+    monkeypatch.setattr(selection, "CAPPED_SHARE", False)       # switched off
+    v = selection.verdict(sel, 1.0, cells)
+    assert v["effects"][2]["confident"] and v["confident"]
 
 
 @pytest.fixture(scope="module")
@@ -522,3 +541,25 @@ def test_a_sensor_lag_is_screened_on_the_whole_residual_not_its_own_column():
                             "combustion_energy", "sensor_gain", "diaphragm_damping",
                             "friction_factor"], progress=False)["verdict"]
     assert sorted(m["label"] for m in v["effects"]) == ["ignition_delay", "sensor_lag:compression"]
+
+
+def test_three_that_leave_a_gap_give_way_to_two_that_close_it(monkeypatch):
+    """Seed 7741 run 67's shape: forward selection took three effects that close the held-out
+    total (0.95) but leave a cell significant, while two others, found by the merge, close 0.90
+    and leave no cell: the two are named (MERGE_COMPLETE), although their shrink is more than
+    DROP_MIN below the three's. Off, the three stay and SPENT makes the run unexplained."""
+    monkeypatch.setattr(selection, "RESTARTS", 0)
+    script = _three_script(0.95, [("reservoir", "return")])
+    script.sets[frozenset(PLANT[2:4])] = after(0.9)
+    sel = _select(script, list(PLANT))
+    assert sel["set"].labels == [PLANT[2], PLANT[3]]
+    m = sel["merges"][-1]
+    assert m["taken"] and m["two_complete"] and not m["set_complete"]
+    assert m["shrink"] == pytest.approx(0.9) and m["set_shrink"] == pytest.approx(0.95)
+    v = selection.verdict(sel, 1.0, [{"sensor": "reservoir", "phase": "return", "z": 9.0}])
+    assert [x["label"] for x in v["effects"]] == [PLANT[2], PLANT[3]]
+    monkeypatch.setattr(selection, "MERGE_COMPLETE", False)     # switched off
+    sel = _select(script, list(PLANT))
+    assert sel["set"].labels == list(PLANT[:3]) and not sel["merges"][-1]["taken"]
+    v = selection.verdict(sel, 1.0, [{"sensor": "reservoir", "phase": "return", "z": 9.0}])
+    assert v["effect"] == "unexplained"

@@ -72,7 +72,12 @@ Fewer effects: a set of three is held against every set of two that keeps one of
 replaces the other two by one candidate (screened on the kept member, the SHORTLIST refitted
 jointly): the best of those replaces it if its held-out shrink is within DROP_MIN of the
 three's, as the backward pass drops a member (two effects can together mimic one the greedy
-path passed by), and the backward pass and runner-ups are redone on it (`merges` in the record).
+path passed by), or if it is complete where the three are not (MERGE_COMPLETE: seed 7741 run
+67, a combustion energy and a residual piston motion; forward selection took a wall heat loss
+for the energy, then a check valve leak, and the three closed the total, shrink 1.00, but left
+three cells significant, so SPENT made the run `unexplained`, while the true two, found by the
+merge, explained 100 % at shrink 0.90 and were refused by the shrink rule alone), and the
+backward pass and runner-ups are redone on it (`merges` in the record).
 Verdict: `none` when no cell of the nominal gap is significant; the set when it explains at least
 EXPLAIN_NAME of the gap, else `unexplained`. A set that has spent the whole budget of effects
 (MAX_EFFECTS members) and is still not complete is `unexplained` too (SPENT), its labels kept as
@@ -85,7 +90,14 @@ by the form of the same run (seed 5843 runs 57/87 and 59/99, 4271 runs 57/87: `u
 the CSV, three unconfident members through a DAQ form). The one in-library set of three held
 both true effects and a third (9241 run 83, shrink 0.91). A member is *confident* when the set is complete
 (explains >= EXPLAIN_CONFIDENT, no significant misfit cell left), its margin is >= MARGIN and
-its share >= DROP_MIN; with one member this is the single-effect rule of before.
+its share >= DROP_MIN; with one member this is the single-effect rule of before. In a set of
+MAX_EFFECTS the share must reach DROP_MIN_INCOMPLETE (CAPPED_SHARE): the selection stopped at
+the cap, and a member that closes less than that is how a remainder the library does not hold
+is absorbed. In the ten studies reported to seed 7741, 9 members of sets of three had a share
+in [DROP_MIN, 0.05): 7 were wrong, one of them confident (7741 run 61, an out-of-library
+combustion transducer curvature named confident as gain + offset jump + a wall heat loss at
+0.026), and the 2 right ones (5501 runs 69 and 97, 0.048) were unconfident for other reasons.
+In sets of two such members were right 16 times of 32, and the bar there stays DROP_MIN.
 """
 from __future__ import annotations
 
@@ -110,12 +122,15 @@ RESTART_MIN_EXPLAINED = 0.25   # ... that explain at least this much alone
 RESIDUAL_Z = 2.5
 SIGNIFICANT_MIN = 2e-3
 MERGE = True           # a set of three: two members replaced by one that does as well
+MERGE_COMPLETE = True  # ... or by one with which the two are complete where the three are not
 SWAP_ALTS = 3          # each member of a set of two or more: swapped for the next 3 candidates
 NEEDED = True          # a member the set without it does not need (no cell left) is dropped
 SPENT = True           # a set of MAX_EFFECTS that is not complete: unexplained, not named
 DROP_MIN_INCOMPLETE = 0.05   # ... and in a set that is not complete, one whose share is < 5 %
 CELL_ADD = 0.5         # a held-out total within ADD_MIN of closed: a candidate is added (kept)
                        # if it closes half of the cells the set leaves (leaves without it)
+CAPPED_SHARE = True    # a member of a set of MAX_EFFECTS: confident only with a share of at
+                       # least DROP_MIN_INCOMPLETE
 
 
 def metrics(after: dict, g0: float) -> dict:
@@ -443,9 +458,12 @@ def _merge_two(S: SetEval, members_all, run, g0, show, log) -> tuple[SetEval | N
     ok = best.m["shrink"] >= S.m["shrink"] - DROP_MIN      # the backward pass's own rule
     if ok and saturated(S) and cells_gain(best, S) >= CELL_ADD:
         ok = False     # ... and its cell rule: the three close what the two leave significant
+    whole = MERGE_COMPLETE and not _complete(S) and _complete(best)
     log.append({"set": S.labels, "best_two": best.labels, "shrink": best.m["shrink"],
                 "explained": best.m["explained"], "set_shrink": S.m["shrink"],
-                "set_explained": S.m["explained"], "taken": ok})
+                "set_explained": S.m["explained"], "two_complete": _complete(best),
+                "set_complete": _complete(S), "taken": ok or whole})
+    ok = ok or whole   # two that explain the gap to its noise, where three leave a gap
     if not ok:
         return None, []
     return best, sorted((T for T in others if T is not best), key=SetEval.rank_key)
@@ -664,6 +682,10 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
         if mg < MARGIN:
             alt = swap.labels[-1] if swap is not None else "?"
             reasons.append(f"swapped for {alt} the set leaves only {mg:.2f}x its misfit")
+        if (CAPPED_SHARE and len(S.members) >= MAX_EFFECTS
+                and DROP_MIN <= share < DROP_MIN_INCOMPLETE):
+            reasons.append(f"in a set that uses all {MAX_EFFECTS} effects its share is "
+                           f"{share:.3f} (< {DROP_MIN_INCOMPLETE})")
         if share < DROP_MIN:
             why = f"its share is {share:.3f} (< {DROP_MIN})"
             cs = sel.get("cell_shares", {}).get(c.label, 0.0)
