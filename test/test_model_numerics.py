@@ -53,6 +53,34 @@ def test_interpolated_samples_equal_a_run_stepping_on_every_sample():
         assert np.abs(free[:, O[name]] - stepped[:, O[name]]).max() < tol, name
 
 
+def test_a_long_span_is_the_same_samples_as_period_by_period():
+    """Simulator.advance over many periods (written into one set of arrays, as a replay asks
+    for a whole run) gives the samples of asking period by period and in odd-sized pieces, to
+    the last bit, with noisy sensors."""
+    from hiflpc_ros.core.controller import CycleTiming
+    cfg = load_config(overrides={"sensors.combustion_noise_pa": 2e3,
+                                 "sensors.reservoir_noise_pa": 500.0})
+    timing = CycleTiming.from_config(cfg)
+    n = 3 * timing.period
+
+    def run(piece):
+        sim = Simulator(cfg)
+        for c in range(3):
+            for k, ch, v in timing.events(c * timing.period):
+                sim.push(k, ch, v)
+        parts, got = [], 0
+        while got < n:
+            b = sim.advance(min(piece or n, n - got))
+            parts.append(b)
+            got += b.n
+        return [np.concatenate([getattr(b, f) for b in parts]) for f in ("true", "measured",
+                                                                         "commands")]
+    whole, by_period, odd = run(None), run(100), run(37)   # 100 samples: one period
+    for a, b, c in zip(whole, by_period, odd):
+        assert a.shape[0] == n and np.array_equal(a, b) and np.array_equal(a, c)
+    assert np.std(whole[1][:, 0] - whole[0][:, O["p_comb_pa"]]) > 0   # the sensors are noisy
+
+
 def test_stops_are_located_and_never_passed():
     """The piston returns onto its stop and the pump valve onto its seat inside steps: each
     impact is located (a step ends there), nothing passes a stop, and the contact projection

@@ -16,8 +16,8 @@ import numpy as np
 
 from . import kernel
 
-from .channels import (C, N_COMMANDS, N_OUTPUTS, N_STATES, O, S, SAMPLE_DT_S, STATE_NAMES,
-                       sample_index)
+from .channels import (C, N_COMMANDS, N_OUTPUTS, N_STATES, O, S, SAMPLE_DT_S, SENSORS,
+                       STATE_NAMES, sample_index)
 from .config import Config, ConfigError, load_config
 from .protocol import CommandError, check_command
 from .sensors import SensorBank
@@ -243,7 +243,9 @@ class Simulator:
     # --- integration -----------------------------------------------------------------------
     _NO_EVENTS = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0))
 
-    def _run_period(self) -> SampleBlock:
+    def _run_period(self, into: tuple | None = None) -> SampleBlock:
+        """The rest of the current controller period; `into`: (true, measured, commands) rows
+        to write it into (views of a longer span's arrays) instead of new arrays."""
         n = self.period - (self.k % self.period)
         end = self.k + n
         ev = self._events
@@ -258,11 +260,17 @@ class Simulator:
             ev_val = np.array([e[2] for e in now], dtype=np.float64)
         else:  # nothing falls in this period
             ev_k, ev_ch, ev_val = self._NO_EVENTS
-        true = np.empty((n, N_OUTPUTS))
-        cmds = np.empty((n, N_COMMANDS))
+        if into is None:
+            true, cmds = np.empty((n, N_OUTPUTS)), np.empty((n, N_COMMANDS))
+        else:
+            true, cmds = into[0][:n], into[2][:n]
         kernel.advance(self.y, self.u, self.params, n, ev_k, ev_ch, ev_val, true, cmds,
                        self._hstate, self.stats)
-        block = SampleBlock(self.k, true, self.sensors.measure(true, cmds), cmds)
+        meas = self.sensors.measure(true, cmds)
+        if into is not None:
+            into[1][:n] = meas
+            meas = into[1][:n]
+        block = SampleBlock(self.k, true, meas, cmds)
         self.k = end
         return block
 
@@ -272,6 +280,19 @@ class Simulator:
             raise ValueError("advance needs a positive number of samples")
         if not self._buffer and n == self.period - (self.k % self.period):
             return self._run_period()  # exactly the next period: no buffering
+        if not self._buffer and n > self.period:
+            # a long span (a replay's whole run): the periods written into one set of arrays
+            # rather than concatenated (the same samples; 1.8 ms less a 16-cycle run)
+            first = self.period - (self.k % self.period)
+            total = first + -(-(n - first) // self.period) * self.period
+            k0 = self.k
+            arrays = (np.empty((total, N_OUTPUTS)), np.empty((total, len(SENSORS))),
+                      np.empty((total, N_COMMANDS)))
+            a = 0
+            while a < total:
+                a += self._run_period(tuple(x[a:] for x in arrays)).n
+            self._buffer = [SampleBlock(k0, *arrays)]
+            self._buffered = total
         while self._buffered < n:
             b = self._run_period()
             self._buffer.append(b)

@@ -96,7 +96,7 @@ class Context:
         i = math.floor((p0 - self.replay.p_res0) / self.P0_STEP)
         w = (p0 - self.replay.p_res0) / self.P0_STEP - i
         (t0, c0, _), (t1, c1, _) = self._sim(overrides, i), self._sim(overrides, i + 1)
-        return [(1 - w) * t0 + w * t1, (1 - w) * c0 + w * c1, None]
+        return [_blend(t0, t1, w), _blend(c0, c1, w), None]
 
     def set_cols(self, members) -> np.ndarray:
         """The model's sensor columns (n, 3) with a set of effects switched on: `members` is a
@@ -189,6 +189,13 @@ def locate(gapmap: dict) -> tuple[str, str]:
     """`where`: the cell with the largest (noise-corrected, normalised) gap."""
     _, s, p = max((gapmap["gap"][s][p], s, p) for s in GAP_SENSORS for p in PHASES)
     return s, p
+
+
+def _blend(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
+    """(1 - w) a + w b, with one temporary array rather than three."""
+    out = np.multiply(a, 1.0 - w)
+    out += w * b
+    return out
 
 
 def _round(x, n=5):

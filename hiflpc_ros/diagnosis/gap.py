@@ -125,10 +125,20 @@ class GapModel:
     # --- residual statistics ---------------------------------------------------------------
     def stack(self, model_cols: np.ndarray, cycle_ids: list[int]) -> np.ndarray:
         """Residuals (|H|, L, 3) of the cycles, aligned; reservoir anchored per cycle."""
-        idx = np.array([self.idx[i] for i in cycle_ids])
-        R = self._meas[idx] - model_cols[idx]
+        flat, meas = self._stacked(tuple(cycle_ids))
+        R = meas - np.take(model_cols, flat, axis=0).reshape(meas.shape)
         R[:, :, _RES] -= R[:, :ANCHOR_SAMPLES, _RES].mean(axis=1, keepdims=True)
         return R
+
+    def _stacked(self, cycle_ids: tuple) -> tuple[np.ndarray, np.ndarray]:
+        """(the cycles' sample rows, flat; the measured data on them, (|H|, L, 3)), kept per
+        set of cycles: the data are the same for every model trace a fit tries."""
+        memo = self.__dict__.setdefault("_stack_memo", {})
+        hit = memo.get(cycle_ids)
+        if hit is None:
+            idx = np.array([self.idx[i] for i in cycle_ids])
+            hit = memo[cycle_ids] = (idx.ravel(), self._meas[idx])
+        return hit
 
     def fit_matrix(self, model_cols: np.ndarray, fold: int = 0,
                    sensors: list[int] | None = None) -> np.ndarray:

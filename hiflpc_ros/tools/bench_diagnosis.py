@@ -1,12 +1,13 @@
 """Speed of the gap diagnosis: `hiflpc diagnose` on a 16-cycle run against the whole library
 with the whole selection (forward steps, joint refits, backward pass, runner-up sets), timed as
 a whole process (start-up, CSV reading, the local Dask cluster, JSON written), after a warm-up
-that fills numba's on-disk cache. Three runs: the issue's example (a 1.5 ms ignition delay plus a
+that fills numba's on-disk cache. Four runs: the issue's example (a 1.5 ms ignition delay plus a
 0.4 ms compression sensor lag: two forward steps), an out-of-library run (an intake check
-valve at 6 % of its area: the selection goes to its three effects) and the study's slowest kind
-(seed 5843 run 89: a reservoir sensor lag beside a combustion calibration gain, written through
-the DAQ form at 5 kHz without command channels and starting mid-operation: every model trace is
-taken at the DAQ's sample times and band-limited, and the phase is inferred).
+valve at 6 % of its area: the selection goes to its three effects) and the studies' slowest
+runs: seed 5843 run 89 (a reservoir sensor lag beside a combustion calibration gain, written
+through the DAQ form at 5 kHz without command channels and starting mid-operation: every model
+trace is taken at the DAQ's sample times and band-limited, and the phase is inferred) and seed
+7741 run 107 (an exhaust restriction through the 5 kHz psi gauge form without command channels).
 `make bench` calls `run()`; the target is 2 minutes each on this 2-core machine.
 
     python -m hiflpc_ros.tools.bench_diagnosis
@@ -39,6 +40,11 @@ CASES = {
          ("sensor_gain", "combustion", {"gain": 1.1056672890035846,
                                         "offset_pa": 7582.079512550785})], {},
         "5 kHz, kPa, no command channels, mid-operation", 584317608),
+    # the slowest run of the seed-7741 study (323 s there, beside another run on a worker each)
+    "DAQ form, out of library (seed 7741 run 107: exhaust valve at 28 % of its area, 5 kHz psi "
+    "gauge, no commands)": (
+        [], {"valves.exh_area_m2": 0.28380968103359233 * 7.854e-5},
+        "5 kHz, psi gauge, no command channels", 774123278),
 }
 
 
