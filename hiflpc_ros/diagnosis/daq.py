@@ -457,9 +457,9 @@ class _RowSpline:
     """The not-a-knot cubic spline through values at rows first, first + k, ... (k a whole
     number of rows) evaluated at every row 0..n-1, as scipy's CubicSpline(knots, y)(rows) is
     (to rounding: test_diagnosis_daq checks it), with the knot slopes' tridiagonal system
-    eliminated once and solved and evaluated in one compiled pass (`_spline_body`: 1.0 ms for
-    40,000 rows of three sensors, 5.1 ms with LAPACK's solve and numpy's evaluation). Slopes s (per knot spacing) solve s[i-1] + 4 s[i] + s[i+1] =
-    3 (y[i+1] - y[i-1]) inside and, not-a-knot at both ends, s[0] + 2 s[1] =
+    factorised once and solved and evaluated in one compiled pass (`_spline_body`: 1.1 ms for
+    40,000 rows of three sensors, 5.1 ms with LAPACK's solve and numpy's evaluation). Slopes s
+    (per knot spacing) solve s[i-1] + 4 s[i] + s[i+1] = 3 (y[i+1] - y[i-1]) inside and, not-a-knot at both ends, s[0] + 2 s[1] =
     (-5 y[0] + 4 y[1] + y[2]) / 2 and its mirror; each row is the cubic Hermite of its interval
     (before the first knot and after the last: the end intervals' cubics, extrapolated)."""
 
@@ -470,15 +470,15 @@ class _RowSpline:
         self.n, self.first = n, first
         # the tridiagonal system's LU factors, once, as LAPACK's dgttrf forms them (it does not
         # pivot here: the first pivot ties and the later rows are diagonally dominant): the
-        # multipliers l, the pivots d, the super-diagonal du
-        l, d, du = np.ones(m), np.full(m, 4.0), np.ones(m)
+        # multipliers lo, the pivots d, the super-diagonal du
+        lo, d, du = np.ones(m), np.full(m, 4.0), np.ones(m)
         d[0] = d[-1] = 1.0
-        du[0] = l[-1] = 2.0
-        l[0] = du[-1] = 0.0
+        du[0] = lo[-1] = 2.0
+        lo[0] = du[-1] = 0.0
         for i in range(1, m):
-            l[i] = l[i] / d[i - 1]
-            d[i] = d[i] - l[i] * du[i - 1]
-        self._elim = (l, d, du)
+            lo[i] = lo[i] / d[i - 1]
+            d[i] = d[i] - lo[i] * du[i - 1]
+        self._lu = (lo, d, du)
         self.w_body = np.ascontiguousarray(self._weights(np.arange(k) / k))   # (4, k)
         last = first + (m - 1) * k
         # rows before the first knot (on the first interval's cubic), and from the last knot on
@@ -495,7 +495,7 @@ class _RowSpline:
     def __call__(self, y: np.ndarray) -> np.ndarray:
         y2 = np.ascontiguousarray(y if y.ndim == 2 else y[:, None], dtype=float)
         out = np.empty((self.n, y2.shape[1]))
-        s = _spline_body(y2, *self._elim, self.w_body, self.first, out)
+        s = _spline_body(y2, *self._lu, self.w_body, self.first, out)
         for wt, (a, b), rows in self.ends:
             if wt.shape[1]:
                 wt = wt[:, :, None]
@@ -503,10 +503,10 @@ class _RowSpline:
         return out if y.ndim == 2 else out[:, 0]
 
 
-def _spline_body_py(y, l, d, du, w, first, out):
+def _spline_body_py(y, lo, d, du, w, first, out):
     """_RowSpline's knot slopes s and its rows first .. first + (m - 1) k - 1 written into out,
     each the cubic Hermite of its interval (weights w, (4, k)). The not-a-knot system is solved
-    on its factors (l, d, du) in dgttrs' order of operations, so the slopes are LAPACK's to the
+    on its factors (lo, d, du) in dgttrs' order of operations, so the slopes are LAPACK's to the
     last bit. Returns s."""
     m, nc = y.shape
     k = w.shape[1]
@@ -517,7 +517,7 @@ def _spline_body_py(y, l, d, du, w, first, out):
             s[i, c] = 3.0 * (y[i + 1, c] - y[i - 1, c])
         s[m - 1, c] = 0.5 * (5.0 * y[m - 1, c] - 4.0 * y[m - 2, c] - y[m - 3, c])
         for i in range(1, m):
-            s[i, c] = s[i, c] - l[i] * s[i - 1, c]
+            s[i, c] = s[i, c] - lo[i] * s[i - 1, c]
         s[m - 1, c] = s[m - 1, c] / d[m - 1]
         for i in range(m - 2, -1, -1):
             s[i, c] = (s[i, c] - du[i] * s[i + 1, c]) / d[i]
@@ -532,13 +532,13 @@ def _spline_body_py(y, l, d, du, w, first, out):
 _spline_body_jit = None
 
 
-def _spline_body(y, l, d, du, w, first, out):
+def _spline_body(y, lo, d, du, w, first, out):
     """`_spline_body_py` compiled by numba (on first use; numba's on-disk cache after)."""
     global _spline_body_jit
     if _spline_body_jit is None:
         from numba import njit
         _spline_body_jit = njit(cache=True)(_spline_body_py)
-    return _spline_body_jit(y, l, d, du, w, first, out)
+    return _spline_body_jit(y, lo, d, du, w, first, out)
 
 
 def band_spec(rate_hz: float) -> dict:

@@ -92,6 +92,7 @@ class GapModel:
         self.counts = np.array([m.sum() for m in self.masks])
         self.idx = {c.index: c.start + np.arange(L) for c in used}
         self._meas = measured[:, _SI]
+        self._stack_memo: dict = {}    # cycle ids -> (their rows, flat; the data on them)
         self.set_weights(None)
 
     def set_weights(self, floor: dict | None) -> None:
@@ -133,11 +134,10 @@ class GapModel:
     def _stacked(self, cycle_ids: tuple) -> tuple[np.ndarray, np.ndarray]:
         """(the cycles' sample rows, flat; the measured data on them, (|H|, L, 3)), kept per
         set of cycles: the data are the same for every model trace a fit tries."""
-        memo = self.__dict__.setdefault("_stack_memo", {})
-        hit = memo.get(cycle_ids)
+        hit = self._stack_memo.get(cycle_ids)
         if hit is None:
             idx = np.array([self.idx[i] for i in cycle_ids])
-            hit = memo[cycle_ids] = (idx.ravel(), self._meas[idx])
+            hit = self._stack_memo[cycle_ids] = (idx.ravel(), self._meas[idx])
         return hit
 
     def fit_matrix(self, model_cols: np.ndarray, fold: int = 0,

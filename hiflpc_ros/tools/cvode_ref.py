@@ -149,13 +149,11 @@ class _StopModel:
         # s). Once the force lets go, the kernel's rhs moves it (a release root CVODE misses,
         # one that is zero at a restart, cannot keep it on the stop).
         rest = self.resting
-        if rest[0] or rest[1]:
-            f = K.piston_net_pressure(self._ybuf, self.p)
+        if rest.any():
+            f, fk = _forces(self._ybuf, self.p)
             if (rest[0] and f <= 0.0) or (rest[1] and f >= 0.0):
                 yp[K.VC] = 0.0
                 yp[K.Q] = 0.0
-        if rest[2] or rest[3]:
-            fk = K.check_valve_force(self._ybuf, self.p)
             if (rest[2] and fk <= 0.0) or (rest[3] and fk >= 0.0):
                 yp[K.XK] = 0.0
                 yp[K.VK] = 0.0
