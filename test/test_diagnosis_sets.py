@@ -2,6 +2,8 @@
 rules, the backward pass, shares, swap-set runner-ups, the verdict's sentences), a real
 plant x sensor run found as a set, and the units of work giving the same numbers wherever they
 run (this process, a task rebuilt from plain data, the Dask engine)."""
+import itertools
+
 import numpy as np
 import pytest
 
@@ -276,6 +278,36 @@ def test_unexplained_beside_a_high_shrink_says_why():
     assert "does not mean it closes the gap" in v["reason"] and "z = 2.7" in v["reason"]
 
 
+def test_a_set_that_closes_nothing_names_nothing(monkeypatch):
+    """Seed 8513 run 56's shape: an out-of-library exhaust restriction where no candidate
+    closes any of the held-out gap (the best fits stay at their nominal values, shrink 0.000)
+    but each 'explains' 56 %, the part of the gap the two folds disagree on, as the model
+    without any effect does. Named, the first of the tie was the verdict (an ignition delay on
+    the CSV, a compression recess through a DAQ form). A set must shrink the gap by
+    NAME_SHRINK (= ADD_MIN) to be named."""
+    c = [("combustion", "pumping")]
+    worse = {frozenset(p): after(-0.1, explained=0.5, cells=c)
+             for p in itertools.combinations(PLANT, 2)}    # every second member: worse
+    S = Script({**worse, **{frozenset([e]): after(0.0 if i < 2 else -0.05 * i, explained=0.56,
+                                                  cells=c) for i, e in enumerate(PLANT)}}, {})
+    sel = _select(S, list(PLANT))
+    assert sel["set"].labels == ["reservoir_leak"]
+    cells = [{"sensor": "combustion", "phase": "pumping", "z": 3.9}]
+    v = selection.verdict(sel, 1.0, cells)
+    assert v["effect"] == "unexplained" and v["effects"] == [] and not v["confident"]
+    assert v["best_set"] == ["reservoir_leak"] and v["shrink"] == pytest.approx(0.0)
+    assert "shrinks the held-out gap by only 0.000 (< 0.02)" in v["reason"]
+    monkeypatch.setattr(selection, "NAME_SHRINK", -1.0)      # switched off: named, as before
+    v = selection.verdict(sel, 1.0, cells)
+    assert v["effect"] == "reservoir_leak" and not v["confident"]
+    # a set that shrinks the gap by the bar is named
+    monkeypatch.setattr(selection, "NAME_SHRINK", selection.ADD_MIN)
+    S = Script({**worse, **{frozenset([e]): after(0.02 if i == 0 else 0.0, explained=0.56,
+                                                  cells=c) for i, e in enumerate(PLANT)}}, {})
+    v = selection.verdict(_select(S, list(PLANT)), 1.0, cells)
+    assert v["effect"] == "reservoir_leak"
+
+
 def _three_script(last_shrink, last_cells, two_shrink=0.55):
     """Three effects taken one after another; the set of three closes `last_shrink` and leaves
     `last_cells`, the first two close `two_shrink`."""
@@ -350,6 +382,28 @@ def test_a_plant_and_a_sensor_effect_are_found_together(pair_run):
     for m in v["effects"]:
         assert m["share"] > 0.15 and m["confident"]                  # 0.81 and 0.24 here
     assert {"effects", "shrink", "remaining_where", "runner_up_set"} <= set(v)
+
+
+def test_the_verdict_is_converged_in_the_fits_budgets_and_tolerances(pair_run):
+    """The fits stop on their tolerances within their evaluation budgets: with four times the
+    budget and tolerances of 1e-12 (--fit-effort 4) the same set is named with the same
+    confidence, and its shrink, shares and parameters move by far less than their
+    uncertainty. (On eight runs of the seed-8513 study, the shrink moved by at most 1.1e-4,
+    docs/diagnosis.md.) Fails if the default budgets stop a fit short of its optimum."""
+    ids = ["reservoir_leak", "sensor_gain", "friction_factor"]
+    a = diagnose(pair_run, CFG, ids, progress=False)
+    b = diagnose(pair_run, CFG, ids, progress=False, fit_effort=4)
+    assert b["engine"]["fit_effort"] == 4 and a["engine"]["fit_effort"] == 1
+    va, vb = a["verdict"], b["verdict"]
+    assert [m["label"] for m in va["effects"]] == [m["label"] for m in vb["effects"]]
+    assert [m["confident"] for m in va["effects"]] == [m["confident"] for m in vb["effects"]]
+    assert vb["shrink"] == pytest.approx(va["shrink"], abs=1e-3)
+    for ma, mb in zip(va["effects"], vb["effects"]):
+        assert mb["share"] == pytest.approx(ma["share"], abs=1e-3)
+        for k, x in ma["params"].items():
+            assert abs(mb["params"][k] - x) < 0.1 * ma["uncertainty"][k], (ma["label"], k)
+    # the tighter fits did reach the units of work: not the same numbers to the last bit
+    assert [m["params"] for m in va["effects"]] != [m["params"] for m in vb["effects"]]
 
 
 def test_units_of_work_give_the_same_numbers_wherever_they_run(pair_run):

@@ -29,6 +29,10 @@ def add_arguments(p) -> None:
                         "(repeatable; see hiflpc_ros.diagnosis.effects)")
     p.add_argument("--workers", type=int, default=None,
                    help="processes for the plant candidates (default: 2 on a 2-core machine)")
+    p.add_argument("--fit-effort", type=int, default=1, metavar="N",
+                   help="every fit with N times its evaluation budget and tolerances of 1e-12: "
+                        "a check that the verdict's figures are converged (they should not move; "
+                        "about 1-2x the time at N=4)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--map", default=None, metavar="MAP.yaml",
                    help="read DATA as a rig's DAQ wrote it: column or topic names, units, gauge "
@@ -69,6 +73,8 @@ def run(args) -> int:
                 fx.get_effect(i)
         if args.workers is not None and args.workers < 1:
             raise ConfigError("--workers must be at least 1")
+        if args.fit_effort < 1:
+            raise ConfigError("--fit-effort must be at least 1")
         run_data = load_run(args.data, args.map, cfg)
         if args.scheduler is not None:
             check_address(args.scheduler)
@@ -81,7 +87,7 @@ def run(args) -> int:
     try:
         result = diagnose(run_data, cfg, ids, progress=None if not args.quiet else False,
                           workers=workers, keep=args.report is not None,
-                          scheduler=args.scheduler)
+                          scheduler=args.scheduler, fit_effort=args.fit_effort)
         emitted = _emit(args, result, cfg)
     except (DataError, ConfigError, SchedulerUnreachable) as exc:
         print(f"hiflpc diagnose: {exc}", file=sys.stderr)

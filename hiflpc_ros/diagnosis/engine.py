@@ -8,7 +8,7 @@ Steps (docs/diagnosis.md):
 3. Gap map of the nominal model (gap.py), its noise floor, and `where` (the largest cell).
 4. Every candidate of the library (each sensor effect once per sensor) is fitted on the fit
    cycles (fit.py) and scored on the held-out ones: gap_after, shrink = 1 - after / before.
-5. Verdict (the decision rule, `decide`).
+5. The verdict: a set of effects, by forward selection and a backward pass (selection.py).
 """
 from __future__ import annotations
 
@@ -29,7 +29,6 @@ from ..core.sensors import static_inverse
 from . import effects as fx
 from . import selection, sets
 from .data import DataError, RunData, describe
-from .fit import fit
 from .gap import GAP_SENSORS, GapModel, compare_figures, cycle_figures
 from .phases import PHASES, labels as phase_labels, segment
 from .replay import Replay
@@ -37,11 +36,6 @@ from .replay import Replay
 # --- the decision rule's thresholds (docs/diagnosis.md) ---------------------------------------------------
 SIGNIFICANT_Z = 2.5        # a cell's gap is significant if > SIGNIFICANT_Z x its noise floor
 SIGNIFICANT_MIN = 2e-3     # ... and above 0.2 % of the sensor's swing (numerical agreement)
-EXPLAIN_NAME = 0.5         # the best candidate is named if it explains >= half of the gap,
-EXPLAIN_CONFIDENT = 0.85   # and called confident if it explains >= 85 %,
-MARGIN = 2.0               # the runner-up (another effect or sensor) leaves >= 2x its misfit,
-                           # and no cell of its misfit is significant (RESIDUAL_Z x floor)
-RESIDUAL_Z = 2.5
 _GAP_IDX = [SENSOR_INDEX[s] for s in GAP_SENSORS]
 
 
@@ -206,54 +200,6 @@ def _round(x, n=5):
     return x
 
 
-def decide(before: dict, ranked: list[dict]) -> dict:
-    """The verdict from the nominal held-out gap map and the ranked candidates.
-
-    none         no cell of the nominal gap is significant (gap > 2.5 x floor and > 0.2 %)
-    <effect>     the best candidate explains >= 50 % of the total held-out gap
-                 (explained = 1 - misfit / gap_before); `confident` when it explains >= 85 %,
-                 the runner-up (the best other effect, or the same effect on another sensor)
-                 leaves at least twice its misfit, and no cell of its misfit is significant
-    unexplained  otherwise (`where` is still reported)
-    """
-    sig = [(s, p) for s in GAP_SENSORS for p in PHASES if significant(before, s, p)]
-    if not sig:
-        return {"effect": "none", "shrink": 0.0, "confident": True,
-                "reason": "every cell of the held-out gap is within its noise floor"}
-    if not ranked:
-        return {"effect": "unexplained", "shrink": 0.0, "confident": False,
-                "reason": "no candidates were evaluated"}
-    best = ranked[0]
-    e = best["explained"]
-    runner = ranked[1] if len(ranked) > 1 else None
-    if e < EXPLAIN_NAME:
-        return {"effect": "unexplained", "shrink": best["shrink"], "explained": e,
-                "confident": False, "best_candidate": best["label"],
-                "reason": f"the best candidate ({best['label']}) explains only "
-                          f"{100 * max(e, 0):.0f} % of the held-out gap"}
-    out = {"effect": best["effect"]}
-    if best.get("sensor"):
-        out["sensor"] = best["sensor"]
-    out.update({"shrink": best["shrink"], "explained": e})
-    left = best["misfit_significant"]
-    margin = ((1.0 - runner["explained"]) / max(1.0 - e, 1e-9)) if runner else math.inf
-    reasons = []
-    if e < EXPLAIN_CONFIDENT:
-        reasons.append(f"explains {100 * e:.0f} % (< {100 * EXPLAIN_CONFIDENT:.0f} %)")
-    if margin < MARGIN:
-        reasons.append(f"the runner-up {runner['label']} leaves only {margin:.2f}x its misfit")
-    if left:
-        reasons.append("its misfit is still significant in " + ", ".join(left))
-    out["confident"] = not reasons
-    out["runner_up"] = runner["label"] if runner else None
-    out["margin"] = min(margin, 1e3)
-    out["reason"] = "; ".join(reasons) if reasons else (
-        f"explains {100 * e:.0f} % of the held-out gap (the runner-up, {runner['label']}, "
-        f"{100 * max(runner['explained'], 0):.0f} %), and what is left is noise"
-        if runner else f"explains {100 * e:.0f} % of the held-out gap, and what is left is noise")
-    return out
-
-
 # Fewer cycles than this in a run: refused (DataError, exit 2), as the README says: the warm-up
 # cycle, then at least three, so that both folds fit on one cycle and score on another.
 MIN_CYCLES = 4
@@ -355,8 +301,9 @@ class Runner:
     come back in the order of the units and do not depend on where they ran."""
 
     def __init__(self, ctx: Context, run: RunData, cfg: Config, workers: int = 1,
-                 scheduler: str | None = None, show=None):
+                 scheduler: str | None = None, show=None, effort: int = 1):
         self.ctx = ctx
+        self.effort = int(effort)   # every unit's fit effort (sets module docstring)
         self.remote = scheduler is not None or workers > 1
         self.workers, self.scheduler = workers, scheduler
         self.show = show or (lambda *a: None)
@@ -381,7 +328,7 @@ class Runner:
 
     def run(self, units: list[dict]) -> list[dict]:
         from ..parallel import local_cluster, run_tasks
-        units = list(units)
+        units = [u if self.effort == 1 else dict(u, effort=self.effort) for u in units]
         out: list = [None] * len(units)
         self.stats["units"] += len(units)
         far = [i for i, u in enumerate(units) if self.remote and self._remote_ok(u)]
@@ -426,7 +373,7 @@ def _candidate_row(r: dict, before: dict, where: dict) -> dict:
         "explained": (1.0 - after["total_misfit"] / g0) if g0 > 0 else 0.0,
         "misfit_significant": [f"{s}/{p}" for s in GAP_SENSORS for p in PHASES
                                if after["misfit"][s][p] > SIGNIFICANT_MIN
-                               and after["misfit"][s][p] > RESIDUAL_Z * after["floor"][s][p]],
+                               and after["misfit"][s][p] > selection.RESIDUAL_Z * after["floor"][s][p]],
         "gap_after_map": after["gap"],
         "evaluations": r["evaluations"], "wall_s": r["wall_s"],
         "_after": after, "_unit": r,
@@ -467,10 +414,15 @@ def phase_resolution_s(run: RunData) -> float:
 
 
 def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=None,
-             workers: int = 1, keep: bool = False, scheduler: str | None = None) -> dict:
+             workers: int = 1, keep: bool = False, scheduler: str | None = None,
+             fit_effort: int = 1) -> dict:
     """The diagnosis of `run` as the JSON contract (a dict). keep=True adds '_internal' with
     the traces the HTML report draws. workers > 1 (or a `scheduler` address) runs the units of
-    work that need model runs on the task engine (Runner); the result does not depend on it."""
+    work that need model runs on the task engine (Runner); the result does not depend on it.
+    fit_effort N > 1: every fit with N times its evaluation budget and tolerances of 1e-12
+    (the convergence check: the verdict and its figures should not move)."""
+    if int(fit_effort) < 1:
+        raise ValueError("fit_effort must be at least 1")
     t0 = time.perf_counter()
     cfg = cfg if cfg is not None else load_config()
     from .daq import start_at_first_cycle
@@ -482,7 +434,7 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
     cands = fx.candidates(effect_ids)
     members = [(c.effect.id, c.sensor) for c in cands]
     show = _progress(progress)
-    with Runner(ctx, run, ctx.cfg, workers, scheduler) as runner:
+    with Runner(ctx, run, ctx.cfg, workers, scheduler, effort=fit_effort) as runner:
         show(0, len(cands), "fitting every candidate")
         results = runner.run([{"op": "single", "member": list(m)} for m in members])
         show(len(cands), len(cands), "fitted")
@@ -529,6 +481,7 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
         "runtime_s": time.perf_counter() - t0,
         "engine": {"workers": workers if (workers > 1 or scheduler) else 1,
                    "scheduler": scheduler or ("local" if workers > 1 else "in-process"),
+                   "fit_effort": int(fit_effort),
                    **runtime_engine},
     }
     out = _round(out)
@@ -561,6 +514,7 @@ def _selection_record(sel: dict) -> dict:
                            "cell_add": selection.CELL_ADD,
                            "spent_unexplained": selection.SPENT,
                            "explain_name": selection.EXPLAIN_NAME,
+                           "name_shrink": selection.NAME_SHRINK,
                            "explain_confident": selection.EXPLAIN_CONFIDENT,
                            "margin": selection.MARGIN, "swap_gain": selection.SWAP_GAIN,
                            "residual_z": selection.RESIDUAL_Z}}

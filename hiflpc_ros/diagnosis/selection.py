@@ -79,7 +79,14 @@ three cells significant, so SPENT made the run `unexplained`, while the true two
 merge, explained 100 % at shrink 0.90 and were refused by the shrink rule alone), and the
 backward pass and runner-ups are redone on it (`merges` in the record).
 Verdict: `none` when no cell of the nominal gap is significant; the set when it explains at least
-EXPLAIN_NAME of the gap, else `unexplained`. A set that has spent the whole budget of effects
+EXPLAIN_NAME of the gap and shrinks it by at least NAME_SHRINK (= ADD_MIN, the bar every later
+member meets), else `unexplained`. `explained` alone does not name a set: where the two folds'
+held-out cycles disagree, the model without any effect "explains" part of the gap too (seed 8513
+run 56, an out-of-library exhaust restriction: no candidate closed any of the held-out gap, the
+best two fits stayed at their nominal values, shrink 0.000 and explained 0.56 both, and the
+first of the tie, an ignition delay, was named; the same run through a DAQ form, run 87, named
+a compression recess at its nominal value the same way). In the eleven studies reported to seed 8513, these two are the only named
+sets with a shrink below 0.1. A set that has spent the whole budget of effects
 (MAX_EFFECTS members) and is still not complete is `unexplained` too (SPENT), its labels kept as
 `best_set`: the selection stopped at the cap, not because the gap closed or the next effect added
 too little, and none of its members can be confident (each is held to a complete set). In the
@@ -131,6 +138,8 @@ CELL_ADD = 0.5         # a held-out total within ADD_MIN of closed: a candidate 
                        # if it closes half of the cells the set leaves (leaves without it)
 CAPPED_SHARE = True    # a member of a set of MAX_EFFECTS: confident only with a share of at
                        # least DROP_MIN_INCOMPLETE
+NAME_SHRINK = ADD_MIN  # a set is named only if it shrinks the held-out gap by at least this
+                       # much (the bar every member after the first meets: ADD_MIN)
 
 
 def metrics(after: dict, g0: float) -> dict:
@@ -654,6 +663,13 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
                     f"after the fit is clipped at zero while the part of it both folds agree "
                     f"on (the misfit) is still {_pct(1 - e)} of the gap")
         return unexplained(why)
+    if sh < NAME_SHRINK:
+        return unexplained(
+            f"the best set found ({' + '.join(S.labels)}) shrinks the held-out gap by only "
+            f"{sh:.3f} (< {NAME_SHRINK}): it leaves the gap as the model without it does, so it "
+            f"names nothing. The {_pct(e)} it explains is the part of the gap on which the two "
+            f"folds' held-out cycles disagree (estimation, not a repeatable gap the set "
+            f"represents)")
     complete = e >= EXPLAIN_CONFIDENT and not left
     if SPENT and not complete and len(S.members) >= MAX_EFFECTS:
         gap = _gap_left(left) if left else f"explains {_pct(e)} (< {_pct(EXPLAIN_CONFIDENT)})"

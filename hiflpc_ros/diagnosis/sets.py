@@ -17,7 +17,10 @@ process or on a Dask worker (engine.run_unit) with bit-identical results:
         every parameter of a set refitted together from a start near its optimum (fit.refine)
 
 Each returns, per fold, the fitted values and their uncertainty, and the held-out gap map of
-the resulting model over both folds (gap.GapModel.gap_map).
+the resulting model over both folds (gap.GapModel.gap_map). A unit may carry "effort": N (an
+integer, default 1): every fit it makes then gets N times its evaluation budget and tolerances
+of 1e-12 (`hiflpc diagnose --fit-effort N`, the check that the verdict's figures are converged:
+docs/diagnosis.md).
 """
 from __future__ import annotations
 
@@ -33,6 +36,14 @@ from .gap import GAP_SENSORS
 
 SEP = "|"
 SCREEN_BASE_FREE = True     # unit_screen: the base follows to first order (False: held fixed)
+TIGHT_TOL = 1e-12           # a fit's tolerances at an effort above 1
+
+
+def _budget(max_nfev: int, tol: float, effort: int) -> dict:
+    """A fit's evaluation budget and tolerance at `effort` (module docstring)."""
+    if effort <= 1:
+        return {"max_nfev": max_nfev, "tol": tol}
+    return {"max_nfev": max_nfev * int(effort), "tol": min(tol, TIGHT_TOL)}
 
 
 def candidate(member) -> fx.Candidate:
@@ -108,7 +119,7 @@ def _plain(after: dict) -> dict:
 
 # --- the units of work ---------------------------------------------------------------------
 
-def unit_single(ctx, member, keep_cols: bool = False) -> dict:
+def unit_single(ctx, member, keep_cols: bool = False, effort: int = 1) -> dict:
     """One candidate fitted alone on each fold's fit cycles; its held-out gap map."""
     t0 = time.perf_counter()
     cand = candidate(member)
@@ -130,9 +141,11 @@ def unit_single(ctx, member, keep_cols: bool = False) -> dict:
         def residual(values, fold=fold):
             return gm.fit_matrix(cols_of(values), fold, sensors)
         if eff.kind == "sensor":
-            res = fit(specs, nominal, residual, grid=9, max_nfev=120, tol=1e-12)
+            res = fit(specs, nominal, residual, grid=9, **_budget(120, 1e-12, effort))
         else:
-            res = fit(specs, nominal, residual, grid=7, max_nfev=25)
+            # tol 1e-10: Brent to 1e-5 of the box; at 2e-4 the joint refits that start from
+            # here settled up to 0.2 sigma away (docs/diagnosis.md, step 5)
+            res = fit(specs, nominal, residual, grid=7, **_budget(25, 1e-10, effort))
         fits.append(res)
         cols.append(cols_of(res.values))
     out = {"op": "single", "members": [list(member)], "fits": fits,
@@ -144,7 +157,7 @@ def unit_single(ctx, member, keep_cols: bool = False) -> dict:
     return out
 
 
-def unit_conditional(ctx, base, base_values, member) -> dict:
+def unit_conditional(ctx, base, base_values, member, effort: int = 1) -> dict:
     """`member` fitted on each fold's fit cycles with the set `base` held at that fold's
     values; the held-out gap map of base + member."""
     t0 = time.perf_counter()
@@ -162,9 +175,9 @@ def unit_conditional(ctx, base, base_values, member) -> dict:
         def residual(values, held=held, fold=fold):
             return gm.fit_matrix(ctx.set_cols(held + [(cand, values)]), fold, sensors)
         if eff.kind == "sensor":
-            res = fit(specs, nominal, residual, grid=9, max_nfev=60, tol=1e-10)
+            res = fit(specs, nominal, residual, grid=9, **_budget(60, 1e-10, effort))
         else:
-            res = fit(specs, nominal, residual, grid=7, max_nfev=15)
+            res = fit(specs, nominal, residual, grid=7, **_budget(15, 1e-8, effort))
         n_runs += res.nfev
         fits.append(_fitres(res))
         cols.append(ctx.set_cols(held + [(cand, res.values)]))
@@ -197,7 +210,7 @@ def _base_directions(ctx, base, base_values, cycles, sensors) -> np.ndarray:
     return U[:, sv > 1e-8 * sv[0]]
 
 
-def unit_screen(ctx, base, base_values, member) -> dict:
+def unit_screen(ctx, base, base_values, member, effort: int = 1) -> dict:
     """The selection's screening: `member` fitted on every used cycle (both folds' fit cycles)
     on top of the set `base` at `base_values` (its fold-mean values), the base free to follow
     to first order: the residual's components along the base's own directions
@@ -230,9 +243,9 @@ def unit_screen(ctx, base, base_values, member) -> dict:
         E = gm.fit_matrix_on(ctx.set_cols(held + [(cand, values)]), cycles, sensors)
         return E if Q is None or Q.shape[1] == 0 else E - (E @ Q) @ Q.T
     if eff.kind == "sensor":
-        res = fit(specs, nominal, residual, grid=9, max_nfev=60, tol=1e-10)
+        res = fit(specs, nominal, residual, grid=9, **_budget(60, 1e-10, effort))
     else:
-        res = fit(specs, nominal, residual, grid=7, max_nfev=8, tol=1e-6)
+        res = fit(specs, nominal, residual, grid=7, **_budget(8, 1e-6, effort))
     E = gm.fit_matrix_on(ctx.set_cols(held), cycles, None).mean(axis=0)
     full = float(E @ E)               # the base's cost over every column
     # a fit may see fewer columns than `full` (a sensor effect on a sensor-only base: the
@@ -244,7 +257,7 @@ def unit_screen(ctx, base, base_values, member) -> dict:
             "cost_base": full, "evaluations": res.nfev, "wall_s": time.perf_counter() - t0}
 
 
-def unit_joint(ctx, members, start) -> dict:
+def unit_joint(ctx, members, start, effort: int = 1) -> dict:
     """Every parameter of the set refitted together on each fold's fit cycles, from `start`
     ([fold][member] values); the held-out gap map."""
     t0 = time.perf_counter()
@@ -259,8 +272,8 @@ def unit_joint(ctx, members, start) -> dict:
             return gm.fit_matrix(ctx.set_cols(list(zip(cands, unflatten(cands, flat)))), fold,
                                  sensors)
         s0 = flatten(cands, start[fold])
-        res = refine(specs, s0, residual, max_nfev=10 if heavy else 60,
-                     tol=1e-8 if heavy else 1e-10)
+        res = refine(specs, s0, residual, **_budget(10 if heavy else 60,
+                                                    1e-8 if heavy else 1e-10, effort))
         n += res.nfev
         fits.append(_fitres(res, cands))
         cols.append(ctx.set_cols(list(zip(cands, fits[-1]["values"]))))
@@ -272,18 +285,19 @@ def unit_joint(ctx, members, start) -> dict:
 def run_unit(ctx, unit: dict) -> dict:
     """Execute one unit of work on a context (this process or a worker)."""
     op = unit["op"]
+    effort = int(unit.get("effort", 1))
     if op == "single":
-        out = unit_single(ctx, tuple(unit["member"]))
+        out = unit_single(ctx, tuple(unit["member"]), effort=effort)
         out["fits"] = [_fitres(f) for f in out["fits"]]
         return out
     if op == "conditional":
         return unit_conditional(ctx, [tuple(m) for m in unit["base"]], unit["base_values"],
-                                tuple(unit["member"]))
+                                tuple(unit["member"]), effort=effort)
     if op == "screen":
         return unit_screen(ctx, [tuple(m) for m in unit["base"]], unit["base_values"],
-                           tuple(unit["member"]))
+                           tuple(unit["member"]), effort=effort)
     if op == "joint":
-        return unit_joint(ctx, [tuple(m) for m in unit["members"]], unit["start"])
+        return unit_joint(ctx, [tuple(m) for m in unit["members"]], unit["start"], effort=effort)
     raise ValueError(f"unknown unit of work {op!r}")
 
 
