@@ -69,3 +69,24 @@ def test_a_daq_format_gives_the_verdict_of_the_10_khz_csv(records):
     tm = r["timing"]
     assert tm["timing"] == "inferred" and abs(tm["spark_rise_offset_ms"]) < 1.5
     assert r["shrink"] >= 0.7, r["shrink"]
+
+
+def test_the_convergence_check_reports_what_moved(records):
+    """tools.fit_convergence's comparison of a run at two fit efforts: nothing moves between a
+    record and itself; a moved parameter is reported in units of its uncertainty, a changed
+    set or confidence as such."""
+    from hiflpc_ros.tools.fit_convergence import compare
+    r = _by(records, "sensor_dead_volume")
+    assert r["verdict_params"] and r["verdict_params"][0]["uncertainty"]
+    same = compare(r, r)
+    assert same["same_set"] and same["same_confidence"]
+    assert same["shrink_move"] == same["share_move"] == same["param_move_sigma"] == 0.0
+    moved = {**r, "verdict_params": [dict(p) for p in r["verdict_params"]],
+             "members_confident": [not c for c in r["members_confident"]]}
+    k, sig = next((k, s) for k, s in r["verdict_params"][0]["uncertainty"].items() if s)
+    moved["verdict_params"][0]["params"] = {**r["verdict_params"][0]["params"],
+                                            k: r["verdict_params"][0]["params"][k] + 0.5 * sig}
+    d = compare(r, moved)
+    assert d["same_set"] and not d["same_confidence"]
+    assert d["param_move_sigma"] == pytest.approx(0.5)
+    assert not compare(r, {**r, "verdict_set": ["other"]})["same_set"]

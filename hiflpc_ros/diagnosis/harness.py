@@ -438,7 +438,9 @@ def load_form(block, form: dict, d: str, cfg):
     return daq.load_run(*write_form(block, form, d, cfg), cfg)
 
 
-def run_one(spec: dict, cycles: int = 16, workdir: str | None = None) -> dict:
+def run_one(spec: dict, cycles: int = 16, workdir: str | None = None, fit_effort: int = 1) -> dict:
+    """One planned run: simulated, written (CSV or a DAQ form), diagnosed without the truth
+    (`fit_effort`: engine.diagnose's), and scored against it (module docstring)."""
     cfg = load_config()
     t0 = time.perf_counter()
     spec = dict(spec)
@@ -457,7 +459,7 @@ def run_one(spec: dict, cycles: int = 16, workdir: str | None = None) -> dict:
             synth.write_csv(block, path)
             run = load_csv(path)
         t1 = time.perf_counter()
-        res = diagnose(run, cfg, progress=False, keep=True)
+        res = diagnose(run, cfg, progress=False, keep=True, fit_effort=fit_effort)
     t2 = time.perf_counter()
     v = res["verdict"]
     rec = {k: spec.get(k) for k in ("id", "kind", "effect", "sensor", "seed", "pair_type",
@@ -474,6 +476,8 @@ def run_one(spec: dict, cycles: int = 16, workdir: str | None = None) -> dict:
     rec["verdict_set"] = [m["label"] for m in v.get("effects", [])]
     rec["members_confident"] = [bool(m["confident"]) for m in v.get("effects", [])]
     rec["shares"] = [m["share"] for m in v.get("effects", [])]
+    rec["verdict_params"] = [{"params": m["params"], "uncertainty": m["uncertainty"]}
+                             for m in v.get("effects", [])]
     rec["shrink"] = v.get("shrink")
     rec["where"] = [res["where"]["sensor"], res["where"]["phase"]]
     rec["significant_cells"] = [(c["sensor"], c["phase"], c["z"]) for c in res["where"]["significant_cells"]]
@@ -527,7 +531,8 @@ def run_one(spec: dict, cycles: int = 16, workdir: str | None = None) -> dict:
 
 def run_one_task(task: dict) -> dict:
     """The task engine's function (parallel.run_tasks): one planned run."""
-    return run_one({k: v for k, v in task.items() if k != "cycles"}, task.get("cycles", 16))
+    return run_one({k: v for k, v in task.items() if k not in ("cycles", "fit_effort")},
+                   task.get("cycles", 16), fit_effort=task.get("fit_effort", 1))
 
 
 def _correct(rec: dict) -> bool:
@@ -573,7 +578,7 @@ def verdict_label(rec: dict) -> str:
 # --- the study ---------------------------------------------------------------------------------
 
 def study(specs: list[dict], cycles: int = 16, workers: int = 1, progress: bool = True,
-          scheduler: str | None = None) -> list[dict]:
+          scheduler: str | None = None, fit_effort: int = 1) -> list[dict]:
     """Every planned run on the task engine (parallel.run_tasks: `workers` local processes, 0 or
     1 for this process alone, or an existing cluster); the records in plan order, the same
     whatever the number of workers."""
@@ -584,7 +589,7 @@ def study(specs: list[dict], cycles: int = 16, workers: int = 1, progress: bool 
     def note(i, n):
         if progress:
             print(f"[{i}/{n} {time.perf_counter() - t0:6.0f} s]", file=sys.stderr, flush=True)
-    tasks = [dict(s, cycles=cycles) for s in specs]
+    tasks = [dict(s, cycles=cycles, fit_effort=fit_effort) for s in specs]
     if scheduler is None and workers <= 1:
         out = []
         for i, t in enumerate(tasks):
@@ -871,13 +876,14 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".md").write_text(markdown(recs, summary, cmd.strip(), wall))
     out.with_suffix(".json").write_text(json.dumps({"summary": summary, "runs": recs}, indent=1,
-                                                   default=_json_default))
+                                                   default=json_default))
     print(json.dumps(summary, indent=1))
     print(f"wrote {out.with_suffix('.md')} and {out.with_suffix('.json')}")
     return 0
 
 
-def _json_default(o):
+def json_default(o):
+    """numpy scalars and arrays as plain JSON (json.dump(..., default=json_default))."""
     if isinstance(o, (np.floating, np.integer)):
         return o.item()
     if isinstance(o, np.ndarray):
