@@ -90,3 +90,23 @@ def test_the_convergence_check_reports_what_moved(records):
     assert d["same_set"] and not d["same_confidence"]
     assert d["param_move_sigma"] == pytest.approx(0.5)
     assert not compare(r, {**r, "verdict_set": ["other"]})["same_set"]
+
+
+def test_the_daq_agreement_is_counted_by_kind(records):
+    """The summary's DAQ agreement by kind of run counts each form against its own base: the
+    small study's DAQ run agrees; the same run with its base's set changed does not, and only
+    its kind's count moves."""
+    recs = list(records.values())
+    s = harness.summarise(recs)
+    r = _by(records, "sensor_lag", form=True)
+    assert s["daq_runs_by_kind"][r["kind"]] >= 1
+    assert s["daq_same_verdict_by_kind"][r["kind"]] == 1.0
+    changed = [dict(x, verdict_set=["other"]) if x["id"] == r["base"] else x for x in recs]
+    t = harness.summarise(changed)
+    n = t["daq_runs_by_kind"][r["kind"]]
+    assert t["daq_same_verdict_by_kind"][r["kind"]] == pytest.approx((n - 1) / n)
+    assert all(t["daq_same_verdict_by_kind"][k] == s["daq_same_verdict_by_kind"][k]
+               for k in t["daq_runs_by_kind"] if k != r["kind"])
+    assert r["kind"] == "library"
+    assert f"by kind: one effect {n}/{n}" in "\n".join(harness.targets_table(s))
+    assert f"by kind: one effect {n - 1}/{n}" in "\n".join(harness.targets_table(t))

@@ -1,6 +1,7 @@
 """The host-level choices of the nodes: the realtime plant's loop at SCHED_FIFO
-(nodes.common.ThreadScheduling), and the recorder's Fast DDS profile whose readers free what
-they took (nodes.recorder.use_freeing_history, data/fastdds_recorder.xml)."""
+(nodes.common.ThreadScheduling), and each node's Fast DDS profile (nodes.dds_profile,
+data/fastdds{2,3}_{node,recorder}.xml): reliable writers' heartbeat every 0.1 s, the
+recorder's readers freeing what they took."""
 import os
 import subprocess
 import sys
@@ -9,7 +10,7 @@ import threading
 import pytest
 
 from hiflpc_ros.nodes.common import ThreadScheduling
-from hiflpc_ros.nodes import recorder
+from hiflpc_ros.nodes import dds_profile
 
 
 def _in_thread(fn):
@@ -83,39 +84,72 @@ def test_refused_fifo_warns_once_and_says_why(monkeypatch):
     assert s.apply(True) is None and len(calls) == 2        # tried again, warned once
 
 
-# --- the recorder's Fast DDS profile --------------------------------------------------------
+# --- the nodes' Fast DDS profiles ----------------------------------------------------------
 
-def test_freeing_history_is_chosen_unless_the_user_chose():
-    env = {}
-    assert recorder.use_freeing_history(env)
-    xml = env["FASTRTPS_DEFAULT_PROFILES_FILE"]
-    assert env["FASTDDS_DEFAULT_PROFILES_FILE"] == xml and os.path.isfile(xml)
-    assert env["RMW_FASTRTPS_USE_QOS_FROM_XML"] == "1"
-    assert "<historyMemoryPolicy>DYNAMIC</historyMemoryPolicy>" in open(xml).read()
+def test_the_profile_is_chosen_unless_the_user_or_another_middleware_chose(monkeypatch):
+    for major, var in ((2, "FASTRTPS_DEFAULT_PROFILES_FILE"), (3, "FASTDDS_DEFAULT_PROFILES_FILE")):
+        monkeypatch.setattr(dds_profile, "fastdds_major", lambda env=None, m=major: m)
+        for role in dds_profile.ROLES:
+            env = {}
+            xml = dds_profile.use_profile(role, env)
+            assert xml == dds_profile.profile_path(role, major) and xml.is_file()
+            # one variable only: Fast DDS 3 reads both, and the same file named twice is
+            # loaded twice ("Error adding profile")
+            expected = {var: str(xml)}
+            if role == "recorder":
+                expected["RMW_FASTRTPS_USE_QOS_FROM_XML"] = "1"
+            assert env == expected, (major, role, env)
+            text = xml.read_text()
+            element = "heartbeatPeriod" if major == 2 else "heartbeat_period"
+            assert f"<{element}><sec>0</sec><nanosec>100000000</nanosec></{element}>" in text
+            assert ("<historyMemoryPolicy>DYNAMIC</historyMemoryPolicy>" in text) == (role == "recorder")
     for own in ({"FASTRTPS_DEFAULT_PROFILES_FILE": "/lab/profiles.xml"},
                 {"FASTDDS_DEFAULT_PROFILES_FILE": "/lab/profiles.xml"},
                 {"RMW_FASTRTPS_USE_QOS_FROM_XML": "0"},
                 {"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}):
-        env = dict(own)
-        assert not recorder.use_freeing_history(env)
-        assert env == own
+        for role in dds_profile.ROLES:
+            env = dict(own)
+            assert dds_profile.use_profile(role, env) is None
+            assert env == own
+
+
+def test_the_fast_dds_version_comes_from_the_installed_ros():
+    from importlib import metadata
+    installed = {n for n in ("ros-fastdds", "ros-fastrtps")
+                 if _installed(metadata, n)}
+    if installed:                       # the wheels: their package says
+        assert dds_profile.fastdds_major({}) == (3 if "ros-fastdds" in installed else 2)
+    else:                               # a sourced ROS 2: its distribution says
+        assert dds_profile.fastdds_major({"ROS_DISTRO": "jazzy"}) == 2
+        assert dds_profile.fastdds_major({"ROS_DISTRO": "kilted"}) == 3
+        assert dds_profile.fastdds_major({}) is None
+    with pytest.raises(ValueError):
+        dds_profile.profile_path("plant", 2)
+
+
+def _installed(metadata, name):
+    try:
+        metadata.version(name)
+        return True
+    except metadata.PackageNotFoundError:
+        return False
 
 
 _PARSE = """
 import os, sys
-env = {}
-if sys.argv[1] == "shipped":
-    from hiflpc_ros.nodes.recorder import use_freeing_history
-    assert use_freeing_history(env)
+role = sys.argv[1]
+if role in ("node", "recorder"):
+    from hiflpc_ros.nodes.dds_profile import use_profile
+    assert use_profile(role) is not None
 else:
-    env = {"FASTRTPS_DEFAULT_PROFILES_FILE": sys.argv[1],
-           "FASTDDS_DEFAULT_PROFILES_FILE": sys.argv[1], "RMW_FASTRTPS_USE_QOS_FROM_XML": "1"}
-os.environ.update(env)
+    os.environ.update({"FASTRTPS_DEFAULT_PROFILES_FILE": role,
+                       "FASTDDS_DEFAULT_PROFILES_FILE": role})
 import rclpy
 from std_msgs.msg import String
 rclpy.init()
 node = rclpy.create_node("profile_check")
 node.create_subscription(String, "profile_check", lambda m: None, 10)
+node.create_publisher(String, "profile_check", 10)
 node.destroy_node()
 rclpy.shutdown()
 print("created")
@@ -123,21 +157,90 @@ print("created")
 
 
 def _log_of_profile(arg, ros_env):
-    """What Fast DDS says creating a subscription with that profile (Jazzy's Fast DDS logs
-    to stdout when it is not a terminal, Kilted's to stderr)."""
-    r = subprocess.run([sys.executable, "-c", _PARSE, arg], env=ros_env, capture_output=True,
+    """What Fast DDS says creating a subscription and a publisher with that profile (Jazzy's
+    Fast DDS logs to stdout when it is not a terminal, Kilted's to stderr)."""
+    env = {k: v for k, v in ros_env.items() if k not in dds_profile.PROFILE_ENV}
+    r = subprocess.run([sys.executable, "-c", _PARSE, arg], env=env, capture_output=True,
                        text=True, timeout=60)
     assert "created" in r.stdout, r.stderr
     return r.stdout + r.stderr
 
 
-def test_fast_dds_reads_the_shipped_profile(ros_env, tmp_path):
-    """The profile is read by this distribution's Fast DDS and parses: a broken one is
-    reported (so the check can see a file that is read), the shipped one is not."""
+def test_fast_dds_reads_the_shipped_profiles(ros_env, tmp_path):
+    """The profiles are read by this distribution's Fast DDS and parse: a broken one is
+    reported (so the check can see a file that is read), the shipped ones are not."""
     bad = tmp_path / "bad.xml"
     bad.write_text('<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">'
                    '<profiles><data_reader profile_name="x" is_default_profile="true">'
                    "<historyMemoryPolicy>NO_SUCH_POLICY</historyMemoryPolicy>"
                    "</data_reader></profiles></dds>")
     assert "XMLPARSER" in _log_of_profile(str(bad), ros_env)
-    assert "XMLPARSER" not in _log_of_profile("shipped", ros_env)
+    for role in dds_profile.ROLES:
+        log = _log_of_profile(role, ros_env)
+        assert "XMLPARSER" not in log and "Error" not in log, (role, log)
+
+
+# One reliable sample, published by a writer that then stays silent, must reach a reader that
+# joined just before. The first DATA may go out before discovery completes, so the reader gets
+# it from a heartbeat-driven repair; the writer sees it acknowledged after a heartbeat period.
+_SUB = """
+import sys, time
+import rclpy
+from std_msgs.msg import String
+rclpy.init()
+node = rclpy.create_node("ack_reader")
+node.create_subscription(String, "ack_check", lambda m: None, 10)
+print("ready", flush=True)
+end = time.monotonic() + float(sys.argv[1])
+while time.monotonic() < end:
+    rclpy.spin_once(node, timeout_sec=0.05)
+"""
+_PUB = """
+import sys, time
+from hiflpc_ros.nodes.dds_profile import use_profile
+if sys.argv[1] != "none":
+    assert use_profile(sys.argv[1]) is not None
+import rclpy
+from std_msgs.msg import String
+rclpy.init()
+node = rclpy.create_node("ack_writer")
+pub = node.create_publisher(String, "ack_check", 10)
+end = time.monotonic() + 20
+while pub.get_subscription_count() == 0 and time.monotonic() < end:
+    time.sleep(0.001)
+took = []
+for i in range(3):
+    t0 = time.monotonic()
+    pub.publish(String(data="x"))
+    pub.wait_for_all_acked(rclpy.duration.Duration(seconds=10))
+    took.append(time.monotonic() - t0)
+    time.sleep(0.2)
+print("took", max(took), flush=True)
+"""
+
+
+def _ack_time(role, ros_env):
+    env = {k: v for k, v in ros_env.items() if k not in dds_profile.PROFILE_ENV}
+    sub = subprocess.Popen([sys.executable, "-c", _SUB, "40"], env=env, text=True,
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    try:
+        assert sub.stdout.readline().strip() == "ready"
+        r = subprocess.run([sys.executable, "-c", _PUB, role], env=env, capture_output=True,
+                           text=True, timeout=60)
+    finally:
+        sub.kill()
+        sub.wait()
+    line = [x for x in r.stdout.splitlines() if x.startswith("took")]
+    assert line, r.stdout + r.stderr
+    return float(line[0].split()[1])
+
+
+def test_a_paused_writer_has_its_last_sample_acknowledged_within_the_heartbeat(ros_env):
+    """Without the profile, Fast DDS' 3 s heartbeat leaves a sample sent just after discovery
+    unacknowledged for about 2.6 s (measured 1.7-2.6 s); with either shipped profile it is
+    acknowledged in about 0.11 s. The bounds sit between the two."""
+    without = _ack_time("none", ros_env)
+    assert without > 1.0, without
+    for role in dds_profile.ROLES:
+        took = _ack_time(role, ros_env)
+        assert took < 0.5, (role, took, without)

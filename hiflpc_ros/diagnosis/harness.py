@@ -665,6 +665,14 @@ def summarise(recs: list[dict]) -> dict:
                                      for r in forms if r["base"] in by_id]),
         "daq_same_conclusion": frac([verdict_conclusion(r) == verdict_conclusion(by_id[r["base"]])
                                      for r in forms if r["base"] in by_id]),
+        # by kind: an out-of-library run's set is the library's best guess at an effect it does
+        # not hold, so its members can differ between forms where an in-library run's do not
+        "daq_same_verdict_by_kind": {
+            k: frac([verdict_key(r) == verdict_key(by_id[r["base"]]) for r in forms
+                     if r["kind"] == k and r["base"] in by_id])
+            for k in ("library", "pair", "null", "out_of_library")},
+        "daq_runs_by_kind": {k: sum(1 for r in forms if r["kind"] == k)
+                             for k in ("library", "pair", "null", "out_of_library")},
         "diagnose_s_median": float(np.median([r["diagnose_s"] for r in recs])) if recs else None,
         "diagnose_s_max": max(r["diagnose_s"] for r in recs) if recs else None,
     }
@@ -722,6 +730,19 @@ def _pct(x):
     return "-" if x is None else f"{100 * x:.0f} %"
 
 
+def _by_kind(s: dict) -> str:
+    """The DAQ forms' agreement by kind of run, e.g. `one effect 7/7, pair 8/10, ...`."""
+    names = {"library": "one effect", "pair": "two effects", "null": "null",
+             "out_of_library": "out of library"}
+    out = []
+    for k, name in names.items():
+        n = (s.get("daq_runs_by_kind") or {}).get(k, 0)
+        f = (s.get("daq_same_verdict_by_kind") or {}).get(k)
+        if n:
+            out.append(f"{name} {round(f * n)}/{n}")
+    return ", ".join(out) or "-"
+
+
 def targets_table(s: dict) -> list[str]:
     pct = _pct
     return [
@@ -747,7 +768,7 @@ def targets_table(s: dict) -> list[str]:
         f"{pct(s['daq_same_verdict'])} of {s['daq_runs']} runs with the same set named (same "
         f"confidence too: {pct(s['daq_same_confidence'])}); the same conclusions (none / "
         f"unexplained / the confident members, `?` for any unconfident one): "
-        f"{pct(s['daq_same_conclusion'])} |",
+        f"{pct(s['daq_same_conclusion'])}; by kind: {_by_kind(s)} |",
         f"| null runs: `none` in every form | {pct(s['null_none'])} (10 kHz CSV "
         f"{pct(s['null_none_plain'])}, DAQ forms {pct(s['null_none_daq'])}) |",
         f"| out-of-library runs: never a confident wrong set, in every form | "

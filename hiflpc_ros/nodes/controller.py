@@ -36,6 +36,7 @@ from ..lockstep.health import controller_status
 from .common import (LeanSpinner, RefusalLog, StartupError, accept, check_overrides, declare,
                      declare_config, deserialize, describe, final_log, log_refusals, refuse,
                      run_main, topic_qos)
+from .dds_profile import use_profile
 
 CLOSED = ("setpoint_pa", "injection_gain", "injection_scale_min", "injection_scale_max")
 
@@ -223,6 +224,7 @@ def loop(node: ControllerNode, executor) -> int:
 
 
 def main(args=None) -> int:
+    use_profile("node")   # before rclpy.init: writers that heartbeat every 0.1 s
     return run_main("controller", ControllerNode, loop, args=args)
 
 

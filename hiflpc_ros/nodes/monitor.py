@@ -31,6 +31,7 @@ from ..diagnosis.monitor_inputs import (CHAMBER_SENSORS, CommandLevels, Inferred
                                         SensorJoin)
 from ..io import codec
 from .common import (LeanSpinner, StartupError, declare, describe, qos, run_main)
+from .dds_profile import use_profile
 
 
 PRESSURE_INPUTS = ("batches", "per_sensor")
@@ -236,6 +237,7 @@ def loop(node: MonitorNode, executor) -> int:
 
 
 def main(args=None) -> int:
+    use_profile("node")   # before rclpy.init: writers that heartbeat every 0.1 s
     return run_main("monitor", MonitorNode, loop, args=args)
 
 

@@ -50,6 +50,7 @@ from ..lockstep.recorders import RecorderPace
 from .common import (LeanSpinner, RefusalLog, StartupError, accept, check_overrides, declare,
                      declare_config, describe, deserialize, keep_large_buffers, log_refusals,
                      ThreadScheduling, refuse, release_memory, run_main, topic_qos)
+from .dds_profile import use_profile
 
 
 # realtime: the look-ahead the plant takes with an answer (fast mode: max_lookahead_s)
@@ -487,6 +488,7 @@ def loop(node: PlantNode, executor) -> int:
 
 
 def main(args=None) -> int:
+    use_profile("node")   # before rclpy.init: writers that heartbeat every 0.1 s
     keep_large_buffers()
     return run_main("plant", PlantNode, loop, args=args)
 

@@ -23,8 +23,8 @@ a fast plant does not run more than its `recorder_lead_s` beyond it (lockstep.re
 
 Memory: each subscription holds up to `queue_depth` messages the recorder has not taken yet
 (a backlog; behind a fast plant, about its recorder_lead_s); its DDS readers free a sample once
-it is taken (the Fast DDS profile hiflpc_ros/data/fastdds_recorder.xml, used unless the user
-names a Fast DDS profile of their own or another RMW) and the freed heap is given back every
+it is taken (the Fast DDS profile hiflpc_ros/data/fastdds*_recorder.xml, nodes.dds_profile, used
+unless the user names a Fast DDS profile of their own or another RMW) and the freed heap is given back every
 TRIM_PERIOD_S, so the memory a backlog took comes back once it is drained; the summary's chunk
 indexes wait in an unlinked file until the bag is closed (io.bag).
 
@@ -40,12 +40,10 @@ subscribed once they appear on the graph (their type is looked up there).
 from __future__ import annotations
 
 import importlib
-import os
 import signal
 import sys
 import time
 from datetime import datetime
-from pathlib import Path
 
 import rclpy
 from rclpy.node import Node
@@ -57,6 +55,7 @@ from ..io.runs import RunBags
 from ..lockstep.gate import fmt_id, random_tokens
 from .common import (LeanSpinner, StartupError, check_overrides, declare, describe, final_log,
                      qos, release_memory, run_main)
+from .dds_profile import use_profile
 
 DEFAULT_TOPICS = tuple(t.name for t in codec.TOPICS)
 # give the heap's freed pages back this often (the messages of a backlog, taken and written)
@@ -331,28 +330,8 @@ def loop(node: RecorderNode, executor) -> int:
     return 0
 
 
-PROFILE_ENV = ("FASTDDS_DEFAULT_PROFILES_FILE", "FASTRTPS_DEFAULT_PROFILES_FILE",
-               "RMW_FASTRTPS_USE_QOS_FROM_XML")
-
-
-def use_freeing_history(env=os.environ) -> bool:
-    """Fast DDS: the recorder's readers free each sample once taken (data/fastdds_recorder.xml),
-    unless another middleware is chosen or the user names a Fast DDS profile of their own.
-    Before rclpy.init. True if set."""
-    rmw = env.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
-    if rmw != "rmw_fastrtps_cpp" or any(env.get(k) for k in PROFILE_ENV):
-        return False
-    xml = Path(__file__).resolve().parent.parent / "data" / "fastdds_recorder.xml"
-    if not xml.is_file():
-        return False
-    # Fast DDS 2 (Jazzy) reads the first name, Fast DDS 3 (Kilted) the second
-    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = env["FASTDDS_DEFAULT_PROFILES_FILE"] = str(xml)
-    env["RMW_FASTRTPS_USE_QOS_FROM_XML"] = "1"
-    return True
-
-
 def main(args=None) -> int:
-    use_freeing_history()
+    use_profile("recorder")   # before rclpy.init: readers that free what they took
     # Our own SIGINT/SIGTERM handlers: stop spinning, take what has arrived, close the bag.
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
