@@ -237,8 +237,8 @@ def _ack_time(role, ros_env):
 
 def test_a_paused_writer_has_its_last_sample_acknowledged_within_the_heartbeat(ros_env):
     """Without the profile, Fast DDS' 3 s heartbeat leaves a sample sent just after discovery
-    unacknowledged for about 2.6 s (measured 1.7-2.6 s); with either shipped profile it is
-    acknowledged in about 0.11 s. The bounds sit between the two."""
+    unacknowledged for about 2.8 s (measured 2.80-3.01 s on Jazzy and Kilted); with either shipped
+    profile it is acknowledged in 0.106-0.118 s. The bounds sit between the two."""
     without = _ack_time("none", ros_env)
     assert without > 1.0, without
     for role in dds_profile.ROLES:

@@ -333,5 +333,17 @@ def run(per_target: int = 2500) -> dict:
     return out
 
 
+def main(argv=None) -> None:
+    import argparse
+    ap = argparse.ArgumentParser(prog="python -m hiflpc_ros.tools.bench_fuzz",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("per_target", nargs="?", type=int, default=2500,
+                    help="random cases per fuzz target (default 2500)")
+    args = ap.parse_args(argv)
+    if args.per_target < 1:
+        ap.error("per_target must be at least 1")
+    run(args.per_target)
+
+
 if __name__ == "__main__":
-    run(int(sys.argv[1]) if len(sys.argv) > 1 else 2500)
+    main()

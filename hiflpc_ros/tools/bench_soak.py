@@ -19,7 +19,6 @@ figure, not a test).
 """
 from __future__ import annotations
 
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -142,5 +141,17 @@ def run(sim_s: float = SOAK_SIM_S, sample_s: float = 2.0, workdir: Path | None =
     return out
 
 
+def main(argv=None) -> None:
+    import argparse
+    ap = argparse.ArgumentParser(prog="python -m hiflpc_ros.tools.bench_soak",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("sim_s", nargs="?", type=float, default=SOAK_SIM_S,
+                    help=f"simulated seconds (default {SOAK_SIM_S:g})")
+    args = ap.parse_args(argv)
+    if not args.sim_s > 0:
+        ap.error("sim_s must be positive")
+    run(args.sim_s)
+
+
 if __name__ == "__main__":
-    run(float(sys.argv[1]) if len(sys.argv) > 1 else SOAK_SIM_S)
+    main()
