@@ -67,6 +67,8 @@ def test_the_other_distributions_plant_heard_here(other_python, ros_env, tmp_pat
         assert lis.spin_until(lambda: plant.poll() is not None, 120), g.logs()[-4000:]
         lis.spin_for(0.3)
         assert plant.wait(10) == 0, g.logs()[-4000:]
+        # the controller's once-a-second status (a fast plant may end before its first)
+        assert lis.spin_until(lambda: lis.statuses("/controller"), 10), g.logs()[-4000:]
         ctl.stop()
         logs = g.logs()
     lis.close()
