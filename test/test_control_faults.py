@@ -51,6 +51,12 @@ def levels(lis):
     return dict(zip(names, rows[-1]))
 
 
+def in_charge_statuses(lis, controller):
+    """The /controller statuses heard from that controller process saying it is in charge."""
+    return [s for s in lis.statuses("/controller") if s.value("in charge") == "true"
+            and f"controller ready: id {s.value('controller id')}," in controller.log()]
+
+
 def status_of(lis, suffix):
     st = lis.statuses(suffix)
     return st[-1] if st else None
@@ -80,11 +86,9 @@ def test_controller_killed_at_exhaust_opening_and_restarted(cfg, T, ref_peaks, r
         assert lis.spin_until(lambda: plant.poll() is not None, 60), g.logs()[-4000:]
         lis.spin_for(0.3)
         assert plant.wait(10) == 0, g.logs()[-4000:]
-
-        def second_in_charge():    # its once-a-second status (it may have lived < 1 s so far)
-            return [s for s in lis.statuses("/controller") if s.value("in charge") == "true"
-                    and f"controller ready: id {s.value('controller id')}," in second.log()]
-        assert lis.spin_until(second_in_charge, 10), lis.statuses("/controller")
+        # its once-a-second status (it may have lived < 1 s so far)
+        assert lis.spin_until(lambda: in_charge_statuses(lis, second), 10), \
+            lis.statuses("/controller")
         second.stop()
         plant_log, second_log = plant.log(), second.log()
     lis.close()
@@ -98,7 +102,7 @@ def test_controller_killed_at_exhaust_opening_and_restarted(cfg, T, ref_peaks, r
     # the plant reported the stall on /diagnostics, then the new controller in charge
     levels_seen = [s.level for s in lis.statuses("/plant")]
     assert codec.ERROR in levels_seen or codec.WARN in levels_seen
-    assert second_in_charge()[0].value("answered takeover") == "1"
+    assert in_charge_statuses(lis, second)[0].value("answered takeover") == "1"
 
 
 # --- fault 4: two controllers; a rogue commands message ------------------------------------
@@ -134,11 +138,9 @@ def test_second_controller_refused_until_the_first_is_gone(cfg, T, ros_env, tmp_
         assert lis.spin_until(lambda: plant.poll() is not None, 60), g.logs()[-4000:]
         lis.spin_for(0.3)
         assert plant.wait(10) == 0, g.logs()[-4000:]
-
-        def second_in_charge():    # its once-a-second status (it may have lived < 1 s so far)
-            return [s for s in lis.statuses("/controller") if s.value("in charge") == "true"
-                    and f"controller ready: id {s.value('controller id')}," in second.log()]
-        assert lis.spin_until(second_in_charge, 10), lis.statuses("/controller")
+        # its once-a-second status (it may have lived < 1 s so far)
+        assert lis.spin_until(lambda: in_charge_statuses(lis, second), 10), \
+            lis.statuses("/controller")
         second.stop()
         plant_log, b_log = plant.log(), second.log()
     lis.close()

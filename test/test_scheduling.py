@@ -101,7 +101,9 @@ def test_the_profile_is_chosen_unless_the_user_or_another_middleware_chose(monke
             assert env == expected, (major, role, env)
             text = xml.read_text()
             element = "heartbeatPeriod" if major == 2 else "heartbeat_period"
-            assert f"<{element}><sec>0</sec><nanosec>100000000</nanosec></{element}>" in text
+            ns = round(dds_profile.HEARTBEAT_PERIOD_S * 1e9)     # the files say 0.1 s
+            assert ns == 100_000_000
+            assert f"<{element}><sec>0</sec><nanosec>{ns}</nanosec></{element}>" in text
             assert ("<historyMemoryPolicy>DYNAMIC</historyMemoryPolicy>" in text) == (role == "recorder")
     for own in ({"FASTRTPS_DEFAULT_PROFILES_FILE": "/lab/profiles.xml"},
                 {"FASTDDS_DEFAULT_PROFILES_FILE": "/lab/profiles.xml"},

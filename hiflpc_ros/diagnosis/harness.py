@@ -126,6 +126,9 @@ DAQ_FORMS = (
      "sensors": ("combustion", "compression", "reservoir")},
 )
 
+# the kinds of planned run, in the plan's order, with the name a report gives each
+KINDS = {"library": "one effect", "pair": "two effects", "null": "null",
+         "out_of_library": "out of library"}
 PAIR_TYPES = ("plant x plant", "plant x sensor", "sensor x sensor")
 SEED_PAIR = (("residual_piston_motion", None), ("sensor_dead_volume", "compression"))
 
@@ -188,9 +191,8 @@ def plan(runs_per_effect: int, null_runs: int, ool_runs: int, seed: int = 0,
         r["seed"] = seed * 100003 + j + 1
         r["id"] = j
         r["form"] = None
-    bases = {k: [r for r in out if r["kind"] == k] for k in ("library", "pair", "null",
-                                                              "out_of_library")}
-    order = ("library", "pair", "null", "out_of_library")
+    order = tuple(KINDS)
+    bases = {k: [r for r in out if r["kind"] == k] for k in order}
     picks = {k: list(rng.permutation(len(bases[k]))) for k in order}
     n0 = len(out)
     for i in range(daq_forms):
@@ -670,9 +672,8 @@ def summarise(recs: list[dict]) -> dict:
         "daq_same_verdict_by_kind": {
             k: frac([verdict_key(r) == verdict_key(by_id[r["base"]]) for r in forms
                      if r["kind"] == k and r["base"] in by_id])
-            for k in ("library", "pair", "null", "out_of_library")},
-        "daq_runs_by_kind": {k: sum(1 for r in forms if r["kind"] == k)
-                             for k in ("library", "pair", "null", "out_of_library")},
+            for k in KINDS},
+        "daq_runs_by_kind": {k: sum(1 for r in forms if r["kind"] == k) for k in KINDS},
         "diagnose_s_median": float(np.median([r["diagnose_s"] for r in recs])) if recs else None,
         "diagnose_s_max": max(r["diagnose_s"] for r in recs) if recs else None,
     }
@@ -732,10 +733,8 @@ def _pct(x):
 
 def _by_kind(s: dict) -> str:
     """The DAQ forms' agreement by kind of run, e.g. `one effect 7/7, pair 8/10, ...`."""
-    names = {"library": "one effect", "pair": "two effects", "null": "null",
-             "out_of_library": "out of library"}
     out = []
-    for k, name in names.items():
+    for k, name in KINDS.items():
         n = (s.get("daq_runs_by_kind") or {}).get(k, 0)
         f = (s.get("daq_same_verdict_by_kind") or {}).get(k)
         if n:
