@@ -2,7 +2,7 @@
 `none` for null data, names nothing confidently for an effect outside its library, shows the
 seed's two gaps (ch. 6.5) with the right attribution, names both of the seed's pair together,
 and gives a run written through a DAQ's format (5 kHz, psi gauge, no command channels, picked
-up mid-operation) the verdict of its 10 kHz Pa CSV."""
+up mid-operation) the verdict of its 10 kHz Pa CSV, and of that CSV cut where it starts."""
 import pytest
 
 from hiflpc_ros.diagnosis import harness
@@ -110,3 +110,37 @@ def test_the_daq_agreement_is_counted_by_kind(records):
     assert r["kind"] == "library"
     assert f"by kind: one effect {n}/{n}" in "\n".join(harness.targets_table(s))
     assert f"by kind: one effect {n - 1}/{n}" in "\n".join(harness.targets_table(t))
+
+
+def test_a_mid_operation_form_is_also_held_against_the_csv_of_its_own_cycles(records):
+    """A form that starts mid-operation has a same-cycles control: the 10 kHz Pa CSV with its
+    commands, cut where the form starts. It holds the form's cycles (fewer than the whole CSV),
+    the summary holds the form against it (the reader alone) and it against the whole CSV (the
+    cycles left out), and it counts in no other figure."""
+    r = _by(records, "sensor_lag", form=True)
+    ctl = next(x for x in records.values() if x.get("control_for") == r["id"])
+    base = records[r["base"]]
+    assert ctl["base"] == r["base"] and ctl["kind"] == r["kind"] == base["kind"]
+    assert ctl["cycles_used"] == r["cycles_used"]
+    assert len(r["cycles_used"]) < len(base["cycles_used"])
+    assert harness.verdict_key(ctl) == harness.verdict_key(r)
+    recs = list(records.values())
+    s = harness.summarise(recs)
+    assert s["daq_controls"] == 1 and s["daq_runs"] == 1
+    assert s["daq_same_verdict_same_cycles"] == s["daq_control_same_as_csv"] == 1.0
+    # the control is held against the form, the CSV against both
+    odd = [dict(x, verdict_set=["other"]) if x["id"] == ctl["id"] else x for x in recs]
+    t = harness.summarise(odd)
+    assert t["daq_same_verdict_same_cycles"] == t["daq_control_same_as_csv"] == 0.0
+    assert t["daq_same_verdict"] == 1.0
+    odd_base = [dict(x, verdict_set=["other"]) if x["id"] == r["base"] else x for x in recs]
+    u = harness.summarise(odd_base)
+    assert u["daq_same_verdict"] == u["daq_control_same_as_csv"] == 0.0
+    assert u["daq_same_verdict_same_cycles"] == 1.0
+    # no other figure counts it
+    without = harness.summarise([x for x in recs if x["id"] != ctl["id"]])
+    new = {"daq_same_verdict_same_cycles", "daq_controls", "daq_control_same_as_csv"}
+    assert {k: v for k, v in s.items() if k not in new} == \
+        {k: v for k, v in without.items() if k not in new}
+    md = harness.markdown(recs, s, "test", 60.0)
+    assert "1 of them same-cycles controls" in md and "control: 10 kHz Pa" in md

@@ -126,6 +126,29 @@ DAQ_FORMS = (
      "sensors": ("combustion", "compression", "reservoir")},
 )
 
+# A DAQ form that starts mid-operation holds fewer cycles than the CSV it is compared with (the
+# samples before its first cycle start, and that cycle as the warm-up). Its *same-cycles
+# control* is the 10 kHz Pa CSV of the same run with its command channels, cut where the form
+# starts: the form against its control is the reader alone, the control against the CSV the
+# cycles the form does not hold (same_cycles_controls).
+def control_form(form: dict) -> dict:
+    return {"name": f"control: 10 kHz Pa, commands, from {form['start_s']:g} s (the cycles of "
+                    f"'{form['name']}')", "rate_hz": 10000.0, "time_unit": "s", "commands": True,
+            "start_s": form["start_s"]}
+
+
+def same_cycles_controls(runs: list[dict]) -> list[dict]:
+    """`runs` with a same-cycles control (control_form) appended for each run through a DAQ
+    form that starts mid-operation; a control's `control_for` is that run's id. Controls come
+    last, so the other runs keep their ids; summarise keeps them out of every other figure."""
+    out = list(runs)
+    for r in runs:
+        if r.get("form") and "start_s" in r["form"]:
+            out.append({**r, "form": control_form(r["form"]), "control_for": r["id"],
+                        "id": len(out)})
+    return out
+
+
 # the kinds of planned run, in the plan's order, with the name a report gives each
 KINDS = {"library": "one effect", "pair": "two effects", "null": "null",
          "out_of_library": "out of library"}
@@ -203,7 +226,7 @@ def plan(runs_per_effect: int, null_runs: int, ool_runs: int, seed: int = 0,
         form = dict(DAQ_FORMS[i % len(DAQ_FORMS)])
         r = {**base, "form": form, "base": base["id"], "id": n0 + i}
         out.append(r)
-    return out
+    return same_cycles_controls(out)
 
 
 def _lab(m: dict) -> str:
@@ -214,7 +237,8 @@ def small_plan() -> list[dict]:
     """The CI-sized study: one plant effect, one sensor effect, a null run, an out-of-library
     run, the two seed cases (residual piston motion; the compression sensor's recess), the
     seed's pair together, and one run through a DAQ's format (5 kHz, psi, no command channels,
-    mid-operation) beside its 10 kHz Pa CSV."""
+    mid-operation) beside its 10 kHz Pa CSV, and that CSV cut where the form starts (its
+    same-cycles control)."""
     L = "library"
     lag = {"kind": L, "effect": "sensor_lag", "sensor": "combustion", "params": {"tau_s": 1e-3},
            "seed": 9002}
@@ -246,7 +270,7 @@ def small_plan() -> list[dict]:
                           "rate_hz": 5000.0, "units": {"combustion": "psi", "compression": "psi"},
                           "gauge": ["combustion", "compression"], "time_unit": "ms",
                           "commands": False, "start_s": 0.37}})
-    return runs
+    return same_cycles_controls(runs)
 
 
 # --- one run -----------------------------------------------------------------------------------
@@ -465,7 +489,7 @@ def run_one(spec: dict, cycles: int = 16, workdir: str | None = None, fit_effort
     t2 = time.perf_counter()
     v = res["verdict"]
     rec = {k: spec.get(k) for k in ("id", "kind", "effect", "sensor", "seed", "pair_type",
-                                    "seed_case", "base")}
+                                    "seed_case", "base", "control_for")}
     rec["form"] = spec["form"]["name"] if spec.get("form") else None
     rec["params_true"] = params if spec["kind"] != "pair" else \
         [{"effect": _lab(m), "params": m["params"], "alone_z": m.get("alone_z"),
@@ -487,6 +511,8 @@ def run_one(spec: dict, cycles: int = 16, workdir: str | None = None, fit_effort
     rec["diagnose_s"] = t2 - t1
     rec["generate_s"] = t1 - t0
     rec["timing"] = res["data"].get("timing")
+    rec["cycles_used"] = sorted(c for f in res["cycles"]["folds"][:1]
+                                for c in f["fit"] + f["held_out"])
     rec["top"] = [(c["label"], c["shrink"], c["explained"]) for c in res["candidates"][:3]]
     rec["candidates"] = [{k: c.get(k) for k in ("label", "effect", "sensor", "shrink", "explained",
                                                  "gap_after", "misfit", "misfit_significant")}
@@ -605,6 +631,8 @@ def study(specs: list[dict], cycles: int = 16, workers: int = 1, progress: bool 
 
 
 def summarise(recs: list[dict]) -> dict:
+    controls = [r for r in recs if r.get("control_for") is not None]
+    recs = [r for r in recs if r.get("control_for") is None]
     plain = [r for r in recs if not r["form"]]
     lib = [r for r in plain if r["kind"] == "library"]
     pairs = [r for r in plain if r["kind"] == "pair" and r.get("pair_type") != "seed pair"]
@@ -628,6 +656,13 @@ def summarise(recs: list[dict]) -> dict:
                 within.append(abs(r["params_fit"][k] - vt) <= 2 * sg)
     frac = lambda xs: (sum(xs) / len(xs)) if xs else None
     same = [verdict_key(r) == verdict_key(by_id[r["base"]]) for r in forms if r["base"] in by_id]
+    # the same cycles: each form against its same-cycles control if it has one (the reader
+    # alone), else against its CSV; and each control against the CSV (the cycles left out)
+    ctl = {r["control_for"]: r for r in controls}
+    same_cycles = [verdict_key(r) == verdict_key(ctl.get(r["id"], by_id[r["base"]]))
+                   for r in forms if r["base"] in by_id]
+    cut_same = [verdict_key(c) == verdict_key(by_id[c["base"]]) for c in controls
+                if c["base"] in by_id]
     wt = [r for r in recs if r.get("where_true") is not None]
     out = {
         "runs": len(recs),
@@ -674,6 +709,9 @@ def summarise(recs: list[dict]) -> dict:
                      if r["kind"] == k and r["base"] in by_id])
             for k in KINDS},
         "daq_runs_by_kind": {k: sum(1 for r in forms if r["kind"] == k) for k in KINDS},
+        "daq_same_verdict_same_cycles": frac(same_cycles),
+        "daq_controls": len(cut_same),
+        "daq_control_same_as_csv": frac(cut_same),
         "diagnose_s_median": float(np.median([r["diagnose_s"] for r in recs])) if recs else None,
         "diagnose_s_max": max(r["diagnose_s"] for r in recs) if recs else None,
     }
@@ -767,7 +805,11 @@ def targets_table(s: dict) -> list[str]:
         f"{pct(s['daq_same_verdict'])} of {s['daq_runs']} runs with the same set named (same "
         f"confidence too: {pct(s['daq_same_confidence'])}); the same conclusions (none / "
         f"unexplained / the confident members, `?` for any unconfident one): "
-        f"{pct(s['daq_same_conclusion'])}; by kind: {_by_kind(s)} |",
+        f"{pct(s['daq_same_conclusion'])}; by kind: {_by_kind(s)}. On the same cycles (each of "
+        f"the {s.get('daq_controls', 0)} forms that start mid-operation against the 10 kHz Pa "
+        f"CSV cut where it starts, every other form against the whole CSV): "
+        f"{pct(s.get('daq_same_verdict_same_cycles'))}; the cut CSV against the whole CSV (what "
+        f"the cycles a late start loses do alone): {pct(s.get('daq_control_same_as_csv'))} |",
         f"| null runs: `none` in every form | {pct(s['null_none'])} (10 kHz CSV "
         f"{pct(s['null_none_plain'])}, DAQ forms {pct(s['null_none_daq'])}) |",
         f"| out-of-library runs: never a confident wrong set, in every form | "
@@ -777,10 +819,15 @@ def targets_table(s: dict) -> list[str]:
 
 
 def markdown(recs: list[dict], summary: dict, command: str, wall_s: float) -> str:
+    every = recs
+    controls = {r["control_for"]: r for r in recs if r.get("control_for") is not None}
+    recs = [r for r in recs if r.get("control_for") is None]
     rows, cols, m = confusion(recs)
     prow, pcols, pm = pair_confusion(recs)
+    n_ctl = (f", {len(controls)} of them same-cycles controls of the DAQ forms that start "
+             f"mid-operation" if controls else "")
     L = ["# Diagnosis validation: the withheld-effect study", "",
-         f"Produced by `{command}` ({len(recs)} runs of 16 cycles, {wall_s / 60:.1f} min on this "
+         f"Produced by `{command}` ({len(every)} runs of 16 cycles{n_ctl}, {wall_s / 60:.1f} min on this "
          f"2-core machine). Each run: one or two effects switched on at a random magnitude within "
          f"their bounds (pairs: redrawn until each alone, and each beside the other, is significant; "
          f"out-of-library effects: until what the library represents of them leaves a significant "
@@ -805,10 +852,17 @@ def markdown(recs: list[dict], summary: dict, command: str, wall_s: float) -> st
     by_id = {r["id"]: r for r in recs}
     if forms:
         L += ["", "## DAQ formats against the 10 kHz Pa CSV of the same run", "",
-              "| truth | format | verdict (DAQ) | verdict (10 kHz CSV) | same set | same conclusions | timing |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]
+              "`same cycles`: the verdict of the 10 kHz Pa CSV cut where a form that starts "
+              "mid-operation starts (its same-cycles control), `-` for a form that holds every "
+              "cycle of the CSV.", "",
+              "| truth | format | verdict (DAQ) | verdict (10 kHz CSV) | same set | same conclusions | "
+              "same cycles (10 kHz CSV) | same set as it | timing |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for r in forms:
             b = by_id.get(r["base"])
+            c = controls.get(r["id"])
+            cdesc = (f"{verdict_label(c)} | {'yes' if verdict_key(r) == verdict_key(c) else 'no'}"
+                     if c else "- | -")
             tm = r.get("timing") or {}
             tdesc = tm.get("timing", "")
             if tdesc == "inferred":
@@ -817,7 +871,8 @@ def markdown(recs: list[dict], summary: dict, command: str, wall_s: float) -> st
             L.append(f"| {truth_label(r)} | {r['form']} | {verdict_label(r)} | "
                      f"{verdict_label(b) if b else '-'} | "
                      f"{'yes' if b and verdict_key(r) == verdict_key(b) else 'no'} | "
-                     f"{'yes' if b and verdict_conclusion(r) == verdict_conclusion(b) else 'no'} | {tdesc} |")
+                     f"{'yes' if b and verdict_conclusion(r) == verdict_conclusion(b) else 'no'} | "
+                     f"{cdesc} | {tdesc} |")
     seed = [r for r in recs if r["effect"] in ("residual_piston_motion", "sensor_dead_volume")
             or r.get("pair_type") == "seed pair"]
     seed = [r for r in seed if not r["form"]]
@@ -847,7 +902,7 @@ def markdown(recs: list[dict], summary: dict, command: str, wall_s: float) -> st
           "## Every run", "",
           "| # | truth | magnitude | form | verdict | shrink | oracle | where | where (truth) |",
           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for r in recs:
+    for r in every:
         so = "-" if r["shrink_oracle"] is None else f"{r['shrink_oracle']:.2f}"
         w = "/".join(str(x) for x in r["where"]) if r["where"][0] else "-"
         wt = r.get("where_true")
