@@ -15,6 +15,10 @@ effect the library does not contain (OUT_OF_LIBRARY). For every run it records t
   is alike in all four phases of its sensor);
 - shrink_oracle: the held-out shrink of the true effect at its true magnitude (what a perfect
   fit would achieve on the same noisy data).
+Runs through a DAQ's format (DAQ_FORMS) are forms of runs that are also in the study as the
+rig's 10 kHz Pa CSV; a form that starts mid-operation also has a same-cycles control (the CSV
+cut where the form starts: same_cycles_controls), which parts what the reader does from what
+the cycles the form lacks do.
 Writes docs/diagnosis_validation.md and .json: the confusion matrix, the targets, the shrink
 estimates.
 """
