@@ -133,8 +133,9 @@ DAQ_FORMS = (
 # A DAQ form that starts mid-operation holds fewer cycles than the CSV it is compared with (the
 # samples before its first cycle start, and that cycle as the warm-up). Its *same-cycles
 # control* is the 10 kHz Pa CSV of the same run with its command channels, cut where the form
-# starts: the form against its control is the reader alone, the control against the CSV the
-# cycles the form does not hold (same_cycles_controls).
+# starts: the form against its control is what the reader and the form's rate, units and
+# channels do, the control against the CSV what the cycles the form does not hold do
+# (same_cycles_controls).
 def control_form(form: dict) -> dict:
     return {"name": f"control: 10 kHz Pa, commands, from {form['start_s']:g} s (the cycles of "
                     f"'{form['name']}')", "rate_hz": 10000.0, "time_unit": "s", "commands": True,
@@ -660,8 +661,8 @@ def summarise(recs: list[dict]) -> dict:
                 within.append(abs(r["params_fit"][k] - vt) <= 2 * sg)
     frac = lambda xs: (sum(xs) / len(xs)) if xs else None
     same = [verdict_key(r) == verdict_key(by_id[r["base"]]) for r in forms if r["base"] in by_id]
-    # the same cycles: each form against its same-cycles control if it has one (the reader
-    # alone), else against its CSV; and each control against the CSV (the cycles left out)
+    # the same cycles: each form against its same-cycles control if it has one, else against
+    # its CSV; and each control against the CSV (what the cycles left out do alone)
     ctl = {r["control_for"]: r for r in controls}
     same_cycles = [verdict_key(r) == verdict_key(ctl.get(r["id"], by_id[r["base"]]))
                    for r in forms if r["base"] in by_id]
