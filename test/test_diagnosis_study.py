@@ -115,8 +115,9 @@ def test_the_daq_agreement_is_counted_by_kind(records):
 def test_a_mid_operation_form_is_also_held_against_the_csv_of_its_own_cycles(records):
     """A form that starts mid-operation has a same-cycles control: the 10 kHz Pa CSV with its
     commands, cut where the form starts. It holds the form's cycles (fewer than the whole CSV),
-    the summary holds the form against it (the reader alone) and it against the whole CSV (the
-    cycles left out), and it counts in no other figure."""
+    the summary holds the form against it (what the reader and the form's rate, units and
+    channels do) and it against the whole CSV (the cycles left out), and it counts in no other
+    figure."""
     r = _by(records, "sensor_lag", form=True)
     ctl = next(x for x in records.values() if x.get("control_for") == r["id"])
     base = records[r["base"]]

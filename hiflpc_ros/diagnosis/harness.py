@@ -154,6 +154,13 @@ def same_cycles_controls(runs: list[dict]) -> list[dict]:
     return out
 
 
+def split_controls(recs: list[dict]) -> tuple[list[dict], dict]:
+    """The study's records without the same-cycles controls, and the controls by the id of the
+    form they control."""
+    return ([r for r in recs if r.get("control_for") is None],
+            {r["control_for"]: r for r in recs if r.get("control_for") is not None})
+
+
 # the kinds of planned run, in the plan's order, with the name a report gives each
 KINDS = {"library": "one effect", "pair": "two effects", "null": "null",
          "out_of_library": "out of library"}
@@ -516,8 +523,8 @@ def run_one(spec: dict, cycles: int = 16, workdir: str | None = None, fit_effort
     rec["diagnose_s"] = t2 - t1
     rec["generate_s"] = t1 - t0
     rec["timing"] = res["data"].get("timing")
-    rec["cycles_used"] = sorted(c for f in res["cycles"]["folds"][:1]
-                                for c in f["fit"] + f["held_out"])
+    fold = res["cycles"]["folds"][0]
+    rec["cycles_used"] = sorted(fold["fit"] + fold["held_out"])
     rec["top"] = [(c["label"], c["shrink"], c["explained"]) for c in res["candidates"][:3]]
     rec["candidates"] = [{k: c.get(k) for k in ("label", "effect", "sensor", "shrink", "explained",
                                                  "gap_after", "misfit", "misfit_significant")}
@@ -636,8 +643,7 @@ def study(specs: list[dict], cycles: int = 16, workers: int = 1, progress: bool 
 
 
 def summarise(recs: list[dict]) -> dict:
-    controls = [r for r in recs if r.get("control_for") is not None]
-    recs = [r for r in recs if r.get("control_for") is None]
+    recs, ctl = split_controls(recs)
     plain = [r for r in recs if not r["form"]]
     lib = [r for r in plain if r["kind"] == "library"]
     pairs = [r for r in plain if r["kind"] == "pair" and r.get("pair_type") != "seed pair"]
@@ -663,10 +669,9 @@ def summarise(recs: list[dict]) -> dict:
     same = [verdict_key(r) == verdict_key(by_id[r["base"]]) for r in forms if r["base"] in by_id]
     # the same cycles: each form against its same-cycles control if it has one, else against
     # its CSV; and each control against the CSV (what the cycles left out do alone)
-    ctl = {r["control_for"]: r for r in controls}
     same_cycles = [verdict_key(r) == verdict_key(ctl.get(r["id"], by_id[r["base"]]))
                    for r in forms if r["base"] in by_id]
-    cut_same = [verdict_key(c) == verdict_key(by_id[c["base"]]) for c in controls
+    cut_same = [verdict_key(c) == verdict_key(by_id[c["base"]]) for c in ctl.values()
                 if c["base"] in by_id]
     wt = [r for r in recs if r.get("where_true") is not None]
     out = {
@@ -825,8 +830,7 @@ def targets_table(s: dict) -> list[str]:
 
 def markdown(recs: list[dict], summary: dict, command: str, wall_s: float) -> str:
     every = recs
-    controls = {r["control_for"]: r for r in recs if r.get("control_for") is not None}
-    recs = [r for r in recs if r.get("control_for") is None]
+    recs, controls = split_controls(every)
     rows, cols, m = confusion(recs)
     prow, pcols, pm = pair_confusion(recs)
     n_ctl = (f", {len(controls)} of them same-cycles controls of the DAQ forms that start "
