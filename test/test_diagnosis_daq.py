@@ -133,6 +133,94 @@ def test_a_run_picked_up_mid_operation_starts_at_its_first_cycle(clean, tmp_path
     assert run2.t_s[0] == pytest.approx(0.5, abs=2e-4)
 
 
+@pytest.fixture(scope="module")
+def nominal8():
+    """8 noise-free nominal cycles from rest, no cycle-to-cycle spread."""
+    return synth.as_run(synth.simulate_run(8, (), CFG, seed=1, noise={}, c2c=0.0))
+
+
+def _cut(run, k):
+    return RunData(run.source, run.t_s[k:], run.measured[k:], run.commands[k:],
+                   run.has_buf_valve, run.has_draw)
+
+
+def _rms(run, block, n, sensor):
+    i = SENSOR_INDEX[sensor]
+    return float(np.sqrt(np.mean((run.measured[:n, i] - block.measured[:n, i]) ** 2)))
+
+
+def test_a_run_picked_up_mid_operation_is_replayed_after_a_model_cycle(nominal8):
+    """A running rig's chambers hold the last cycle's products and its reservoir warm air. The
+    model replayed from rest at a cycle start misses that cycle by 21 kPa RMS in the combustion
+    chamber (2 noise widths; measured on this run cut at its third cycle); after one model
+    cycle of the first cycle's commands, the tanks then set back to their recorded pressures,
+    by 2 kPa, and the next cycle by 0.1 kPa against 2.6 kPa. replay_for takes that start, and
+    the diagnosis then compares the first recorded cycle too (no recorded warm-up)."""
+    from hiflpc_ros.diagnosis.replay import Replay, replay_for
+    per = 2500
+    cut = daq.start_at_first_cycle(_cut(nominal8, 2 * per - 300), CFG)
+    assert cut.meta["trimmed"]["samples"] == 300 and cut.n == 6 * per
+    rest, pre = Replay(cut, CFG).simulate(), Replay(cut, CFG, preroll=True).simulate()
+    assert pre.k0 == 0 and pre.n == cut.n
+    for s, most in (("combustion", 4e3), ("compression", 3e3)):
+        assert _rms(cut, pre, per, s) < most < 0.3 * _rms(cut, rest, per, s), s
+    nxt = slice(per, 2 * per)
+    i = SENSOR_INDEX["combustion"]
+    assert np.sqrt(np.mean((cut.measured[nxt, i] - pre.measured[nxt, i]) ** 2)) < 500.0
+    rp, _ = replay_for(cut, CFG)           # the commands ran before the cut: pre-rolled
+    assert rp.preroll and rp.start_misfit is None and "pre-roll" in rp.describe()["start"]
+    ctx = engine.prepare(cut, CFG)
+    assert ctx.replay.preroll and ctx.gm.folds[0][0][0] == 0       # the first cycle is compared
+    # the same samples, nothing commanded before the cut (as inferred commands have it): the
+    # first cycle decides, and the pre-roll's misses by less than a tenth of the rest start's
+    cmds = nominal8.commands[2 * per - 300:].copy()
+    cmds[:300] = 0.0
+    blind = daq.start_at_first_cycle(RunData(cut.source, nominal8.t_s[2 * per - 300:],
+                                             nominal8.measured[2 * per - 300:], cmds,
+                                             cut.has_buf_valve, cut.has_draw), CFG)
+    assert blind.meta["trimmed"]["why"] != cut.meta["trimmed"]["why"]
+    rp, _ = replay_for(blind, CFG)
+    assert rp.preroll and rp.start_misfit["pre_roll"] < 0.1 * rp.start_misfit["from_rest"]
+
+
+def test_a_run_from_rest_with_quiet_samples_first_keeps_its_warm_up(nominal8):
+    """Quiet samples before the first injector opening look the same in the commands as a run
+    picked up mid-operation (with inferred commands they are the same): the first cycle
+    decides, and a rig that was at rest is replayed from rest, its first cycle the warm-up."""
+    from hiflpc_ros.diagnosis.replay import replay_for
+    q = 400
+    lead = np.repeat(nominal8.measured[:1], q, axis=0)
+    quiet = RunData(nominal8.source, np.arange(q + nominal8.n) * 1e-4,
+                    np.vstack([lead, nominal8.measured]),
+                    np.vstack([np.zeros((q, nominal8.commands.shape[1])), nominal8.commands]),
+                    nominal8.has_buf_valve, nominal8.has_draw)
+    cut = daq.start_at_first_cycle(quiet, CFG)
+    assert cut.meta["trimmed"]["samples"] == q
+    rp, _ = replay_for(cut, CFG)
+    assert not rp.preroll and rp.start_misfit["from_rest"] < 0.01 * rp.start_misfit["pre_roll"]
+    ctx = engine.prepare(cut, CFG)
+    assert ctx.gm.folds[0][0][0] == 1                                  # cycle 0: the warm-up
+    # an untrimmed run is not asked: it starts from rest, as before
+    assert replay_for(nominal8, CFG)[0].start_misfit is None
+
+
+def test_set_tanks_keeps_the_reservoir_temperature_and_refuses_nonsense():
+    from hiflpc_ros.core.channels import S
+    from hiflpc_ros.core.model import Simulator, buffer_mass
+    sim = Simulator(CFG)
+    sim.advance(2500)
+    y = sim.y
+    t_before = y[S["p_res_pa"]] / y[S["m_res_kg"]]
+    sim.set_tanks(5.0e5, 2.2e5)
+    assert y[S["p_res_pa"]] == 5.0e5 and y[S["p_res_pa"]] / y[S["m_res_kg"]] == pytest.approx(t_before)
+    assert y[S["m_buf_kg"]] == pytest.approx(buffer_mass(CFG, 2.2e5))
+    assert buffer_mass(CFG, CFG["initial.p_buf_pa"]) == pytest.approx(
+        Simulator(CFG).y[S["m_buf_kg"]])
+    for bad in ((0.0, 2e5), (5e5, float("nan")), (-1.0, 2e5)):
+        with pytest.raises(ValueError, match="tank pressures"):
+            sim.set_tanks(*bad)
+
+
 def test_a_run_that_starts_its_cycle_at_sample_0_is_kept_whatever_its_first_reading(clean):
     """Sample 0 starts a cycle when the injectors on there close as the schedule has them close,
     however noisy the first combustion reading (it was a 20 kPa test on that one sample: crossed

@@ -97,6 +97,11 @@ def pack_params(cfg: Config) -> np.ndarray:
     return p
 
 
+def buffer_mass(cfg: Config, p_buf_pa: float) -> float:
+    """Propane in the buffer tank at pressure p_buf_pa (isothermal at ambient: P = m R T / V)."""
+    return p_buf_pa * cfg["buffer.v_m3"] / (cfg["gas.r_propane_j_kg_k"] * cfg["gas.t_amb_k"])
+
+
 def initial_state(cfg: Config, p: np.ndarray, p_res0: float | None = None) -> np.ndarray:
     """At rest before the first cycle: chambers at atmosphere, piston on its stop, valves shut."""
     y = np.zeros(N_STATES)
@@ -112,8 +117,7 @@ def initial_state(cfg: Config, p: np.ndarray, p_res0: float | None = None) -> np
     y[S["m_comp_kg"]] = p_atm * vp / (r_air * t)
     y[S["p_res_pa"]] = pres
     y[S["m_res_kg"]] = pres * cfg["chambers.v_res_m3"] / (r_air * t)
-    y[S["m_buf_kg"]] = cfg["initial.p_buf_pa"] * cfg["buffer.v_m3"] / (
-        cfg["gas.r_propane_j_kg_k"] * t)
+    y[S["m_buf_kg"]] = buffer_mass(cfg, cfg["initial.p_buf_pa"])
     y[S["v_comb_m3"]] = vc
     return y
 
@@ -317,6 +321,21 @@ class Simulator:
     def state(self) -> dict[str, float]:
         """The full state at the end of the integrated span, by name (channels.STATES)."""
         return dict(zip(STATE_NAMES, self.y.tolist()))
+
+    def set_tanks(self, p_res_pa: float, p_buf_pa: float) -> None:
+        """Put the reservoir and the propane buffer at these pressures, everything else as it
+        is: the reservoir's air mass scaled with its pressure (its gas temperature kept), the
+        buffer's propane mass at the new pressure (an isothermal tank, as in initial_state).
+        For a replay that runs one model cycle before a run picked up mid-operation (the
+        diagnosis' pre-roll) and then starts the run at its recorded tank pressures. The
+        accumulators are not touched, so the mass books do not close across the call."""
+        p_res, p_buf = float(p_res_pa), float(p_buf_pa)
+        if not (math.isfinite(p_res) and p_res > 0 and math.isfinite(p_buf) and p_buf > 0):
+            raise ValueError(f"tank pressures must be positive and finite: {p_res}, {p_buf}")
+        y = self.y
+        y[S["m_res_kg"]] *= p_res / y[S["p_res_pa"]]
+        y[S["p_res_pa"]] = p_res
+        y[S["m_buf_kg"]] = buffer_mass(self.cfg, p_buf)
 
     def energy(self) -> float:
         """Stored energy [J]: gas in the three volumes, piston KE, diaphragms.

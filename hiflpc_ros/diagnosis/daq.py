@@ -42,8 +42,12 @@ Decisions (docs/diagnosis.md, "Any DAQ's format"):
   the cycles are found in the combustion pressure (infer_cycle_starts). Missing channels of a
   partial set are filled in from the recorded ones and the configured timing.
 - Mid-operation: the run is cut at its first cycle start (the first injector opening after an
-  off sample, or the first inferred start); the replay starts there from rest with the tanks at
-  their recorded pressures, and that first cycle is the warm-up used only to settle the state.
+  off sample, or the first inferred start). The samples before it serve only to find that start.
+  The replay then runs one model cycle of the first cycle's commands from rest and sets the tanks
+  back to their recorded pressures (the pre-roll, replay.py), so that the chambers and the
+  reservoir hold what a running cycle leaves; the first recorded cycle is compared like the
+  rest. A cut run is also replayed from rest (quiet samples before a run from rest look the
+  same in inferred commands), and keeps the start whose first cycle misses the record less.
 - No buffer sensor: its reading is taken as the model's own (the nominal model driven by the
   commands with the controller's regulator), from `initial.p_buf_pa`.
 """
@@ -58,7 +62,7 @@ import numpy as np
 
 from ..core.channels import C, N_COMMANDS, SAMPLE_DT_S, SAMPLE_RATE_HZ, SENSOR_INDEX, SENSOR_NAMES
 from ..core.config import Config, load_config
-from .data import DataError, RunData
+from .data import MID_OPERATION, DataError, RunData
 
 PRESSURE_UNITS = {"pa": 1.0, "kpa": 1e3, "mpa": 1e6, "bar": 1e5, "mbar": 1e2, "hpa": 1e2,
                   "psi": 6894.757293168361, "psia": 6894.757293168361, "psig": 6894.757293168361}
@@ -1039,8 +1043,7 @@ def start_at_first_cycle(run: RunData, cfg: Config | None = None) -> RunData:
     k = int(up[0])
     meta = dict(run.meta)
     meta["trimmed"] = {"samples": k, "seconds": k * SAMPLE_DT_S,
-                       "why": ("the run starts mid-operation" if (busy or inj[0] or
-                                                                   run.commands[:k].any())
+                       "why": (MID_OPERATION if (busy or inj[0] or run.commands[:k].any())
                                else "the samples before the first cycle start (a run picked "
                                     "up mid-operation, or quiet samples first)")}
     return RunData(run.source, run.t_s[k:], np.ascontiguousarray(run.measured[k:]),

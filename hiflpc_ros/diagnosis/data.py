@@ -29,6 +29,9 @@ class SpacingError(DataError):
 SENSOR_COLUMNS = tuple(CSV_COLUMNS[1:5])    # p_comb_pa, p_comp_pa, p_res_pa, p_buf_pa
 COMMAND_COLUMNS = tuple(CSV_COLUMNS[5:])    # spark, air_inj, fuel_inj, exhaust
 OPTIONAL_COLUMNS = ("buf_valve", "draw_kg_s")
+# meta['trimmed']['why'] of a run cut at its first cycle start whose recorded commands ran
+# before the cut (daq.start_at_first_cycle; replay.replay_for pre-rolls such a run)
+MID_OPERATION = "the run starts mid-operation"
 
 
 @dataclass

@@ -56,7 +56,9 @@ def emitted(result: dict, cfg: Config, data_name: str) -> tuple[dict, list[str]]
             out[k] = (val, "from the configuration the diagnosis ran with")
     cyc = result.get("cycles", {})
     n_used = len({c for f in cyc.get("folds", []) for c in f["fit"]})
-    where = (f"{data_name} ({n_used} cycles after the warm-up, fitted on each of "
+    after = ("after the warm-up" if cyc.get("warm_up", [0]) else
+             "from the first, after a model pre-roll cycle")
+    where = (f"{data_name} ({n_used} cycles {after}, fitted on each of "
              f"{len(cyc.get('folds', []))} folds, values the fold mean)")
     for m in v.get("effects", []):
         eff = fx.get_effect(m["effect"])

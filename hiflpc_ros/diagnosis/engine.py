@@ -31,7 +31,7 @@ from . import selection, sets
 from .data import DataError, RunData, describe
 from .gap import GAP_SENSORS, GapModel, compare_figures, cycle_figures
 from .phases import PHASES, labels as phase_labels, segment
-from .replay import Replay
+from .replay import Replay, replay_for
 
 # --- the decision rule's thresholds (docs/diagnosis.md) ---------------------------------------------------
 SIGNIFICANT_Z = 2.5        # a cell's gap is significant if > SIGNIFICANT_Z x its noise floor
@@ -207,14 +207,15 @@ MIN_CYCLES = 4
 
 def prepare(run: RunData, cfg: Config | None = None) -> Context:
     cfg = cfg if cfg is not None else load_config()
-    replay = Replay(run, cfg)
-    nominal = replay.simulate()
+    replay, nominal = replay_for(run, cfg)
     cycles = segment(run.commands, nominal.true[:, O["x_check_m"]])
     lab = phase_labels(cycles, run.n)
-    usable = [c.index for c in cycles[1:] if c.complete]
+    # the first cycle is the warm-up, unless the model ran its own (the pre-roll: replay.py)
+    first = 0 if replay.preroll else 1
+    usable = [c.index for c in cycles[first:] if c.complete]
     if len(usable) < MIN_CYCLES - 1:
-        raise DataError(f"{run.source}: {len(cycles)} cycle(s) found, {len(usable)} complete after "
-                        f"the first (warm-up) cycle; the diagnosis needs at least {MIN_CYCLES} "
+        raise DataError(f"{run.source}: {len(cycles)} cycle(s) found, {len(usable)} complete"
+                        f"{' after the first (warm-up) cycle' if first else ''}; the diagnosis needs at least {MIN_CYCLES} "
                         f"cycles (the warm-up, then fit and held-out cycles in two folds; 16 "
                         f"recommended)")
     odd, even = usable[0::2], usable[1::2]
@@ -460,7 +461,8 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
     out = {
         "data": describe(run),
         "replay": ctx.replay.describe(),
-        "cycles": {"total": len(gm.cycles), "warm_up": [gm.cycles[0].index],
+        "cycles": {"total": len(gm.cycles),
+                   "warm_up": [] if ctx.replay.preroll else [gm.cycles[0].index],
                    "folds": [{"fit": f, "held_out": h} for f, h in gm.folds],
                    "samples_per_cycle": gm.length},
         "normalisation": {

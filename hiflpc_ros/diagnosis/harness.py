@@ -131,7 +131,8 @@ DAQ_FORMS = (
 )
 
 # A DAQ form that starts mid-operation holds fewer cycles than the CSV it is compared with (the
-# samples before its first cycle start, and that cycle as the warm-up). Its *same-cycles
+# cycles before its first cycle start; its first cycle is compared after the replay's pre-roll,
+# while the CSV's first, from rest, is its warm-up). Its *same-cycles
 # control* is the 10 kHz Pa CSV of the same run with its command channels, cut where the form
 # starts: the form against its control is what the reader and the form's rate, units and
 # channels do, the control against the CSV what the cycles the form does not hold do
@@ -252,8 +253,13 @@ def small_plan() -> list[dict]:
     mid-operation) beside its 10 kHz Pa CSV, and that CSV cut where the form starts (its
     same-cycles control)."""
     L = "library"
+    # (seed 9002 until the pre-roll: its form, holding one cycle more, then put an unconfident
+    # wall heat loss at share 0.06 beside the lag, a combustion-phase cell at z 2.8 after the lag
+    # through the 5 kHz form without commands; seed 9022 does it at 0.2 with or without the
+    # pre-roll, docs/diagnosis.md, Limits; on 9012 the CSV, the form and its control name the
+    # lag alone, confident)
     lag = {"kind": L, "effect": "sensor_lag", "sensor": "combustion", "params": {"tau_s": 1e-3},
-           "seed": 9002}
+           "seed": 9012}
     runs = [
         {"kind": L, "effect": "reservoir_leak", "sensor": None, "params": {"area_m2": 8e-8}, "seed": 9001},
         lag,

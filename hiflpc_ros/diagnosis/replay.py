@@ -2,7 +2,7 @@
 
 - Commands: every change of spark, air injector, propane injector and exhaust in the record is
   pushed at its sample (the record's first row is sample 0 of the replay; the run is assumed to
-  start from rest, as `hiflpc simulate` and the rig's runs do).
+  start from rest, as `hiflpc simulate` and the rig's runs do, unless pre-rolled: below).
 - Reservoir and buffer: the replay starts them at the record's own initial pressures: the mean
   of the samples before the valve that drains the tank first opens (air injector, propane
   injector), or, when it opens at once (the propane injector at t = 0), the intercept of a
@@ -19,6 +19,14 @@
   `valves.zeta`): after the rule shuts it, propane still flows until it has closed (~16 ms on
   the default config), so a rise during that time is explained.
 - Draw: recorded in a bag; zero otherwise.
+- Pre-roll (`preroll=True`: a run picked up mid-operation, chosen by replay_for): the model
+  first runs one cycle of the run's own first-cycle commands from rest, then its tanks are set
+  back to the recorded initial pressures (Simulator.set_tanks: the reservoir gas keeps the
+  temperature the cycle left it at) and the run's commands follow. A running rig's chambers
+  hold the last cycle's products and its reservoir warm air, which a start from rest does not:
+  measured on a noise-free nominal run cut at a cycle start (docs/diagnosis.md), the first
+  cycle then misses by 1-3 noise widths RMS (combustion, 10 kPa) and 2-5 (compression, 5 kPa)
+  from rest, 0.02-0.27 and 0.03-0.43 after the pre-roll.
 - Sensors: the model's sensor prediction is the noise-free SensorBank output (the configured
   bandwidth, no noise), so noise never enters the model side of a residual.
 """
@@ -31,7 +39,7 @@ from ..core.config import Config
 from ..core.controller import BufferRegulator
 from ..core.model import SampleBlock, Simulator
 from ..core.sensors import static_inverse
-from .data import RunData
+from .data import MID_OPERATION, RunData
 
 _BUF = SENSOR_INDEX["buffer"]
 _RES = SENSOR_INDEX["reservoir"]
@@ -182,9 +190,10 @@ def start_pressure(run: RunData, cfg: Config, sensor: str) -> float:
 class Replay:
     """A recorded run's commands and initial state, ready to drive the model many times."""
 
-    def __init__(self, run: RunData, cfg: Config):
+    def __init__(self, run: RunData, cfg: Config, preroll: bool = False):
         self.run = run
         self.n = run.n
+        self.preroll = bool(preroll)
         # the reservoir's reading at the start (and how many first readings it is the mean of:
         # a reservoir sensor effect's initial_level reads it back) and the tanks' pressures
         self.level_res0, self.res0_samples = start_reading(run, "reservoir")
@@ -235,20 +244,119 @@ class Replay:
                     f"{', '.join(f'{run.t_s[i]:.3f}' for i in odd[:5])} s where the controller's "
                     f"rule keeps the regulating valve shut: the replay's propane supply may differ")
         self.events = sorted(ev, key=lambda e: e[0])
+        self.preroll_samples = first_cycle_samples(run.commands, self.cfg) if self.preroll else 0
+        self.start_misfit: dict | None = None   # replay_for: each start's first-cycle misfit
 
     def simulator(self, overrides: dict | None = None, p_res0: float | None = None) -> Simulator:
+        """The model ready to run the record from its sample 0; with the pre-roll, that sample
+        is the simulator's `preroll_samples` (the pre-roll cycle already integrated)."""
         cfg = self.cfg.with_values(overrides) if overrides else self.cfg
-        sim = Simulator(cfg, seed=0, p_res0=self.p_res0 if p_res0 is None else p_res0)
-        for e in self.events:
-            sim.push(*e)
+        p0 = self.p_res0 if p_res0 is None else p_res0
+        sim = Simulator(cfg, seed=0, p_res0=p0)
+        k0 = self.preroll_samples
+        if k0:
+            for e in self.events:
+                if e[0] < k0:
+                    sim.push(*e)
+            sim.advance(k0)
+            sim.set_tanks(p0, cfg["initial.p_buf_pa"])
+        for k, ch, v in self.events:
+            sim.push(k + k0, ch, v)
         return sim
 
     def simulate(self, overrides: dict | None = None, p_res0: float | None = None) -> SampleBlock:
         """The whole run through the model (with config overrides: a plant effect; with
-        another initial reservoir pressure: a reservoir sensor effect's reading of it)."""
-        return self.simulator(overrides, p_res0).advance(self.n)
+        another initial reservoir pressure: a reservoir sensor effect's reading of it); the
+        block's sample 0 is the record's."""
+        b = self.simulator(overrides, p_res0).advance(self.n)
+        return SampleBlock(0, b.true, b.measured, b.commands) if b.k0 else b
 
     def describe(self) -> dict:
         return {"p_res0_pa": self.p_res0, "p_buf0_pa": self.cfg["initial.p_buf_pa"],
+                "start": (f"a one-cycle model pre-roll ({self.preroll_samples * SAMPLE_DT_S:.4g} s "
+                          f"of the first cycle's commands), then the recorded tank pressures"
+                          if self.preroll else "from rest"),
+                **({"start_misfit": self.start_misfit} if self.start_misfit else {}),
                 "buf_valve": self.buf_valve_source, "events": len(self.events),
                 "warnings": list(self.warnings)}
+
+
+def first_cycle_misfit(run: RunData, block: SampleBlock, n: int) -> float:
+    """How far the model's first cycle (its first n samples) misses the record beyond what the
+    second misses: the residual measured - model of the first cycle less that of the second,
+    aligned on their starts, as a mean square over the square of the recorded swing, summed
+    over the three chamber sensors (each cycle's reservoir residual taken relative to its first
+    5 ms, as the gap map does). An unmodelled effect repeats from cycle to cycle and cancels;
+    what a wrong start leaves is in the first cycle alone (by the second both starts have
+    settled: measured, 0.2-0.3 noise widths from rest, module docstring). A run shorter than
+    two cycles: the first cycle's residual itself."""
+    two = run.n >= 2 * n
+    total = 0.0
+    for s in ("combustion", "compression", "reservoir"):
+        i = SENSOR_INDEX[s]
+        r = run.measured[:, i] - block.measured[:, i]
+        d = r[:n].copy()
+        if s == "reservoir":
+            d -= d[:50].mean()
+        if two:
+            nxt = r[n:2 * n].copy()
+            if s == "reservoir":
+                nxt -= nxt[:50].mean()
+            d -= nxt
+        swing = float(np.ptp(run.measured[:n, i])) or 1.0
+        total += float(np.mean(d * d)) / swing ** 2
+    return total
+
+
+# A cut run whose commands cannot tell whether the rig ran before the cut (see replay_for) is
+# pre-rolled only if that halves its first cycle's misfit (first_cycle_misfit) against a start
+# from rest. The risks are not alike: a run from rest pre-rolled would compare a first cycle
+# replayed from the wrong state, while a running rig started from rest only spends its first
+# cycle as the warm-up, as before the pre-roll. Measured on the 24 forms picked up mid-operation
+# of seeds 3307 and 6373 (without command channels, 16 of them): the pre-roll's misfit is 1/3 to
+# 1/60 of the start from rest's in 14, 2/3 in one (an out-of-library intake restriction, whose
+# misfit is 300 times a null run's either way) and above it in another; on a run from rest with
+# quiet samples first the start from rest's is below 1/100 of the pre-roll's.
+PREROLL_GAIN = 0.5
+
+
+def replay_for(run: RunData, cfg: Config) -> tuple[Replay, SampleBlock]:
+    """The replay of `run` and its nominal model run. A run cut at its first cycle start
+    (daq.start_at_first_cycle put 'trimmed' in its meta):
+    - whose recorded commands ran before the cut ('the run starts mid-operation'): pre-rolled;
+    - otherwise (quiet samples first, or a run picked up mid-operation whose commands were
+      inferred: the two look alike in the commands) replayed both from rest and pre-rolled,
+      pre-rolled only if its first cycle misses the record by less than PREROLL_GAIN of the
+      start from rest's (first_cycle_misfit; both in describe()['start_misfit']).
+    Any other run starts from rest."""
+    rest = Replay(run, cfg)
+    trimmed = run.meta.get("trimmed")
+    if not trimmed:
+        return rest, rest.simulate()
+    pre = Replay(run, cfg, preroll=True)
+    pre_nominal = pre.simulate()
+    if trimmed.get("why") == MID_OPERATION:
+        return pre, pre_nominal
+    nominal = rest.simulate()
+    n = min(pre.preroll_samples, run.n)
+    m = {"from_rest": first_cycle_misfit(run, nominal, n),
+         "pre_roll": first_cycle_misfit(run, pre_nominal, n)}
+    best, block = ((pre, pre_nominal) if m["pre_roll"] < PREROLL_GAIN * m["from_rest"]
+                   else (rest, nominal))
+    best.start_misfit = {k: float(f"{v:.4g}") for k, v in m.items()}
+    return best, block
+
+
+def first_cycle_samples(commands, cfg: Config) -> int:
+    """The length of a run's first cycle, which starts at sample 0: up to the next injector
+    opening after its first spark (the air injector opens after the propane one closes, within
+    the same cycle), or the configured period (controller.freq_hz) if the run holds no second
+    cycle start; rounded to the controller's period grid."""
+    inj = (commands[:, C["air_inj"]] > 0) | (commands[:, C["fuel_inj"]] > 0)
+    up = np.flatnonzero(inj[1:] & ~inj[:-1]) + 1
+    sp = np.flatnonzero(commands[:, C["spark"]] > 0)
+    if sp.size:
+        up = up[up > sp[0]]
+    k = int(up[0]) if up.size else sample_index(1.0 / cfg["controller.freq_hz"])
+    period = max(1, sample_index(cfg["controller.period_s"]))
+    return max(period, int(round(k / period)) * period)   # the tanks are reset between periods
