@@ -46,8 +46,9 @@ Decisions (docs/diagnosis.md, "Any DAQ's format"):
   The replay then runs one model cycle of the first cycle's commands from rest and sets the tanks
   back to their recorded pressures (the pre-roll, replay.py), so that the chambers and the
   reservoir hold what a running cycle leaves; the first recorded cycle is compared like the
-  rest. A cut run is also replayed from rest (quiet samples before a run from rest look the
-  same in inferred commands), and keeps the start whose first cycle misses the record less.
+  rest. That is so when the recorded commands ran before the cut; otherwise (inferred commands,
+  or quiet samples before a run from rest, which look alike) the run is replayed both ways and
+  pre-rolled only if that halves its first cycle's misfit (replay.replay_for).
 - No buffer sensor: its reading is taken as the model's own (the nominal model driven by the
   commands with the controller's regulator), from `initial.p_buf_pa`.
 """

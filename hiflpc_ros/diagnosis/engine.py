@@ -214,10 +214,10 @@ def prepare(run: RunData, cfg: Config | None = None) -> Context:
     first = 0 if replay.preroll else 1
     usable = [c.index for c in cycles[first:] if c.complete]
     if len(usable) < MIN_CYCLES - 1:
+        after = " after the first (warm-up) cycle" if first else ""
         raise DataError(f"{run.source}: {len(cycles)} cycle(s) found, {len(usable)} complete"
-                        f"{' after the first (warm-up) cycle' if first else ''}; the diagnosis needs at least {MIN_CYCLES} "
-                        f"cycles (the warm-up, then fit and held-out cycles in two folds; 16 "
-                        f"recommended)")
+                        f"{after}; the diagnosis needs at least {MIN_CYCLES} cycles (the "
+                        f"warm-up, then fit and held-out cycles in two folds; 16 recommended)")
     odd, even = usable[0::2], usable[1::2]
     gm = GapModel(run.measured, cycles, lab, [(odd, even), (even, odd)])
     cols = np.ascontiguousarray(nominal.measured[:, _GAP_IDX])

@@ -25,8 +25,9 @@
   temperature the cycle left it at) and the run's commands follow. A running rig's chambers
   hold the last cycle's products and its reservoir warm air, which a start from rest does not:
   measured on a noise-free nominal run cut at a cycle start (docs/diagnosis.md), the first
-  cycle then misses by 1-3 noise widths RMS (combustion, 10 kPa) and 2-5 (compression, 5 kPa)
-  from rest, 0.02-0.27 and 0.03-0.43 after the pre-roll.
+  cycle then misses by 0.7-3 noise widths RMS (combustion, 10 kPa) and 0.8-5 (compression,
+  5 kPa) from rest, 0.02-0.27 and 0.03-0.43 after the pre-roll; the next cycle by 0.2-0.3 from
+  rest and 0.00-0.03 after it. Which start a cut run gets: replay_for.
 - Sensors: the model's sensor prediction is the noise-free SensorBank output (the configured
   bandwidth, no noise), so noise never enters the model side of a residual.
 """
@@ -40,6 +41,7 @@ from ..core.controller import BufferRegulator
 from ..core.model import SampleBlock, Simulator
 from ..core.sensors import static_inverse
 from .data import MID_OPERATION, RunData
+from .gap import ANCHOR_SAMPLES, GAP_SENSORS
 
 _BUF = SENSOR_INDEX["buffer"]
 _RES = SENSOR_INDEX["reservoir"]
@@ -288,20 +290,20 @@ def first_cycle_misfit(run: RunData, block: SampleBlock, n: int) -> float:
     over the three chamber sensors (each cycle's reservoir residual taken relative to its first
     5 ms, as the gap map does). An unmodelled effect repeats from cycle to cycle and cancels;
     what a wrong start leaves is in the first cycle alone (by the second both starts have
-    settled: measured, 0.2-0.3 noise widths from rest, module docstring). A run shorter than
+    nearly settled: module docstring). A run shorter than
     two cycles: the first cycle's residual itself."""
     two = run.n >= 2 * n
     total = 0.0
-    for s in ("combustion", "compression", "reservoir"):
+    for s in GAP_SENSORS:
         i = SENSOR_INDEX[s]
         r = run.measured[:, i] - block.measured[:, i]
         d = r[:n].copy()
         if s == "reservoir":
-            d -= d[:50].mean()
+            d -= d[:ANCHOR_SAMPLES].mean()
         if two:
             nxt = r[n:2 * n].copy()
             if s == "reservoir":
-                nxt -= nxt[:50].mean()
+                nxt -= nxt[:ANCHOR_SAMPLES].mean()
             d -= nxt
         swing = float(np.ptp(run.measured[:n, i])) or 1.0
         total += float(np.mean(d * d)) / swing ** 2
