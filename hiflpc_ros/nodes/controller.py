@@ -141,8 +141,14 @@ class ControllerNode(Node):
     def answer(self, req) -> None:
         self.answered = True
         t0 = time.perf_counter()
+        was_in_charge = self.logic.in_charge
         batch, status = self.logic.respond(req, self.lookahead)
         self.counts[status] += 1
+        if self.logic.in_charge != was_in_charge:
+            # a hand-over (or the first request) is on /diagnostics at once, not at the next
+            # 1 Hz status: a controller that takes over shortly before the run ends would
+            # otherwise never say it was in charge
+            self.publish_diagnostics()
         if status in ("jump", "restart"):  # 'guard' is routine: a look-ahead ended
             self.get_logger().warning(
                 f"plant request at t = {req.k_from * SAMPLE_DT_S:.4f} s: {status} "
