@@ -42,6 +42,7 @@ from ..core.model import SampleBlock, Simulator
 from ..core.sensors import static_inverse
 from .data import MID_OPERATION, RunData
 from .gap import ANCHOR_SAMPLES, GAP_SENSORS
+from .phases import cycle_starts
 
 _BUF = SENSOR_INDEX["buffer"]
 _RES = SENSOR_INDEX["reservoir"]
@@ -283,6 +284,12 @@ class Replay:
                 "warnings": list(self.warnings)}
 
 
+def _cycle_residual(r: np.ndarray, a: int, n: int, sensor: str) -> np.ndarray:
+    """r[a:a + n], the reservoir's taken relative to its first 5 ms (gap.ANCHOR_SAMPLES)."""
+    x = r[a:a + n]
+    return x - x[:ANCHOR_SAMPLES].mean() if sensor == "reservoir" else x
+
+
 def first_cycle_misfit(run: RunData, block: SampleBlock, n: int) -> float:
     """How far the model's first cycle (its first n samples) misses the record beyond what the
     second misses: the residual measured - model of the first cycle less that of the second,
@@ -296,15 +303,10 @@ def first_cycle_misfit(run: RunData, block: SampleBlock, n: int) -> float:
     total = 0.0
     for s in GAP_SENSORS:
         i = SENSOR_INDEX[s]
-        r = run.measured[:, i] - block.measured[:, i]
-        d = r[:n].copy()
-        if s == "reservoir":
-            d -= d[:ANCHOR_SAMPLES].mean()
+        r = run.measured[:2 * n, i] - block.measured[:2 * n, i]
+        d = _cycle_residual(r, 0, n, s)
         if two:
-            nxt = r[n:2 * n].copy()
-            if s == "reservoir":
-                nxt -= nxt[:ANCHOR_SAMPLES].mean()
-            d -= nxt
+            d = d - _cycle_residual(r, n, n, s)
         swing = float(np.ptp(run.measured[:n, i])) or 1.0
         total += float(np.mean(d * d)) / swing ** 2
     return total
@@ -331,14 +333,15 @@ def replay_for(run: RunData, cfg: Config) -> tuple[Replay, SampleBlock]:
       pre-rolled only if its first cycle misses the record by less than PREROLL_GAIN of the
       start from rest's (first_cycle_misfit; both in describe()['start_misfit']).
     Any other run starts from rest."""
-    rest = Replay(run, cfg)
     trimmed = run.meta.get("trimmed")
     if not trimmed:
+        rest = Replay(run, cfg)
         return rest, rest.simulate()
     pre = Replay(run, cfg, preroll=True)
     pre_nominal = pre.simulate()
     if trimmed.get("why") == MID_OPERATION:
         return pre, pre_nominal
+    rest = Replay(run, cfg)
     nominal = rest.simulate()
     n = min(pre.preroll_samples, run.n)
     m = {"from_rest": first_cycle_misfit(run, nominal, n),
@@ -350,15 +353,10 @@ def replay_for(run: RunData, cfg: Config) -> tuple[Replay, SampleBlock]:
 
 
 def first_cycle_samples(commands, cfg: Config) -> int:
-    """The length of a run's first cycle, which starts at sample 0: up to the next injector
-    opening after its first spark (the air injector opens after the propane one closes, within
-    the same cycle), or the configured period (controller.freq_hz) if the run holds no second
+    """The length of a run's first cycle, which starts at sample 0: up to the next cycle start
+    (phases.cycle_starts: the first injector opening after a spark), or the configured period (controller.freq_hz) if the run holds no second
     cycle start; rounded to the controller's period grid."""
-    inj = (commands[:, C["air_inj"]] > 0) | (commands[:, C["fuel_inj"]] > 0)
-    up = np.flatnonzero(inj[1:] & ~inj[:-1]) + 1
-    sp = np.flatnonzero(commands[:, C["spark"]] > 0)
-    if sp.size:
-        up = up[up > sp[0]]
-    k = int(up[0]) if up.size else sample_index(1.0 / cfg["controller.freq_hz"])
+    starts = cycle_starts(commands)          # starts[0] is sample 0
+    k = starts[1] if len(starts) > 1 else sample_index(1.0 / cfg["controller.freq_hz"])
     period = max(1, sample_index(cfg["controller.period_s"]))
     return max(period, int(round(k / period)) * period)   # the tanks are reset between periods
