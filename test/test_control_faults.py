@@ -152,6 +152,26 @@ def test_second_controller_refused_until_the_first_is_gone(cfg, T, ros_env, tmp_
     assert len(got) == cycles and not bad, (got, ref_peaks)
 
 
+def test_a_controller_says_at_once_that_it_came_into_charge(cfg, T, ros_env, tmp_path, request):
+    """Its periodic status an hour apart, the controller is still heard on /diagnostics in
+    charge during a two-cycle run: the change of charge goes out at once (a controller that
+    takes over shortly before a run ends would otherwise never say so)."""
+    ns = ns_for(request)
+    lis = Listener("charge_listener", namespace=ns, topics=("pressures", "/diagnostics"))
+    end = 2 * T.period * 1e-4
+    with Graph(tmp_path / "logs", env=ros_env, namespace=ns) as g:
+        ctl = g.start("controller", {"diagnostics_period_s": 3600.0})
+        plant = g.start("plant", {"end_s": end, "wait_for_subscribers": 1})   # realtime
+        assert lis.spin_until(lambda: plant.poll() is not None, 60), g.logs()[-4000:]
+        lis.spin_for(0.5)
+        assert plant.wait(10) == 0, g.logs()[-4000:]
+        heard = in_charge_statuses(lis, ctl)
+        ctl.stop()
+    lis.close()
+    assert lis.n_samples == int(round(end / 1e-4))
+    assert len(heard) == 1, lis.statuses("/controller")        # once, on the first request
+
+
 def test_rogue_commands_do_not_stop_the_compressor(cfg, ros_env, tmp_path, request):
     """A node answers every sample_hold first, with the request's token, an empty message
     claiming to be complete through 100 s; the run is the core run, sample for sample."""

@@ -14,7 +14,7 @@ from hiflpc_ros.core.channels import C, SENSOR_INDEX, SENSOR_NAMES
 from hiflpc_ros.core.config import load_config
 from hiflpc_ros.diagnosis import daq, engine, harness, synth
 from hiflpc_ros.diagnosis import effects as fx
-from hiflpc_ros.diagnosis.data import DataError, RunData
+from hiflpc_ros.diagnosis.data import AT_REST, DataError, RunData
 
 CFG = load_config()
 
@@ -189,12 +189,7 @@ def test_a_run_from_rest_with_quiet_samples_first_keeps_its_warm_up(nominal8):
     decides, and a rig that was at rest is replayed from rest, its first cycle the warm-up."""
     from hiflpc_ros.diagnosis.replay import replay_for
     q = 400
-    lead = np.repeat(nominal8.measured[:1], q, axis=0)
-    quiet = RunData(nominal8.source, np.arange(q + nominal8.n) * 1e-4,
-                    np.vstack([lead, nominal8.measured]),
-                    np.vstack([np.zeros((q, nominal8.commands.shape[1])), nominal8.commands]),
-                    nominal8.has_buf_valve, nominal8.has_draw)
-    cut = daq.start_at_first_cycle(quiet, CFG)
+    cut = daq.start_at_first_cycle(_quiet_first(nominal8, q), CFG)
     assert cut.meta["trimmed"]["samples"] == q
     rp, _ = replay_for(cut, CFG)
     assert not rp.preroll and rp.start_misfit["from_rest"] < 0.01 * rp.start_misfit["pre_roll"]
@@ -202,6 +197,37 @@ def test_a_run_from_rest_with_quiet_samples_first_keeps_its_warm_up(nominal8):
     assert ctx.gm.folds[0][0][0] == 1                                  # cycle 0: the warm-up
     # an untrimmed run is not asked: it starts from rest, as before
     assert replay_for(nominal8, CFG)[0].start_misfit is None
+
+
+def _quiet_first(run, q):
+    """`run` after q samples of its first reading, nothing commanded."""
+    return RunData(run.source, np.arange(q + run.n) * 1e-4,
+                   np.vstack([np.repeat(run.measured[:1], q, axis=0), run.measured]),
+                   np.vstack([np.zeros((q, run.commands.shape[1])), run.commands]),
+                   run.has_buf_valve, run.has_draw)
+
+
+def test_a_run_quiet_for_longer_than_a_cycle_first_is_replayed_from_rest():
+    """A pump valve discharge coefficient of 0.081: from rest, its first cycle differs from its
+    second by more than a running cycle's state does, and the choice by the first cycle's
+    misfit pre-rolls it after 40 ms of quiet samples (1 of 70 runs from rest of a harness
+    plan). Quiet for 1.5 cycles, longer than a rig firing at the configured rate is ever
+    quiet, the rig was at rest: it is replayed from rest without asking."""
+    from hiflpc_ros.diagnosis.replay import replay_for
+    eff = fx.get_effect("pump_valve_discharge")
+    effs = [fx.ActiveEffect(eff, eff.check({"cd": 0.081}, CFG, None), None)]
+    run = synth.as_run(synth.simulate_run(5, effs, CFG, seed=1, noise={}, c2c=0.0))
+    short = daq.start_at_first_cycle(_quiet_first(run, 400), CFG)
+    rp, _ = replay_for(short, CFG)
+    assert rp.preroll and rp.start_misfit["pre_roll"] < 0.5 * rp.start_misfit["from_rest"]
+    per = int(round(CFG["controller.freq_hz"] ** -1 / 1e-4))
+    assert daq.start_at_first_cycle(_quiet_first(run, int(1.2 * per)), CFG).meta["trimmed"][
+        "why"] == short.meta["trimmed"]["why"]
+    idle = daq.start_at_first_cycle(_quiet_first(run, int(1.5 * per)), CFG)
+    assert idle.meta["trimmed"]["why"] == AT_REST
+    rp, _ = replay_for(idle, CFG)
+    assert not rp.preroll and rp.start_misfit is None
+    assert engine.prepare(idle, CFG).gm.folds[0][0][0] == 1            # cycle 0: the warm-up
 
 
 def test_set_tanks_keeps_the_reservoir_temperature_and_refuses_nonsense():

@@ -46,9 +46,11 @@ Decisions (docs/diagnosis.md, "Any DAQ's format"):
   The replay then runs one model cycle of the first cycle's commands from rest and sets the tanks
   back to their recorded pressures (the pre-roll, replay.py), so that the chambers and the
   reservoir hold what a running cycle leaves; the first recorded cycle is compared like the
-  rest. That is so when the recorded commands ran before the cut; otherwise (inferred commands,
-  or quiet samples before a run from rest, which look alike) the run is replayed both ways and
-  pre-rolled only if that halves its first cycle's misfit (replay.replay_for).
+  rest. That is so when the recorded commands ran before the cut; a run whose first cycle
+  starts more than QUIET_CYCLES configured cycles in was at rest and starts from rest; otherwise
+  (inferred commands, or quiet samples before a run from rest, which look alike) the run is
+  replayed both ways and pre-rolled only if that halves its first cycle's misfit
+  (replay.replay_for).
 - No buffer sensor: its reading is taken as the model's own (the nominal model driven by the
   commands with the controller's regulator), from `initial.p_buf_pa`.
 """
@@ -61,9 +63,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.channels import C, N_COMMANDS, SAMPLE_DT_S, SAMPLE_RATE_HZ, SENSOR_INDEX, SENSOR_NAMES
+from ..core.channels import (C, N_COMMANDS, SAMPLE_DT_S, SAMPLE_RATE_HZ, SENSOR_INDEX, SENSOR_NAMES,
+                             sample_index)
 from ..core.config import Config, load_config
-from .data import MID_OPERATION, DataError, RunData
+from .data import AT_REST, MID_OPERATION, DataError, RunData
 
 PRESSURE_UNITS = {"pa": 1.0, "kpa": 1e3, "mpa": 1e6, "bar": 1e5, "mbar": 1e2, "hpa": 1e2,
                   "psi": 6894.757293168361, "psia": 6894.757293168361, "psig": 6894.757293168361}
@@ -1011,6 +1014,17 @@ def _starts_a_cycle(commands: np.ndarray, cfg: Config) -> bool:
     return True
 
 
+# A rig firing at its configured rate starts a cycle within one cycle period of any sample; a
+# run whose first cycle start (recorded, or inferred from the combustion pressure) lies later
+# than QUIET_CYCLES periods in was not firing before it (a DAQ started before the controller, as
+# a lab's test run has it), and is replayed from rest without asking (replay.replay_for). The
+# margin covers an inferred start a few samples late. Why it matters: the choice between the two
+# starts by the first cycle's misfit (replay.PREROLL_GAIN) took 1 of 70 runs from rest of a
+# harness plan (seed 77) for a running rig, a pump valve discharge coefficient of 0.081 whose
+# first cycle from rest differs from its second by more than a state left by a cycle does.
+QUIET_CYCLES = 1.25
+
+
 def start_at_first_cycle(run: RunData, cfg: Config | None = None) -> RunData:
     """A run that starts before its first cycle (mid-operation, or quiet samples first) cut at
     its first cycle start. A run whose injector is on at sample 0 starts its first cycle there
@@ -1020,6 +1034,9 @@ def start_at_first_cycle(run: RunData, cfg: Config | None = None) -> RunData:
     after its first spark (an injector opening after an off sample can be the second injector
     of the cycle it started in: the air injector opens 5 ms after the propane one closes). A run
     whose injectors are off at sample 0 starts its first cycle at the first opening.
+    meta['trimmed']['why']: MID_OPERATION if commands ran before the cut, AT_REST if the cut lies
+    more than QUIET_CYCLES configured cycles in (`cfg`), otherwise that the samples before it
+    cannot tell (replay.replay_for decides).
 
     (The test of sample 0 was the combustion pressure against 20 kPa above ambient, a single
     sample: its noise crossed it in about 2 % of the harness's null runs, which were then cut
@@ -1043,10 +1060,14 @@ def start_at_first_cycle(run: RunData, cfg: Config | None = None) -> RunData:
         return run
     k = int(up[0])
     meta = dict(run.meta)
-    meta["trimmed"] = {"samples": k, "seconds": k * SAMPLE_DT_S,
-                       "why": (MID_OPERATION if (busy or inj[0] or run.commands[:k].any())
-                               else "the samples before the first cycle start (a run picked "
-                                    "up mid-operation, or quiet samples first)")}
+    if busy or inj[0] or run.commands[:k].any():
+        why = MID_OPERATION
+    elif cfg is not None and k > QUIET_CYCLES * sample_index(1.0 / cfg["controller.freq_hz"]):
+        why = AT_REST
+    else:
+        why = ("the samples before the first cycle start (a run picked up mid-operation, or "
+               "quiet samples first)")
+    meta["trimmed"] = {"samples": k, "seconds": k * SAMPLE_DT_S, "why": why}
     return RunData(run.source, run.t_s[k:], np.ascontiguousarray(run.measured[k:]),
                    np.ascontiguousarray(run.commands[k:]), run.has_buf_valve, run.has_draw, meta)
 
@@ -1058,7 +1079,6 @@ def _model_buffer(run: RunData, cfg: Config) -> RunData:
     plant refuses a command before one already scheduled)."""
     from ..core import model
     from ..core.controller import BufferRegulator
-    from ..core.channels import sample_index
     from .replay import command_events, start_pressure
     quiet = cfg.with_values({f"sensors.{s}_noise_pa": 0.0 for s in SENSOR_NAMES})
     sim = model.Simulator(quiet, p_res0=start_pressure(run, cfg, "reservoir"))

@@ -32,6 +32,10 @@ OPTIONAL_COLUMNS = ("buf_valve", "draw_kg_s")
 # meta['trimmed']['why'] of a run cut at its first cycle start whose recorded commands ran
 # before the cut (daq.start_at_first_cycle; replay.replay_for pre-rolls such a run)
 MID_OPERATION = "the run starts mid-operation"
+# ... and of one whose first cycle starts later than a running rig's would (no cycle, recorded or
+# inferred, for longer than daq.QUIET_CYCLES configured cycles): the rig was not firing before
+# it, so replay.replay_for starts it from rest
+AT_REST = "the rig was at rest before its first cycle start"
 
 
 @dataclass

@@ -40,7 +40,7 @@ from ..core.config import Config
 from ..core.controller import BufferRegulator
 from ..core.model import SampleBlock, Simulator
 from ..core.sensors import static_inverse
-from .data import MID_OPERATION, RunData
+from .data import AT_REST, MID_OPERATION, RunData
 from .gap import ANCHOR_SAMPLES, GAP_SENSORS
 from .phases import cycle_starts
 
@@ -320,7 +320,12 @@ def first_cycle_misfit(run: RunData, block: SampleBlock, n: int) -> float:
 # of seeds 3307 and 6373 (without command channels, 16 of them): the pre-roll's misfit is 1/3 to
 # 1/60 of the start from rest's in 14, 2/3 in one (an out-of-library intake restriction, whose
 # misfit is 300 times a null run's either way) and above it in another; on a run from rest with
-# quiet samples first the start from rest's is below 1/100 of the pre-roll's.
+# quiet samples first the start from rest's is below 1/100 of the pre-roll's. On the 70 runs
+# from rest of a harness plan (seed 77, 16 cycles, the same data as each with quiet samples
+# first) the pre-roll's misfit was 1.3 to 95 times the start from rest's in 69, and 0.35 in one
+# (a pump valve discharge coefficient of 0.081): such a run is pre-rolled unless it was quiet for
+# longer than daq.QUIET_CYCLES cycles before its first (AT_REST), as a DAQ started before the
+# controller has it.
 PREROLL_GAIN = 0.5
 
 
@@ -328,13 +333,15 @@ def replay_for(run: RunData, cfg: Config) -> tuple[Replay, SampleBlock]:
     """The replay of `run` and its nominal model run. A run cut at its first cycle start
     (daq.start_at_first_cycle put 'trimmed' in its meta):
     - whose recorded commands ran before the cut ('the run starts mid-operation'): pre-rolled;
+    - whose first cycle starts later than a running rig's would (AT_REST: quiet for longer than
+      daq.QUIET_CYCLES configured cycles): from rest;
     - otherwise (quiet samples first, or a run picked up mid-operation whose commands were
       inferred: the two look alike in the commands) replayed both from rest and pre-rolled,
       pre-rolled only if its first cycle misses the record by less than PREROLL_GAIN of the
       start from rest's (first_cycle_misfit; both in describe()['start_misfit']).
     Any other run starts from rest."""
     trimmed = run.meta.get("trimmed")
-    if not trimmed:
+    if not trimmed or trimmed.get("why") == AT_REST:
         rest = Replay(run, cfg)
         return rest, rest.simulate()
     pre = Replay(run, cfg, preroll=True)

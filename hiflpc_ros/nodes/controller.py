@@ -10,7 +10,8 @@ buffer thresholds; they apply from the next cycle on) except `controller.period_
 plant's), `config_file`; `mode` (open_loop | closed_loop), `setpoint_pa`, `injection_gain`,
 `injection_scale_min`, `injection_scale_max` (closed loop, at run time too); `cycles` (fire
 this many, 0 = until stopped) and `autostart` (fire from t = 0, or wait for `fire`);
-`wait_for_subscribers` (answer only once `commands` has that many subscribers).
+`wait_for_subscribers` (answer only once `commands` has that many subscribers);
+`diagnostics_period_s` (the status period, 1 s).
 Topic `fire` (std_msgs/Int32): n > 0 fire n cycles, 0 stop, n < 0 fire until stopped.
 
 Each answer carries the request's token and this controller's id (random, drawn at start-up
@@ -18,7 +19,8 @@ and logged). A controller that starts on a running plant, or comes into charge a
 one, takes over from the plant's reported state (`lockstep.ControllerLogic`); while another
 controller is in charge it stands by (its answers are refused by the plant) and says so.
 `sample_hold` is taken as serialized bytes and refused over its size limit before decoding.
-Health: /diagnostics once a second (`lockstep.health.controller_status`).
+Health: /diagnostics once a second (`diagnostics_period_s`; `lockstep.health.controller_status`),
+and at once whenever the controller comes into or out of charge.
 """
 from __future__ import annotations
 
@@ -72,6 +74,9 @@ class ControllerNode(Node):
             "give the first answer only once `commands` has this many subscribers",
             read_only=True,
             lo=0, hi=100, integer=True))
+        declare(self, "diagnostics_period_s", 1.0, describe(
+            "period of the /diagnostics status [s]; a change of charge is published at once "
+            "besides", read_only=True, lo=0.1, hi=3600.0))
         p = lambda n: self.get_parameter(n).value  # noqa: E731
         self.ident = next(random_tokens())
         try:
@@ -100,7 +105,8 @@ class ControllerNode(Node):
         self.deferred = None
         self.answered = False
         self.timer = self.create_timer(0.02, self.on_timer)
-        self.diag_timer = self.create_timer(1.0, self.publish_diagnostics)
+        self.diag_timer = self.create_timer(float(p("diagnostics_period_s")),
+                                            self.publish_diagnostics)
         self.counts = {"new": 0, "repeat": 0, "guard": 0, "jump": 0, "restart": 0,
                        "takeover": 0, "standby": 0}
         self.refused = {k: 0 for k in codec.REFUSAL_KINDS}
