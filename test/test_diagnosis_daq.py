@@ -14,7 +14,7 @@ from hiflpc_ros.core.channels import C, SENSOR_INDEX, SENSOR_NAMES
 from hiflpc_ros.core.config import load_config
 from hiflpc_ros.diagnosis import daq, engine, harness, synth
 from hiflpc_ros.diagnosis import effects as fx
-from hiflpc_ros.diagnosis.data import AT_REST, DataError, RunData
+from hiflpc_ros.diagnosis.data import AT_REST, MID_OPERATION, DataError, RunData
 
 CFG = load_config()
 
@@ -147,6 +147,25 @@ def _cut(run, k):
 def _rms(run, block, n, sensor):
     i = SENSOR_INDEX[sensor]
     return float(np.sqrt(np.mean((run.measured[:n, i] - block.measured[:n, i]) ** 2)))
+
+
+def test_a_run_picked_up_between_the_two_injections_starts_at_the_next_cycle(nominal8):
+    """The propane injector closes 12.2 ms into the cycle and the air one opens at 17.6 ms: a
+    run picked up between the two sees the air injector open first, inside the cycle under
+    way. The next opening of the propane injector, the one the configured cycle opens first,
+    starts its first cycle."""
+    from hiflpc_ros.core.controller import CycleTiming
+    tm = CycleTiming.from_config(CFG)
+    assert tm.lead_injector == "fuel_inj" and tm.fuel_off < 150 < tm.air_on
+    per = tm.period
+    cut = daq.start_at_first_cycle(_cut(nominal8, 2 * per + 150), CFG)
+    assert cut.meta["trimmed"]["samples"] == per - 150
+    assert cut.meta["trimmed"]["why"] == MID_OPERATION       # the air injection and the spark
+    assert cut.commands[0, C["fuel_inj"]] == 1.0
+    for keys, lead in (({"controller.fuel_dur_s": 0.0}, "air_inj"),
+                       ({"controller.fuel_start_s": 0.02, "controller.air_start_s": 0.0},
+                        "air_inj")):
+        assert CycleTiming.from_config(CFG.with_values(keys)).lead_injector == lead
 
 
 def test_a_run_picked_up_mid_operation_is_replayed_after_a_model_cycle(nominal8):

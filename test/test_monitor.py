@@ -111,9 +111,23 @@ def test_core_starts_mid_run_and_restarts_after_a_gap(nominal_bag):
     msgs = feed(core, run, start=3700)       # mid-cycle 1: waits for cycle 2's start
     assert msgs and core.origin == 5000 and core.restarts == 0
     assert msgs[0]["t_start_s"] >= 0.5 and msgs[0]["start_s"] == 0.5
-    # the model starts from rest at that cycle start: a small transient (the 1.5 ms ignition
-    # delay of the test above gives 0.09)
-    assert all(m["gap_total"] < 0.01 for m in msgs)
+    # the model is pre-rolled at that cycle start (a cycle of its commands from rest, then the
+    # recorded tank pressures), so its first cycle is compared too; the whole run's replay from
+    # rig sample 0 is the model that cycle should follow: 2 kPa RMS in the combustion chamber
+    # after the pre-roll, 21 kPa from rest (docs/diagnosis.md)
+    assert core.prerolled and msgs[0]["window"][0] == 0
+    assert all(m["gap_total"] < 0.01 for m in msgs)    # the 1.5 ms delay above gives 0.09
+    whole = prepare(run).nominal_cols
+    i = GAP_SENSORS.index("combustion")
+    per = 2500
+    first = core.model_cols[:per, i] - whole[5000:5000 + per, i]
+    assert np.sqrt(np.mean(first ** 2)) < 4e3
+    # started inside the propane injection, or between the propane injector's closing and
+    # the air injector's opening: the next propane opening starts a cycle, not the air's
+    for start in (5000, 5150):
+        core = MonitorCore(window_cycles=4, verdict=False, log=lambda *_: None)
+        msgs = feed(core, run, start=start)
+        assert core.origin == 7500 and all(m["gap_total"] < 0.01 for m in msgs), start
     core = MonitorCore(window_cycles=4, verdict=False, log=lambda *_: None)
     msgs = feed(core, run, skip=(12000, 13000))
     assert core.restarts == 1

@@ -57,6 +57,14 @@ class CycleTiming:
                 "controller.exhaust_dur_s")
         return cls(period, fuel_on, fuel_off, air_on, air_off, spark_on, spark_off, exh_on, exh_off)
 
+    @property
+    def lead_injector(self) -> str:
+        """The channel of the injector that opens first in the cycle, at its start (an injector
+        with no duration never opens): its opening, and no other, starts a cycle."""
+        fuel = self.fuel_off > self.fuel_on
+        air = self.air_off > self.air_on
+        return "fuel_inj" if fuel and (not air or self.fuel_on <= self.air_on) else "air_inj"
+
     def events(self, k0: int) -> list[Event]:
         """The pulses of a cycle starting at sample k0, sorted by time (stable)."""
         ev = []

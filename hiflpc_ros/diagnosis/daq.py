@@ -41,8 +41,8 @@ Decisions (docs/diagnosis.md, "Any DAQ's format"):
 - Missing command channels: the timing comes from `controller.*` (core.controller.CycleTiming);
   the cycles are found in the combustion pressure (infer_cycle_starts). Missing channels of a
   partial set are filled in from the recorded ones and the configured timing.
-- Mid-operation: the run is cut at its first cycle start (the first injector opening after an
-  off sample, or the first inferred start). The samples before it serve only to find that start.
+- Mid-operation: the run is cut at its first cycle start (the first opening of the injector the
+  configured cycle opens first, or the first inferred start). The samples before it serve only to find that start.
   The replay then runs one model cycle of the first cycle's commands from rest and sets the tanks
   back to their recorded pressures (the pre-roll, replay.py), so that the chambers and the
   reservoir hold what a running cycle leaves; the first recorded cycle is compared like the
@@ -1030,10 +1030,10 @@ def start_at_first_cycle(run: RunData, cfg: Config | None = None) -> RunData:
     its first cycle start. A run whose injector is on at sample 0 starts its first cycle there
     (as `hiflpc simulate` writes it) if neither a spark nor the exhaust is on too and the
     injectors on close as the configured schedule has them close (`cfg`; _starts_a_cycle);
-    otherwise it starts inside a cycle, and its first cycle starts at the first injector opening
-    after its first spark (an injector opening after an off sample can be the second injector
-    of the cycle it started in: the air injector opens 5 ms after the propane one closes). A run
-    whose injectors are off at sample 0 starts its first cycle at the first opening.
+    otherwise its first cycle starts at the first opening of the injector the configured cycle
+    opens first (CycleTiming.lead_injector: an opening of the other can be the second injector
+    of the cycle the run started in, which opens 5 ms after the propane one closes). Without
+    `cfg`: the first injector opening, after the first spark if an injector is on at sample 0.
     meta['trimmed']['why']: MID_OPERATION if commands ran before the cut, AT_REST if the cut lies
     more than QUIET_CYCLES configured cycles in (`cfg`), otherwise that the samples before it
     cannot tell (replay.replay_for decides).
@@ -1050,12 +1050,21 @@ def start_at_first_cycle(run: RunData, cfg: Config | None = None) -> RunData:
         busy |= not _starts_a_cycle(run.commands, cfg)
     if inj[0] and not busy:
         return run
-    up = np.flatnonzero(inj[1:] & ~inj[:-1]) + 1
-    if inj[0]:
-        spark = run.commands[:, C["spark"]] > 0
-        sp = np.flatnonzero(spark)
-        if sp.size:
-            up = up[up > sp[0]]
+    if cfg is not None:
+        # the opening of the injector the configured cycle opens first, and no other: a run
+        # that starts between the propane injector's closing and the air injector's opening
+        # (5.4 ms of each 250 ms cycle on the default config) has the air injector open first,
+        # inside the cycle it started in
+        from ..core.controller import CycleTiming
+        lead = run.commands[:, C[CycleTiming.from_config(cfg).lead_injector]] > 0
+        up = np.flatnonzero(lead[1:] & ~lead[:-1]) + 1
+    else:
+        up = np.flatnonzero(inj[1:] & ~inj[:-1]) + 1
+        if inj[0]:
+            spark = run.commands[:, C["spark"]] > 0
+            sp = np.flatnonzero(spark)
+            if sp.size:
+                up = up[up > sp[0]]
     if up.size == 0:
         return run
     k = int(up[0])

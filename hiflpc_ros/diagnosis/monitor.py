@@ -12,10 +12,16 @@ model is advanced to the last whole controller period the data cover (a period i
 at once, so its commands must all be known).
 
 Start: if the first sample is the rig's sample 0 the model starts there, from rest, as the
-replay of `diagnose` does (the first cycle is the warm-up); otherwise (a running rig) the
-monitor waits for the next cycle start (an injector opening) and starts the model there, from
-the data's own reservoir and buffer pressures; that first cycle is the warm-up too. A gap in
-the samples (a sample index that does not follow) logs the gap and restarts the same way.
+replay of `diagnose` does (the first cycle is the warm-up); otherwise the monitor waits for the
+next cycle start (an opening of the injector the configured cycle opens first) and starts the
+model there. A rig that was firing before
+it (a command on before it, or that start within daq.QUIET_CYCLES configured cycles of the first
+sample heard) is pre-rolled as `diagnose` pre-rolls a run picked up mid-operation: once the
+first cycle's commands are in (the next cycle start), the model runs one cycle of them from
+rest, its tanks are set to the data's own reservoir and buffer pressures, and the first cycle
+is compared like the others (replay.Replay.start_simulator). A rig quiet for longer starts
+from rest at that start, its first cycle the warm-up. A gap in the samples (a sample index that
+does not follow) logs the gap and restarts the same way.
 
 At the end of each complete cycle (once `SETTLE` samples of the next one are in, so that the
 smoothing of the swing sees the same samples as the diagnosis of the whole run), `poll()`
@@ -32,13 +38,13 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from ..core.channels import C, COMMAND_NAMES, N_COMMANDS, O, SAMPLE_DT_S, SENSOR_INDEX
+from ..core.channels import (C, COMMAND_NAMES, N_COMMANDS, O, SAMPLE_DT_S, SENSOR_INDEX,
+                             sample_index)
 from ..core.config import Config, load_config
-from ..core.controller import BufferRegulator
-from ..core.model import Simulator
-from .data import from_arrays
+from ..core.controller import BufferRegulator, CycleTiming
+from .data import MID_OPERATION, from_arrays
 from .gap import GAP_SENSORS, GapModel, cycle_figures
-from .phases import PHASES, labels as phase_labels, segment
+from .phases import PHASES, cycle_starts, labels as phase_labels, segment
 from .replay import Replay
 
 HOLD_ROWS = 30000      # rows of one source kept while the other has not caught up (3 s)
@@ -93,9 +99,14 @@ def _lower_priority() -> None:
 
 
 def _verdict_job(t_s, measured, commands, cfg, effect_ids):
-    """The diagnosis of one window (runs in the worker process)."""
+    """The diagnosis of one window (runs in the worker process). The window starts at a cycle
+    start of a rig that was firing before it (a window never holds a start from rest: its first
+    cycle is cycle 1 or later of a start from rest, or of a pre-rolled start), so it is a run cut
+    there mid-operation, and the diagnosis pre-rolls it (replay.replay_for) and compares every
+    cycle of the window."""
     from .engine import diagnose
     run = from_arrays(t_s, measured, commands, source="monitor window")
+    run.meta["trimmed"] = {"samples": 0, "seconds": 0.0, "why": MID_OPERATION}
     t0 = time.perf_counter()
     out = diagnose(run, cfg, effect_ids, progress=False, workers=1)
     return {"verdict": out["verdict"], "where": out["where"], "gap_total": out["gap_total"],
@@ -117,6 +128,7 @@ class MonitorCore:
         self.effect_ids = effect_ids
         self.log = log
         self.period = max(1, round(self.cfg["controller.period_s"] / SAMPLE_DT_S))
+        self.lead = CycleTiming.from_config(self.cfg).lead_injector
         # no buffer valve channel in the input (InferredLevels): the controller's regulator on
         # the model's own buffer sensor, decided at each period as the RTW controller does
         self.regulate_buffer = bool(regulate_buffer)
@@ -143,6 +155,10 @@ class MonitorCore:
         self.armed_prev = None       # injector state at the previous sample (waiting for start)
         self._meas, self._cmds = Grow(4), Grow(N_COMMANDS)
         self.sim = None
+        self.sim_k0 = 0              # the simulator's sample of the model's sample 0 (pre-roll)
+        self.prerolled = False
+        self.waited = 0              # samples heard before the first cycle start
+        self.heard_command = False   # ... and whether any command was on in them
         self._model = Grow(4)        # x_check lift, then the three modelled sensors
         self.base = 0                # model sample index of the buffers' first row
         self.cycle_base = 0          # cycles dropped with the samples before `base`
@@ -224,7 +240,9 @@ class MonitorCore:
             self._reset(f"samples missing from t = {self.k_next * SAMPLE_DT_S:.4f} s to "
                         f"{a * SAMPLE_DT_S:.4f} s")
         if self.origin is None:
-            inj = (L[:, C["air_inj"]] > 0) | (L[:, C["fuel_inj"]] > 0)
+            # a cycle starts where the injector the configured cycle opens first opens (the
+            # other's opening can lie inside the cycle under way: daq.start_at_first_cycle)
+            inj = L[:, C[self.lead]] > 0
             prev = np.concatenate([[self.armed_prev if self.armed_prev is not None else True],
                                    inj[:-1]])
             starts = np.flatnonzero(inj & ~prev)
@@ -235,7 +253,11 @@ class MonitorCore:
             else:
                 self.armed_prev = bool(inj[-1])
                 self.k_next = b
+                self.waited += b - a
+                self.heard_command |= bool(L[:, :N_COMMANDS].any())
                 return
+            self.waited += i0
+            self.heard_command |= bool(L[:i0, :N_COMMANDS].any())
             self.origin = a + i0
             P, L = P[i0:], L[i0:]
         self.k_next = b
@@ -249,13 +271,30 @@ class MonitorCore:
         self._advance_model()
 
     # --- the model in lockstep ---------------------------------------------------------------
+    def _running(self) -> bool:
+        """Whether the rig was firing before the model's sample 0: it started at a cycle start
+        after the rig's sample 0, with a command on before it or within QUIET_CYCLES configured
+        cycles of the first sample heard (daq.start_at_first_cycle's rule)."""
+        from .daq import QUIET_CYCLES
+        return bool(self.origin) and (self.heard_command or self.waited <= QUIET_CYCLES *
+                                      sample_index(1.0 / self.cfg["controller.freq_hz"]))
+
     def _advance_model(self) -> None:
         if self.sim is None:
-            if self.n < INIT_SAMPLES:
+            running = self._running()
+            if running:
+                # the pre-roll runs the first cycle's commands: wait for the next cycle start
+                # (or two configured cycles: the first cycle's length is then the configured one)
+                if len(cycle_starts(self.cmds)) < 2 and \
+                        self.n < 2 * sample_index(1.0 / self.cfg["controller.freq_hz"]):
+                    return
+            elif self.n < INIT_SAMPLES:
                 return
-            rp = Replay(from_arrays(np.arange(INIT_SAMPLES) * SAMPLE_DT_S, self.meas[:INIT_SAMPLES],
-                                    self.cmds[:INIT_SAMPLES]), self.cfg)
-            self.sim = Simulator(rp.cfg, seed=0, p_res0=rp.p_res0)
+            n0 = self.n if running else INIT_SAMPLES
+            rp = Replay(from_arrays(np.arange(n0) * SAMPLE_DT_S, self.meas[:n0], self.cmds[:n0]),
+                        self.cfg, preroll=running)
+            self.sim = rp.start_simulator()
+            self.sim_k0, self.prerolled = rp.preroll_samples, running
             self.replay_info = rp.describe()
             self._reg = BufferRegulator(self.cfg["controller.buf_on_pa"],
                                         self.cfg["controller.buf_off_pa"]) \
@@ -267,20 +306,22 @@ class MonitorCore:
         self._held = []
         self.pushed = b
         target = ((b + self.base) // self.period) * self.period
+        k0 = self.sim_k0                  # model sample k is the simulator's k + k0
         if self._reg is None:
-            for e in events:
-                self.sim.push(*e)
+            for k, ch, v in events:
+                self.sim.push(k + k0, ch, v)
             events = []
-        while self.sim.next_sample < target:
-            k = self.sim.next_sample
+        while self.sim.next_sample - k0 < target:
+            k = self.sim.next_sample - k0
             end = target if self._reg is None else min(target, (k // self.period + 1) * self.period)
             if self._reg is not None:
                 if self._last_buf is not None and k % self.period == 0:
                     v = self._reg.decide(self._last_buf)
                     if v is not None:
-                        self.sim.push(k, "buf_valve", v)
+                        self.sim.push(k + k0, "buf_valve", v)
                 while events and events[0][0] < end:
-                    self.sim.push(*events.pop(0))
+                    e = events.pop(0)
+                    self.sim.push(e[0] + k0, e[1], e[2])
             blk = self.sim.advance(end - k)
             self._last_buf = float(blk.measured[-1, SENSOR_INDEX["buffer"]])
             self._model.append(np.column_stack([blk.true[:, O["x_check_m"]],
@@ -356,7 +397,8 @@ class MonitorCore:
         self.next_check = max(self.next_check - cut, SETTLE)
 
     def window_of(self, cycles, last) -> list[int]:
-        first = 1 if self.cycle_base == 0 else 0      # cycle 0 of the model is the warm-up
+        # cycle 0 of a model started from rest is the warm-up; a pre-rolled one compares it
+        first = 1 if self.cycle_base == 0 and not self.prerolled else 0
         ok = [c.index for c in cycles[first:last.index + 1] if c.complete]
         return ok[-self.window:]
 
@@ -395,9 +437,7 @@ class MonitorCore:
             return
         win = [i - self.cycle_base for i in msg["window"]]
         by = {c.index: c for c in cycles}
-        first = by[win[0]]
-        warm = by.get(win[0] - 1, first)       # the window's warm-up cycle
-        a, b = warm.start, by[win[-1]].end
+        a, b = by[win[0]].start, by[win[-1]].end
         t = (self.origin + self.base + np.arange(a, b)) * SAMPLE_DT_S
         fut = self.pool.submit(_verdict_job, t, self.meas[a:b].copy(), self.cmds[a:b].copy(),
                                self.cfg, self.effect_ids)

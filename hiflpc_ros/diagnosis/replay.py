@@ -250,9 +250,11 @@ class Replay:
         self.preroll_samples = first_cycle_samples(run.commands, self.cfg) if self.preroll else 0
         self.start_misfit: dict | None = None   # replay_for: each start's first-cycle misfit
 
-    def simulator(self, overrides: dict | None = None, p_res0: float | None = None) -> Simulator:
-        """The model ready to run the record from its sample 0; with the pre-roll, that sample
-        is the simulator's `preroll_samples` (the pre-roll cycle already integrated)."""
+    def start_simulator(self, overrides: dict | None = None,
+                        p_res0: float | None = None) -> Simulator:
+        """The model at the record's sample 0, none of the record's commands pushed yet: from
+        rest, or with the pre-roll integrated (the record's sample k is then the simulator's
+        k + `preroll_samples`)."""
         cfg = self.cfg.with_values(overrides) if overrides else self.cfg
         p0 = self.p_res0 if p_res0 is None else p_res0
         sim = Simulator(cfg, seed=0, p_res0=p0)
@@ -263,8 +265,14 @@ class Replay:
                     sim.push(*e)
             sim.advance(k0)
             sim.set_tanks(p0, cfg["initial.p_buf_pa"])
+        return sim
+
+    def simulator(self, overrides: dict | None = None, p_res0: float | None = None) -> Simulator:
+        """The model ready to run the record from its sample 0 (start_simulator), the record's
+        commands pushed."""
+        sim = self.start_simulator(overrides, p_res0)
         for k, ch, v in self.events:
-            sim.push(k + k0, ch, v)
+            sim.push(k + self.preroll_samples, ch, v)
         return sim
 
     def simulate(self, overrides: dict | None = None, p_res0: float | None = None) -> SampleBlock:
