@@ -42,6 +42,7 @@ from ..core.channels import (C, COMMAND_NAMES, N_COMMANDS, O, SAMPLE_DT_S, SENSO
                              sample_index)
 from ..core.config import Config, load_config
 from ..core.controller import BufferRegulator, CycleTiming
+from .daq import QUIET_CYCLES
 from .data import MID_OPERATION, from_arrays
 from .gap import GAP_SENSORS, GapModel, cycle_figures
 from .phases import PHASES, cycle_starts, labels as phase_labels, segment
@@ -275,7 +276,6 @@ class MonitorCore:
         """Whether the rig was firing before the model's sample 0: it started at a cycle start
         after the rig's sample 0, with a command on before it or within QUIET_CYCLES configured
         cycles of the first sample heard (daq.start_at_first_cycle's rule)."""
-        from .daq import QUIET_CYCLES
         return bool(self.origin) and (self.heard_command or self.waited <= QUIET_CYCLES *
                                       sample_index(1.0 / self.cfg["controller.freq_hz"]))
 
