@@ -308,6 +308,8 @@ def test_realtime_plant_catches_up_after_a_stalled_controller(cfg, ros_env, tmp_
         # reliable-delivery repair holds the first commands after the resume back (~3 s)
         recovered = lis.spin_until(back_on_time, 20)
         t_ok = time.monotonic_ns()
+        # alive until stopped (a crash while catching up, not at the stop, says so here)
+        assert plant.poll() is None, g.logs()
         assert plant.stop() == 0 and plant.poll() == 0, g.logs()
         ctl.stop()
         log = plant.log()

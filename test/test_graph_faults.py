@@ -170,6 +170,23 @@ def test_ctrl_c_while_publishing_is_a_clean_stop(ros_env):
     assert "Traceback" not in res.stderr
 
 
+def test_a_node_that_crashes_in_native_code_logs_where(ros_env, tmp_path, request):
+    """A segmentation fault (sent here as the signal a crash in native code raises) ends the
+    node with every thread's Python stack in its log: a crash says where it happened."""
+    import time
+    with Graph(tmp_path, env=ros_env, namespace=ns_for(request)) as g:
+        ctl = g.start("controller", {})
+        t0 = time.monotonic()
+        while "controller ready" not in ctl.log() and time.monotonic() - t0 < 60:
+            assert ctl.poll() is None, ctl.log()
+            time.sleep(0.1)
+        os.kill(ctl.pid, signal.SIGSEGV)
+        assert ctl.wait(20) == -signal.SIGSEGV, ctl.log()
+        log = ctl.log()
+    assert "Fatal Python error: Segmentation fault" in log, log
+    assert "Current thread" in log and 'File "' in log, log
+
+
 def test_fast_plant_keeps_within_its_lead_of_a_recorder_and_lets_a_stopped_one_go(
         ros_env, tmp_path, request):
     """lockstep.recorders on the graph: a stopped recorder (SIGSTOP) holds a fast plant at

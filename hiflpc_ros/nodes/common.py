@@ -358,7 +358,10 @@ def run_main(name: str, factory: Callable[[], Node], loop: Callable | None = Non
              args=None, **init_kw) -> int:
     """init / build the node / spin (or `loop(node, executor)`) / shutdown, like the ros2
     demos' talker: Ctrl-C and an external shutdown end the node quietly; a StartupError is
-    logged and gives exit status 2."""
+    logged and gives exit status 2. A crash in native code (a segmentation fault) prints every
+    thread's Python stack to stderr, the node's log, before the process dies (faulthandler)."""
+    import faulthandler
+    faulthandler.enable()
     try:
         # Kilted's rclpy.init returns a context manager, Jazzy's None: shut down by hand
         rclpy.init(args=args, **init_kw)
