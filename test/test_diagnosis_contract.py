@@ -175,11 +175,16 @@ def test_report_has_the_gap_map_and_traces(diagnosed):
         assert (n_red > 40) if s == best["sensor"] else (n_red <= 5), counts
 
 
-def test_agreeing_data_says_none():
+def test_agreeing_data_says_none(diagnosed):
+    from hiflpc_ros.commands.diagnose import summary_text
     run = synth.make_run(cycles=6, cfg=CFG, seed=2)
     res = diagnose(run, CFG, ["sensor_gain", "reservoir_leak"], progress=False)
     assert res["verdict"]["effect"] == "none"
     assert res["where"]["sensor"] is None
+    # the candidates' figures on a gap within the noise are said to be of noise (a shrink of
+    # 1.000 beside `none` read as an effect that explains the run), not where there is a gap
+    caveat = "on a gap within the noise"
+    assert caveat in summary_text(res) and caveat not in diagnosed[2]
 
 
 @pytest.mark.parametrize("args, pattern", [

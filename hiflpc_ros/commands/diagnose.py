@@ -166,8 +166,14 @@ def summary_text(result: dict) -> str:
                                             if left else "within the noise"))
     else:
         lines.append(f"verdict: {v['effect']} - {v.get('reason', '')}")
-    lines.append("single candidates, best first (explained: the part of the gap both folds "
-                 "agree they close, the ranking):")
+    if v["effect"] == "none":
+        # a gap within the noise: what a candidate closes of it is noise too (a shrink of 1
+        # only says that it fits the noise away)
+        lines.append("single candidates, best first, on a gap within the noise (their shrink "
+                     "and explained are of noise and name nothing):")
+    else:
+        lines.append("single candidates, best first (explained: the part of the gap both folds "
+                     "agree they close, the ranking):")
     for c in result["candidates"][:3]:
         ps = ", ".join(f"{k}={val:.4g}" for k, val in c["params"].items())
         lines.append(f"  {c['label']:<34} shrink {c['shrink']:6.3f}  explained "
