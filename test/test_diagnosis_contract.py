@@ -178,13 +178,16 @@ def test_report_has_the_gap_map_and_traces(diagnosed):
 def test_agreeing_data_says_none(diagnosed):
     from hiflpc_ros.commands.diagnose import summary_text
     run = synth.make_run(cycles=6, cfg=CFG, seed=2)
-    res = diagnose(run, CFG, ["sensor_gain", "reservoir_leak"], progress=False)
+    from hiflpc_ros.diagnosis.report import render
+    res = diagnose(run, CFG, ["sensor_gain", "reservoir_leak"], progress=False, keep=True)
     assert res["verdict"]["effect"] == "none"
     assert res["where"]["sensor"] is None
     # the candidates' figures on a gap within the noise are said to be of noise (a shrink of
     # 1.000 beside `none` read as an effect that explains the run), not where there is a gap
     caveat = "on a gap within the noise"
     assert caveat in summary_text(res) and caveat not in diagnosed[2]
+    said = "The gap is within the noise: what a candidate closes of it is noise too"
+    assert said in render(res) and said not in diagnosed[1]
 
 
 @pytest.mark.parametrize("args, pattern", [

@@ -173,6 +173,10 @@ def render(result: dict) -> str:
          "<h2>Candidates (best first)</h2><table><tr><th>#</th><th>effect</th><th>sensor</th>"
          "<th>parameters (&plusmn; 1 sigma)</th><th>gap before</th><th>gap after</th>"
          "<th>shrink</th><th>explained</th></tr>"]
+    if result["verdict"]["effect"] == "none":
+        h.append("<tr><td colspan='8'><small>The gap is within the noise: what a candidate "
+                 "closes of it is noise too, and its shrink and explained name nothing."
+                 "</small></td></tr>")
     for i, r in enumerate(result["candidates"]):
         ps = ", ".join(f"{k} = {_fmt(val)}" + (f" &plusmn; {r['uncertainty'][k]:.2g}"
                                                if r["uncertainty"].get(k) else "")
