@@ -217,15 +217,15 @@ def _rss_kb(pid):
 
 
 def test_flood_of_huge_commands(cfg, T, ros_env, tmp_path, request):
-    """Two floods of ten 10 MiB well-formed `commands` at a realtime plant: each is refused by
-    its size before it is decoded, the plant keeps pace (its lag stays bounded by one
+    """Three floods of ten 10 MiB well-formed `commands` at a realtime plant: each is refused
+    by its size before it is decoded, the plant keeps pace (its lag stays bounded by one
     message's take, not the flood's decoding: seconds before), nothing is lost, and its
-    memory does not grow with the second flood."""
+    memory does not grow with every flood."""
     ns = ns_for(request)
     lis = Listener("flood_listener", namespace=ns,
                    topics=("pressures", "cycle_report", "plant_status", "/diagnostics"))
     pub = lis.publisher("commands")
-    end = 6.0
+    end = 10.0                                         # alive through the floods
     n_rows = 10 * 2**20 // 32                          # 10 MiB of well-formed rows:
     rows = np.zeros((n_rows, 4))
     rows[:, 1] = 4.0                                   # buf_valve 0 at t = 0, over and over
@@ -248,11 +248,12 @@ def test_flood_of_huge_commands(cfg, T, ros_env, tmp_path, request):
         assert c.message == "in charge of the plant" and c.value("in charge") == "true"
         rss.append(_rss_kb(plant.pid))
         n_diag = len(lis.diagnostics)
-        for _ in range(2):
+        for _ in range(3):
             for _ in range(10):
                 pub.publish(huge)
                 lis.spin_for(0.02)
             lis.spin_for(1.2)
+            assert plant.poll() is None, "the run ended before its memory was read"
             rss.append(_rss_kb(plant.pid))
         assert lis.spin_until(lambda: plant.poll() is not None, 60), g.logs()[-4000:]
         lis.spin_for(0.3)
@@ -266,6 +267,8 @@ def test_flood_of_huge_commands(cfg, T, ros_env, tmp_path, request):
     assert lag and max(lag) < 1000.0, lag          # decoding them took ~1 s each, in turn
     assert any("too_large" in s.message and s.level == codec.WARN for s in during)
     assert "commands refused (too_large)" in log and "10485" in log
-    assert lis.status["refused_by_kind"]["too_large"] == 20
+    assert lis.status["refused_by_kind"]["too_large"] == 30
     assert lis.n_samples == int(round(end / 1e-4)) and lis.gaps == 0     # nothing lost
-    assert rss[2] - rss[1] < 40 * 1024, rss        # the second flood: no more memory
+    # the allocator grows by 20-60 MiB in the first flood or a later one, once or in two steps
+    # (measured); a plant that kept what it refused would grow with every flood (100 MiB each)
+    assert all(rss) and min(rss[2] - rss[1], rss[3] - rss[2]) < 40 * 1024, rss
