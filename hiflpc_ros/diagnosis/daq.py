@@ -42,7 +42,8 @@ Decisions (docs/diagnosis.md, "Any DAQ's format"):
   the cycles are found in the combustion pressure (infer_cycle_starts). Missing channels of a
   partial set are filled in from the recorded ones and the configured timing.
 - Mid-operation: the run is cut at its first cycle start (the first opening of the injector the
-  configured cycle opens first, or the first inferred start). The samples before it serve only to find that start.
+  configured cycle opens first, or the first inferred start). The samples before it serve only
+  to find that start.
   The replay then runs one model cycle of the first cycle's commands from rest and sets the tanks
   back to their recorded pressures (the pre-roll, replay.py), so that the chambers and the
   reservoir hold what a running cycle leaves; the first recorded cycle is compared like the
