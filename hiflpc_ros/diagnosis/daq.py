@@ -1026,6 +1026,13 @@ def _starts_a_cycle(commands: np.ndarray, cfg: Config) -> bool:
 QUIET_CYCLES = 1.25
 
 
+def at_rest_before(quiet_samples: int, cfg: Config) -> bool:
+    """Whether `quiet_samples` without a cycle start before a run's first are more than a rig
+    firing at the configured rate can have (QUIET_CYCLES cycles): it was at rest."""
+    from ..core.controller import CycleTiming
+    return quiet_samples > QUIET_CYCLES * CycleTiming.from_config(cfg).period
+
+
 def start_at_first_cycle(run: RunData, cfg: Config | None = None) -> RunData:
     """A run that starts before its first cycle (mid-operation, or quiet samples first) cut at
     its first cycle start. A run whose injector is on at sample 0 starts its first cycle there
@@ -1072,7 +1079,7 @@ def start_at_first_cycle(run: RunData, cfg: Config | None = None) -> RunData:
     meta = dict(run.meta)
     if busy or inj[0] or run.commands[:k].any():
         why = MID_OPERATION
-    elif cfg is not None and k > QUIET_CYCLES * sample_index(1.0 / cfg["controller.freq_hz"]):
+    elif cfg is not None and at_rest_before(k, cfg):
         why = AT_REST
     else:
         why = ("the samples before the first cycle start (a run picked up mid-operation, or "

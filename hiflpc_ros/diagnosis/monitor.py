@@ -38,11 +38,10 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from ..core.channels import (C, COMMAND_NAMES, N_COMMANDS, O, SAMPLE_DT_S, SENSOR_INDEX,
-                             sample_index)
+from ..core.channels import C, COMMAND_NAMES, N_COMMANDS, O, SAMPLE_DT_S, SENSOR_INDEX
 from ..core.config import Config, load_config
 from ..core.controller import BufferRegulator, CycleTiming
-from .daq import QUIET_CYCLES
+from .daq import at_rest_before
 from .data import MID_OPERATION, from_arrays
 from .gap import GAP_SENSORS, GapModel, cycle_figures
 from .phases import PHASES, cycle_starts, labels as phase_labels, segment
@@ -129,7 +128,7 @@ class MonitorCore:
         self.effect_ids = effect_ids
         self.log = log
         self.period = max(1, round(self.cfg["controller.period_s"] / SAMPLE_DT_S))
-        self.lead = CycleTiming.from_config(self.cfg).lead_injector
+        self.timing = CycleTiming.from_config(self.cfg)
         # no buffer valve channel in the input (InferredLevels): the controller's regulator on
         # the model's own buffer sensor, decided at each period as the RTW controller does
         self.regulate_buffer = bool(regulate_buffer)
@@ -243,7 +242,7 @@ class MonitorCore:
         if self.origin is None:
             # a cycle starts where the injector the configured cycle opens first opens (the
             # other's opening can lie inside the cycle under way: daq.start_at_first_cycle)
-            inj = L[:, C[self.lead]] > 0
+            inj = L[:, C[self.timing.lead_injector]] > 0
             prev = np.concatenate([[self.armed_prev if self.armed_prev is not None else True],
                                    inj[:-1]])
             starts = np.flatnonzero(inj & ~prev)
@@ -275,9 +274,10 @@ class MonitorCore:
     def _running(self) -> bool:
         """Whether the rig was firing before the model's sample 0: it started at a cycle start
         after the rig's sample 0, with a command on before it or within QUIET_CYCLES configured
-        cycles of the first sample heard (daq.start_at_first_cycle's rule)."""
-        return bool(self.origin) and (self.heard_command or self.waited <= QUIET_CYCLES *
-                                      sample_index(1.0 / self.cfg["controller.freq_hz"]))
+        cycles of the first sample heard (daq.at_rest_before, the rule of
+        daq.start_at_first_cycle)."""
+        return bool(self.origin) and (self.heard_command or
+                                      not at_rest_before(self.waited, self.cfg))
 
     def _advance_model(self) -> None:
         if self.sim is None:
@@ -285,8 +285,7 @@ class MonitorCore:
             if running:
                 # the pre-roll runs the first cycle's commands: wait for the next cycle start
                 # (or two configured cycles: the first cycle's length is then the configured one)
-                if len(cycle_starts(self.cmds)) < 2 and \
-                        self.n < 2 * sample_index(1.0 / self.cfg["controller.freq_hz"]):
+                if len(cycle_starts(self.cmds)) < 2 and self.n < 2 * self.timing.period:
                     return
             elif self.n < INIT_SAMPLES:
                 return
