@@ -402,6 +402,29 @@ def test_within_a_sample_the_sparks_rise_settles_the_inferred_phase(tmp_path, mo
     assert err()[0] == {-1}
 
 
+@pytest.mark.parametrize("delay_ms", [3.0, 5.0])
+def test_a_long_ignition_delay_does_not_move_the_inferred_timing(tmp_path, monkeypatch, delay_ms):
+    """An ignition delay of 2.5 ms or more (the effect's bounds reach 5 ms) through a DAQ without
+    command channels: the exhaust blow-down, reshaped by the late combustion, fitted best on a
+    phase 6.9 ms late (seed 6151 run 100: `unexplained`). The combustion's injection rise and
+    the reservoir's air injection dip agree on the true one, and overrule it."""
+    from hiflpc_ros.diagnosis import phases
+    e = fx.get_effect("ignition_delay")
+    block = synth.simulate_run(6, [fx.ActiveEffect(e, {"delay_s": delay_ms * 1e-3})], CFG, seed=5)
+
+    def err():
+        run, _ = _through(block, tmp_path, rate_hz=5000.0, commands=False)
+        true = np.array(phases.cycle_starts(block.commands)) - round(run.t_s[0] / 1e-4)
+        got = np.array(phases.cycle_starts(run.commands))
+        return {int(g - true[np.argmin(np.abs(true - g))]) for g in got}, run.meta["timing"]
+    e_on, tm = err()
+    assert max(abs(x) for x in e_on) <= 1, e_on      # within the phase's resolution
+    assert tm["spark_rise_offset_ms"] == pytest.approx(delay_ms, abs=0.3)
+    monkeypatch.setattr(daq, "GROSS_SAMPLES", float("inf"))
+    monkeypatch.setattr(daq, "PHASE_ROUNDS", 2)
+    assert min(abs(x) for x in err()[0]) > 30          # the rule off: the starts a delay late
+
+
 def test_without_a_buffer_sensor_the_models_buffer_starts_from_the_replays_reservoir(clean, monkeypatch):
     """The model's own buffer (no buffer sensor) runs from the reservoir pressure the replay
     starts from: a configured (calibrated) reservoir sensor's reading undone, as Replay does,

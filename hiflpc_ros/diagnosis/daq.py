@@ -666,6 +666,20 @@ def _align(d: np.ndarray, tpl: np.ndarray, a: int, b: int, reach: int) -> float:
 # (selection.unresolved).
 PHASE_RESOLUTION_S = 2 * SAMPLE_DT_S
 SPARK_SETTLES = True   # infer_cycle_starts: within a sample the spark's rise decides the phase
+# Two features of different sensors that agree overrule the one of least misfit when it lies
+# far from them (infer_cycle_starts, step 3). Why: an ignition delay of 2.5 ms or more (the
+# effect's bounds reach 5 ms) moves the combustion pressure's rise, hence the provisional
+# starts, by the delay; the combustion's injection rise and the reservoir's air injection dip
+# then agree on the way back (3.8 ms: -37.9 and -36.5 samples), while the exhaust blow-down,
+# reshaped by the late combustion, fitted best 32 samples the other way, and the starts ended
+# 6.9 ms late (seed 6151 run 100: `unexplained` for an ignition delay). Measured on the 228
+# runs without command channels of the harness plans of 19 seeds: inferred starts right to the
+# sample in 204 without the rule, 207 with it (PHASE_ROUNDS 4: the way back can take more than
+# two rounds of at most `reach` samples); every delay from 2.5 to 5 ms: 69 samples late
+# without, within one sample with it.
+AGREE_SAMPLES = 5.0    # the two agree within 0.5 ms ...
+GROSS_SAMPLES = 10.0   # ... and the feature of least misfit lies more than 1 ms from them
+PHASE_ROUNDS = 4       # rounds of the feature alignment (each moves the starts <= reach)
 
 
 def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg: Config,
@@ -683,9 +697,12 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
        with the data's on features the commands fix rather than the combustion: the
        combustion pressure's injection rise and the exhaust's blow-down, and the reservoir's
        dip while the air injector draws on it. The feature the model reproduces best (the least misfit after the
-       shift, relative to the mean cycle's own noise) fixes the phase; twice, the second time
-       from the corrected starts. At the configured period the starts are whole grid samples
-       (the controller's): of the rounded starts and their neighbours one sample either way,
+       shift, relative to the mean cycle's own noise) fixes the phase, unless the reservoir's
+       dip and one of the combustion features agree within AGREE_SAMPLES and that feature lies
+       more than GROSS_SAMPLES from them (then the two do: two sensors and two injectors agree,
+       as a reshaped feature does not by chance; an ignition delay of a few ms moves the
+       provisional starts that far); up to PHASE_ROUNDS times, each from the corrected starts.
+       At the configured period the starts are whole grid samples (the controller's): of the rounded starts and their neighbours one sample either way,
        the one whose replay fits the three features best together is taken (the rounded
        sub-sample estimate was one sample early in most cycles of a 5 kHz record). That
        choice is not sure (the three features' misfits differ by a fraction of their noise
@@ -756,7 +773,7 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
     }
     tied = tuple(list(windows)[:3])
     total = 0.0
-    for _ in range(2):
+    for _ in range(PHASE_ROUNDS):
         ks = _whole(starts)
         full = [s for s in ks if s >= 0 and s + P <= n]
         if len(full) < 2:
@@ -776,6 +793,9 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
             noises[f] = max(noise, 1e-300)
         best = min(tied, key=lambda f: (chi[f], f))
         delta = shifts[best]
+        agree = _agreeing(shifts, tied)
+        if agree is not None and abs(agree[1] - delta) > GROSS_SAMPLES:
+            best, delta = agree
         starts = starts + delta
         total += delta
         if abs(delta) < 0.3:
@@ -830,6 +850,17 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
         "notes": notes,
     }
     return out, report
+
+
+def _agreeing(shifts: dict, tied: tuple) -> tuple[str, float] | None:
+    """(what, shift) when the reservoir's air injection dip and one of the combustion features
+    agree on the phase within AGREE_SAMPLES (infer_cycle_starts: two sensors, two injectors);
+    else None."""
+    dip = tied[2]
+    d, f = min((abs(shifts[f] - shifts[dip]), f) for f in tied[:2])
+    if d > AGREE_SAMPLES:
+        return None
+    return f"{f} and {dip} together", 0.5 * (shifts[f] + shifts[dip])
 
 
 def _whole(starts) -> list[int]:
