@@ -597,6 +597,31 @@ def test_a_sensor_lag_is_screened_on_the_whole_residual_not_its_own_column():
     assert sorted(m["label"] for m in v["effects"]) == ["ignition_delay", "sensor_lag:compression"]
 
 
+def test_a_restart_of_two_that_leaves_no_cell_is_named_over_three_that_leave_one(monkeypatch):
+    """Seed 5189 run 93's shape (a residual piston motion and a diaphragm stiffness at 5 kHz
+    without command channels): forward selection from the best single spent all three effects
+    (held-out shrink 0.87) and left three cells significant, so SPENT made the run unexplained,
+    while the restart from the fourth single found the true two, which leave no cell (explained
+    0.82), and were refused for their larger misfit. Now the two are named, not confidently
+    (CLEAN_RESTART); off, the run is unexplained."""
+    script = _three_script(0.87, [("reservoir", "combustion")])
+    two = frozenset([PLANT[3], PLANT[1]])
+    script.sets[two] = after(0.83)
+    cells = [{"sensor": "reservoir", "phase": "combustion", "z": 9.0}]
+    sel = _select(script, list(PLANT))
+    assert sorted(sel["set"].labels) == sorted(two)
+    assert sel["parsimony"] == list(PLANT[:3])
+    assert [r["clean"] for r in sel["restarts"] if r.get("taken")] == [True]
+    v = selection.verdict(sel, 1.0, cells)
+    assert sorted(m["label"] for m in v["effects"]) == sorted(two)
+    assert not v["confident"] and not any(m["confident"] for m in v["effects"])
+    assert all("leaves no cell above its noise floor" in m["reason"] for m in v["effects"])
+    monkeypatch.setattr(selection, "CLEAN_RESTART", False)     # switched off
+    sel = _select(script, list(PLANT))
+    assert sel["set"].labels == list(PLANT[:3]) and sel["parsimony"] is None
+    assert selection.verdict(sel, 1.0, cells)["effect"] == "unexplained"
+
+
 def test_three_that_leave_a_gap_give_way_to_two_that_close_it(monkeypatch):
     """Seed 7741 run 67's shape: forward selection took three effects that close the held-out
     total (0.95) but leave a cell significant, while two others, found by the merge, close 0.90

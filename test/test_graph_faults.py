@@ -212,7 +212,12 @@ def test_fast_plant_keeps_within_its_lead_of_a_recorder_and_lets_a_stopped_one_g
         lis.spin_until(lambda: False, 1.5)
         k_after = lis.k_next
         assert lis.spin_until(lambda: "no longer waited for" in plant.log(), 10), plant.log()
-        assert lis.spin_until(lambda: lis.k_next >= k_after + 50000, 30), g.logs()
+        # the plant runs on without it; the recorder is let run again at once, while the
+        # plant's writers still hold what it has not taken (keep-last 1000 batches, 10 s) and
+        # before the plant ends (a CI run waited for 5 s more of samples here: on a loaded host
+        # the plant had ended before, and the bag stopped where the recorder had)
+        assert lis.spin_until(lambda: lis.k_next >= k_after + 2000, 30), g.logs()
+        assert plant.poll() is None, "the plant ended before the recorder was let run again"
         os.kill(rec.pid, signal.SIGCONT)
         assert plant.wait(120) == 0, g.logs()
         assert rec.stop(signal.SIGINT, 30) == 0, rec.log()
@@ -220,7 +225,7 @@ def test_fast_plant_keeps_within_its_lead_of_a_recorder_and_lets_a_stopped_one_g
     lis.close()
     print(f"held at {k_held * 1e-4:.2f} s: {(k_after - k_held)} samples in 1.5 s")
     assert k_after - k_held <= 100, "the plant ran on past its lead of a stopped recorder"
-    assert "reports again" in log, log
+    assert "reports again (written through" in log, log     # taken back, not only let go
     warned = [s for s in seen if s["name"].endswith("plant") and s["level"] == 1
               and "for a recorder" in s["message"]]
     assert warned, [s["message"] for s in seen if s["name"].endswith("plant")]

@@ -21,7 +21,11 @@ parts of two true ones better than either does alone). When the set found is not
 (explains < EXPLAIN_CONFIDENT or leaves a significant cell), forward selection is run again from
 each of the next RESTARTS singles (those explaining >= RESTART_MIN_EXPLAINED alone and not in
 the set); a set with clearly less misfit (by SWAP_GAIN, and explaining ADD_MIN more) replaces
-it; this stops at a complete set.
+it; this stops at a complete set. A set of MAX_EFFECTS that leaves a significant cell (SPENT:
+unexplained) gives way to a restart's smaller set that leaves none (CLEAN_RESTART), though with
+more misfit; its members are never confident (seed 5189 run 93: a friction factor, an offset
+jump and a recess, shrink 0.87, three cells left, over the true residual motion and diaphragm
+stiffness, shrink 0.83 and no cell; docs/diagnosis.md).
 Backward pass: each member's *share* is the held-out shrink it adds when added last, i.e.
 shrink(S) - shrink(S without it, refitted); while the smallest share is below DROP_MIN and the set
 has two or more members, that member is dropped (the set refitted without it). A member is also
@@ -140,6 +144,8 @@ CAPPED_SHARE = True    # a member of a set of MAX_EFFECTS: confident only with a
                        # least DROP_MIN_INCOMPLETE
 NAME_SHRINK = ADD_MIN  # a set is named only if it shrinks the held-out gap by at least this
                        # much (the bar every member after the first meets: ADD_MIN)
+CLEAN_RESTART = True   # a restart's smaller set that leaves no significant cell replaces a set
+                       # of MAX_EFFECTS that leaves one; its members are never confident
 
 
 def metrics(after: dict, g0: float) -> dict:
@@ -370,7 +376,7 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None,
     best_pair_sets = {}
     S, stop = _forward(S, g0, members_all, run, show, alternatives, best_pair_sets, trace)
     # --- other starts: the best single alone need not be a member of the best set -----------
-    restarts = []
+    restarts, parsimony = [], None
     if not _complete(S):
         for start in ranked[1:1 + RESTARTS]:
             if start.labels[0] in S.labels or start.m["explained"] < RESTART_MIN_EXPLAINED:
@@ -382,12 +388,18 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None,
             alt_alts = {start.labels[0]: [r for r in ranked if r is not start]}
             T, why = _forward(start, g0, members_all, run, show, alt_alts, best_pair_sets,
                               alt_trace)
-            # clearly less misfit, by as much as an added effect must bring
+            # clearly less misfit, by as much as an added effect must bring (once a set that
+            # leaves no cell is taken for a capped one, only by another that leaves none)
             better = (T.m["misfit"] < (1.0 - SWAP_GAIN) * S.m["misfit"]
-                      and T.m["explained"] - S.m["explained"] >= ADD_MIN)
+                      and T.m["explained"] - S.m["explained"] >= ADD_MIN
+                      and not (parsimony and remaining(T.after)))
+            clean = not better and _clean_for_capped(S, T)
             restarts.append({"start": start.labels[0], "set": T.describe(),
-                             "taken": better, "steps": alt_trace})
-            if better:
+                             "taken": better or clean, "steps": alt_trace,
+                             **({"clean": True} if clean else {})})
+            if clean:
+                parsimony = list(S.labels)
+            if better or clean:
                 S, stop = T, why
                 alternatives.update(alt_alts)
                 trace = alt_trace
@@ -428,7 +440,17 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None,
     return {"set": S, "shares": shares, "cell_shares": last.get("cell_shares", {}),
             "steps": trace, "backward": backward, "swaps": swaps,
             "exchanges": exchanges, "stop": stop, "ranked": ranked, "restarts": restarts,
-            "merges": merges, "phase_resolution_s": phase_resolution_s}
+            "merges": merges, "phase_resolution_s": phase_resolution_s,
+            "parsimony": parsimony}
+
+
+def _clean_for_capped(S: SetEval, T: SetEval) -> bool:
+    """A restart's set T replaces S although it leaves more misfit (CLEAN_RESTART): S has
+    spent every effect and still leaves a significant cell (SPENT would make it unexplained),
+    while T, with fewer members, leaves no cell above its noise floor and would be named."""
+    return (CLEAN_RESTART and len(S.members) >= MAX_EFFECTS and bool(remaining(S.after))
+            and len(T.members) < len(S.members) and not remaining(T.after)
+            and T.m["explained"] >= EXPLAIN_NAME and T.m["shrink"] >= NAME_SHRINK)
 
 
 def _screen_and_refit(members, values, screen, run, g0, show, what) -> tuple[list, list]:
@@ -712,6 +734,10 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
         phase = unresolved(S, i, sel.get("phase_resolution_s", 0.0))
         if phase:
             reasons.append(phase)
+        if sel.get("parsimony"):
+            reasons.append(f"the set was taken, as it leaves no cell above its noise floor, "
+                           f"over {' + '.join(sel['parsimony'])}, which leaves less misfit but "
+                           f"a significant cell with all {MAX_EFFECTS} effects")
         row = {"effect": c.effect.id}
         if c.sensor:
             row["sensor"] = c.sensor
