@@ -539,7 +539,8 @@ def run_one(spec: dict, cycles: int = 16, workdir: str | None = None, fit_effort
                         "steps": [{"added": st.get("added"), "candidate": st.get("candidate"),
                                    "adds_shrink": st.get("adds_shrink")}
                                   for st in res["selection"]["steps"]],
-                        "backward": res["selection"]["backward"]}
+                        "backward": res["selection"]["backward"],
+                        "taken_over_capped": res["selection"].get("taken_over_capped")}
     rec["gap_map"] = res["gap"]
     rec["floor_map"] = res["noise_floor"]
     form = bool(spec.get("form"))
