@@ -610,15 +610,15 @@ def test_a_restart_of_two_that_leaves_no_cell_is_named_over_three_that_leave_one
     cells = [{"sensor": "reservoir", "phase": "combustion", "z": 9.0}]
     sel = _select(script, list(PLANT))
     assert sorted(sel["set"].labels) == sorted(two)
-    assert sel["parsimony"] == list(PLANT[:3])
-    assert [r["clean"] for r in sel["restarts"] if r.get("taken")] == [True]
+    assert sel["taken_over_capped"] == list(PLANT[:3])
+    assert [r["clean"] for r in sel["restarts"] if r["taken"]] == [True]
     v = selection.verdict(sel, 1.0, cells)
     assert sorted(m["label"] for m in v["effects"]) == sorted(two)
     assert not v["confident"] and not any(m["confident"] for m in v["effects"])
     assert all("leaves no cell above its noise floor" in m["reason"] for m in v["effects"])
     monkeypatch.setattr(selection, "CLEAN_RESTART", False)     # switched off
     sel = _select(script, list(PLANT))
-    assert sel["set"].labels == list(PLANT[:3]) and sel["parsimony"] is None
+    assert sel["set"].labels == list(PLANT[:3]) and sel["taken_over_capped"] is None
     assert selection.verdict(sel, 1.0, cells)["effect"] == "unexplained"
 
 

@@ -702,8 +702,9 @@ def infer_cycle_starts(comb: np.ndarray, comp: np.ndarray, res: np.ndarray, cfg:
        more than GROSS_SAMPLES from them (then the two do: two sensors and two injectors agree,
        as a reshaped feature does not by chance; an ignition delay of a few ms moves the
        provisional starts that far); up to PHASE_ROUNDS times, each from the corrected starts.
-       At the configured period the starts are whole grid samples (the controller's): of the rounded starts and their neighbours one sample either way,
-       the one whose replay fits the three features best together is taken (the rounded
+       At the configured period the starts are whole grid samples (the controller's): of the
+       rounded starts and their neighbours one sample either way, the one whose replay fits
+       the three features best together is taken (the rounded
        sub-sample estimate was one sample early in most cycles of a 5 kHz record). That
        choice is not sure (the three features' misfits differ by a fraction of their noise
        between neighbouring samples): where the spark's rise then lies within 1.5 samples of
@@ -1057,11 +1058,11 @@ def _starts_a_cycle(commands: np.ndarray, cfg: Config) -> bool:
 QUIET_CYCLES = 1.25
 
 
-def at_rest_before(quiet_samples: int, cfg: Config) -> bool:
+def at_rest_before(quiet_samples: int, timing) -> bool:
     """Whether `quiet_samples` without a cycle start before a run's first are more than a rig
-    firing at the configured rate can have (QUIET_CYCLES cycles): it was at rest."""
-    from ..core.controller import CycleTiming
-    return quiet_samples > QUIET_CYCLES * CycleTiming.from_config(cfg).period
+    firing at the configured rate (`timing`: the config's CycleTiming) can have (QUIET_CYCLES
+    cycles): it was at rest."""
+    return quiet_samples > QUIET_CYCLES * timing.period
 
 
 def start_at_first_cycle(run: RunData, cfg: Config | None = None) -> RunData:
@@ -1089,13 +1090,15 @@ def start_at_first_cycle(run: RunData, cfg: Config | None = None) -> RunData:
         busy |= not _starts_a_cycle(run.commands, cfg)
     if inj[0] and not busy:
         return run
+    timing = None
     if cfg is not None:
         # the opening of the injector the configured cycle opens first, and no other: a run
         # that starts between the propane injector's closing and the air injector's opening
         # (5.4 ms of each 250 ms cycle on the default config) has the air injector open first,
         # inside the cycle it started in
         from ..core.controller import CycleTiming
-        lead = run.commands[:, C[CycleTiming.from_config(cfg).lead_injector]] > 0
+        timing = CycleTiming.from_config(cfg)
+        lead = run.commands[:, C[timing.lead_injector]] > 0
         up = np.flatnonzero(lead[1:] & ~lead[:-1]) + 1
     else:
         up = np.flatnonzero(inj[1:] & ~inj[:-1]) + 1
@@ -1110,7 +1113,7 @@ def start_at_first_cycle(run: RunData, cfg: Config | None = None) -> RunData:
     meta = dict(run.meta)
     if busy or inj[0] or run.commands[:k].any():
         why = MID_OPERATION
-    elif cfg is not None and at_rest_before(k, cfg):
+    elif timing is not None and at_rest_before(k, timing):
         why = AT_REST
     else:
         why = ("the samples before the first cycle start (a run picked up mid-operation, or "

@@ -277,7 +277,7 @@ class MonitorCore:
         cycles of the first sample heard (daq.at_rest_before, the rule of
         daq.start_at_first_cycle)."""
         return bool(self.origin) and (self.heard_command or
-                                      not at_rest_before(self.waited, self.cfg))
+                                      not at_rest_before(self.waited, self.timing))
 
     def _advance_model(self) -> None:
         if self.sim is None:

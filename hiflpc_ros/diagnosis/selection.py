@@ -376,7 +376,7 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None,
     best_pair_sets = {}
     S, stop = _forward(S, g0, members_all, run, show, alternatives, best_pair_sets, trace)
     # --- other starts: the best single alone need not be a member of the best set -----------
-    restarts, parsimony = [], None
+    restarts, taken_over_capped = [], None
     if not _complete(S):
         for start in ranked[1:1 + RESTARTS]:
             if start.labels[0] in S.labels or start.m["explained"] < RESTART_MIN_EXPLAINED:
@@ -392,13 +392,12 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None,
             # leaves no cell is taken for a capped one, only by another that leaves none)
             better = (T.m["misfit"] < (1.0 - SWAP_GAIN) * S.m["misfit"]
                       and T.m["explained"] - S.m["explained"] >= ADD_MIN
-                      and not (parsimony and remaining(T.after)))
+                      and not (taken_over_capped and remaining(T.after)))
             clean = not better and _clean_for_capped(S, T)
             restarts.append({"start": start.labels[0], "set": T.describe(),
-                             "taken": better or clean, "steps": alt_trace,
-                             **({"clean": True} if clean else {})})
+                             "taken": better or clean, "clean": clean, "steps": alt_trace})
             if clean:
-                parsimony = list(S.labels)
+                taken_over_capped = list(S.labels)
             if better or clean:
                 S, stop = T, why
                 alternatives.update(alt_alts)
@@ -441,7 +440,7 @@ def select(singles: list[dict], g0: float, members_all: list, run, show=None,
             "steps": trace, "backward": backward, "swaps": swaps,
             "exchanges": exchanges, "stop": stop, "ranked": ranked, "restarts": restarts,
             "merges": merges, "phase_resolution_s": phase_resolution_s,
-            "parsimony": parsimony}
+            "taken_over_capped": taken_over_capped}
 
 
 def _clean_for_capped(S: SetEval, T: SetEval) -> bool:
@@ -734,9 +733,9 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
         phase = unresolved(S, i, sel.get("phase_resolution_s", 0.0))
         if phase:
             reasons.append(phase)
-        if sel.get("parsimony"):
+        if sel.get("taken_over_capped"):
             reasons.append(f"the set was taken, as it leaves no cell above its noise floor, "
-                           f"over {' + '.join(sel['parsimony'])}, which leaves less misfit but "
+                           f"over {' + '.join(sel['taken_over_capped'])}, which leaves less misfit but "
                            f"a significant cell with all {MAX_EFFECTS} effects")
         row = {"effect": c.effect.id}
         if c.sensor:
