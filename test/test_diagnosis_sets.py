@@ -100,6 +100,58 @@ def test_forward_selection_adds_the_second_effect_and_stops_on_noise():
                                              ["reservoir_leak", "wall_heat_loss"])
 
 
+def test_a_member_fitted_to_the_bound_of_its_range_is_not_confident(monkeypatch):
+    """A set complete to the noise, but one member's parameter held at the far bound of its
+    range (not its nominal end): that member is not confident, its reason names the bound, and
+    switched off (AT_BOUND) it is confident again. A leak fitted to 0, its nominal, is not held."""
+    cells = [("reservoir", "return")]
+    table = {frozenset(["reservoir_leak"]): after(0.5, cells=cells),
+             frozenset(["friction_factor"]): after(0.4, cells=cells),
+             frozenset(["wall_heat_loss"]): after(0.1, cells=cells),
+             frozenset(["check_valve_leak"]): after(0.05, cells=cells),
+             frozenset(["reservoir_leak", "friction_factor"]): after(0.95),
+             frozenset(["reservoir_leak", "wall_heat_loss"]): after(0.55, cells=cells),
+             frozenset(["reservoir_leak", "check_valve_leak"]): after(0.52, cells=cells),
+             frozenset(["wall_heat_loss", "friction_factor"]): after(0.45, cells=cells)}
+    screens = {(frozenset(["reservoir_leak"]), "friction_factor"): 0.9}
+    hi = fx.get_effect("friction_factor").param_specs(CFG)[0].hi
+    cell = [{"sensor": "reservoir", "phase": "return", "z": 9.0}]
+
+    def members(friction, leak=1e-8):
+        vals = {"reservoir_leak": {"area_m2": leak}, "friction_factor": {"f": friction}}
+        sel = _select(Script(table, screens, values=lambda e: vals.get(e, {"x": 1.0})),
+                      ["reservoir_leak", "friction_factor", "wall_heat_loss", "check_valve_leak"])
+        return {m["label"]: m for m in selection.verdict(sel, 1.0, cell, CFG)["effects"]}
+
+    ok = members(0.2)
+    assert all(m["confident"] and m["at_bound"] == [] for m in ok.values())
+    held = members(hi)["friction_factor"]
+    assert not held["confident"] and held["at_bound"] == ["f"]
+    assert f"fitted to the bound of its range ({hi:g}" in held["reason"]
+    assert members(hi)["reservoir_leak"]["confident"]
+    assert members(0.2, leak=0.0)["reservoir_leak"]["confident"]   # its nominal end
+    monkeypatch.setattr(selection, "AT_BOUND", False)
+    assert members(hi)["friction_factor"]["confident"]
+
+
+def test_at_bound_reads_each_parameters_range_and_its_nominal_end():
+    """The offset jump of seed 8191 run 62 (the spark step at -3 % of 2 MPa, its bound), a time
+    constant at the top of its log range, and values inside or at the nominal end."""
+    jump = ("sensor_offset_jump", "combustion")
+    got = selection.at_bound(jump, {"spark_step_pa": -59999.999999993, "inj_step_pa": -13491.8,
+                                    "tau_s": 0.038}, CFG)
+    assert got == [("spark_step_pa", -60000.0, "Pa")]
+    got = selection.at_bound(("sensor_offset_jump", "compression"),
+                             {"spark_step_pa": 21079.6, "inj_step_pa": 31.1, "tau_s": 1.99999999999},
+                             CFG)
+    assert got == [("tau_s", 2.0, "s")]
+    assert selection.at_bound(jump, {"spark_step_pa": -59000.0, "inj_step_pa": 0.0,
+                                     "tau_s": 0.1}, CFG) == []
+    assert selection.at_bound(("reservoir_leak", None), {"area_m2": 0.0}, CFG) == []
+    assert selection.at_bound(("reservoir_leak", None), {"area_m2": 3e-7}, CFG) == \
+        [("area_m2", 3e-7, "m^2")]
+
+
 def test_a_candidate_that_adds_less_than_the_threshold_is_not_added():
     cells = [("reservoir", "return")]
     S = Script({frozenset(["reservoir_leak"]): after(0.9, cells=cells),

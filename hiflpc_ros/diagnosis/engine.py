@@ -451,7 +451,7 @@ def diagnose(run: RunData, cfg: Config | None = None, effect_ids=None, progress=
                                    runner.run, lambda msg: show(len(cands), len(cands), msg),
                                    phase_resolution_s(run))
         runtime_engine = dict(runner.stats)
-    verdict = selection.verdict(sel, before["total"], sig_cells)
+    verdict = selection.verdict(sel, before["total"], sig_cells, ctx.cfg)
     S = sel["set"] if verdict["effect"] not in ("none", "unexplained") else None
     set_cols = sets.set_columns(ctx, S.members, S.values) if S is not None else None
     if verdict["effect"] == "none":

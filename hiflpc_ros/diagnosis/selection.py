@@ -146,6 +146,9 @@ NAME_SHRINK = ADD_MIN  # a set is named only if it shrinks the held-out gap by a
                        # much (the bar every member after the first meets: ADD_MIN)
 CLEAN_RESTART = True   # a restart's smaller set that leaves no significant cell replaces a set
                        # of MAX_EFFECTS that leaves one; its members are never confident
+AT_BOUND = True        # a member with a parameter fitted to the bound of its range away from its
+                       # nominal value is not confident (at_bound)
+BOUND_TOL = 1e-6       # ... within this fraction of the range (of its log for a log parameter)
 
 
 def metrics(after: dict, g0: float) -> dict:
@@ -632,6 +635,34 @@ def margin_of(S: SetEval, swap: SetEval | None) -> float:
 
 # --- the verdict ---------------------------------------------------------------------------
 
+def at_bound(member, params: dict, cfg) -> list[tuple[str, float, str]]:
+    """The parameters of `member` (fitted values `params`, fold mean) that sit at a bound of
+    their range other than their nominal value: (name, bound, unit), in spec order. The fit is
+    then held by the box, not by the data: the data ask for more of the effect than its range
+    holds, which is how an effect outside the library shows through the nearest one (seed 8191
+    run 62: a combustion transducer nonlinearity, named confident as gain + offset jump with the
+    spark step at -60 kPa, its bound). The mean of the folds is at a bound only if every fold is."""
+    c = sets.candidate(member)
+    nominal = c.effect.nominal(cfg, c.sensor)
+    out = []
+    for p in c.effect.param_specs(cfg, c.sensor):
+        v, v0 = params.get(p.name), nominal.get(p.name)
+        if v is None or p.hi <= p.lo:
+            continue
+        for end, b in ((0.0, p.lo), (1.0, p.hi)):
+            if abs(_box_pos(p, v) - end) <= BOUND_TOL and \
+                    (v0 is None or abs(_box_pos(p, v0) - end) > BOUND_TOL):
+                out.append((p.name, b, p.unit))
+    return out
+
+
+def _box_pos(p, x: float) -> float:
+    """Where x lies in p's range, 0 at lo and 1 at hi (along the log for a log parameter)."""
+    if p.log and p.lo > 0:
+        return math.log(max(x, p.lo) / p.lo) / math.log(p.hi / p.lo)
+    return (x - p.lo) / (p.hi - p.lo)
+
+
 def _member_params(S: SetEval, i: int) -> tuple[dict, dict]:
     vals = [fv[i] for fv in S.values]
     sigs = [fs[i] for fs in S.sigma]
@@ -651,9 +682,10 @@ def _gap_left(cells: list[dict]) -> str:
     return "leaves a significant gap in " + ", ".join(f"{x['sensor']}/{x['phase']}" for x in cells)
 
 
-def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
+def verdict(sel: dict, g0: float, nominal_cells: list[dict], cfg=None) -> dict:
     """The verdict of a selection record (module docstring); `nominal_cells`: the nominal
-    gap's significant cells (none: the verdict is `none`)."""
+    gap's significant cells (none: the verdict is `none`); `cfg`: the config the candidates were
+    fitted with, for their ranges (at_bound; None: not checked, as in the scripted tests)."""
     base = {"gap_before": g0, "headline": "shrink: held-out shrink of the accepted set, "
                                           "1 - gap_after / gap_before"}
     if not nominal_cells:
@@ -733,6 +765,10 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
         phase = unresolved(S, i, sel.get("phase_resolution_s", 0.0))
         if phase:
             reasons.append(phase)
+        pinned = at_bound(m, params, cfg) if AT_BOUND and cfg is not None else []
+        for name, b, unit in pinned:
+            reasons.append(f"its {name} is fitted to the bound of its range ({b:g} {unit}".rstrip()
+                           + "): the data ask for more of it than the effect holds")
         if sel.get("taken_over_capped"):
             reasons.append(f"the set was taken, as it leaves no cell above its noise floor, "
                            f"over {' + '.join(sel['taken_over_capped'])}, which leaves less misfit but "
@@ -742,6 +778,7 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict]) -> dict:
             row["sensor"] = c.sensor
         row.update({"label": c.label, "kind": c.effect.kind, "params": params,
                     "uncertainty": sig, "share": share, "confident": not reasons,
+                    "at_bound": [name for name, _, _ in pinned],
                     "runner_up": swap.labels[-1] if swap is not None else None,
                     "margin": min(mg, 1e3), "reason": "; ".join(reasons)})
         members.append(row)
