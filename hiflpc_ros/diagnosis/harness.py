@@ -520,6 +520,7 @@ def run_one(spec: dict, cycles: int = 16, workdir: str | None = None, fit_effort
     rec["verdict_set"] = [m["label"] for m in v.get("effects", [])]
     rec["members_confident"] = [bool(m["confident"]) for m in v.get("effects", [])]
     rec["shares"] = [m["share"] for m in v.get("effects", [])]
+    rec["members_at_bound"] = [m.get("at_bound", []) for m in v.get("effects", [])]
     rec["verdict_params"] = [{"params": m["params"], "uncertainty": m["uncertainty"]}
                              for m in v.get("effects", [])]
     rec["shrink"] = v.get("shrink")
