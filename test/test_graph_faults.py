@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
 
 from hiflpc_ros.io import codec
 from hiflpc_ros.io.bag import bag_samples, read_raw
@@ -138,7 +139,7 @@ def test_plant_restarted_under_a_recorder_gives_a_bag_per_run(ros_env, tmp_path,
         assert (tmp_path / f"{b}.csv").read_bytes() == (tmp_path / "sim.csv").read_bytes()
 
 
-SHUTDOWN_WHILE_PUBLISHING = textwrap.dedent("""
+STOP_WHILE_PUBLISHING = textwrap.dedent("""
     import os, signal, sys, rclpy
     from rclpy.node import Node
     from std_msgs.msg import String
@@ -146,28 +147,40 @@ SHUTDOWN_WHILE_PUBLISHING = textwrap.dedent("""
 
     class N(Node):
         def __init__(self):
-            super().__init__("pub_at_shutdown")
+            super().__init__("stop_while_publishing")
             self.pub = self.create_publisher(String, "x", 10)
 
-    def loop(node, executor):
-        try:
-            os.kill(os.getpid(), signal.SIGINT)   # rclpy's handler shuts the context down
-            for _ in range(1000):
-                pass
-        except KeyboardInterrupt:
-            pass
-        node.pub.publish(String(data="after"))    # RCLError: publisher's context is invalid
-        return 0
+        def destroy_node(self):
+            print("context ok at destroy:", self.context.ok(), flush=True)
+            super().destroy_node()
 
-    sys.exit(run_main("pub_at_shutdown", N, loop, args=[]))
+    def loop(node, executor):
+        how = sys.argv[1]
+        if how == "external":
+            rclpy.shutdown()                  # the embedding process shuts rclpy down
+        else:
+            os.kill(os.getpid(), getattr(signal, how))
+        while True:                           # a node's loop, publishing until it is ended
+            executor.spin_once(timeout_sec=0.05)
+            node.pub.publish(String(data="x"))   # external: publisher's context is invalid
+
+    sys.exit(run_main("stop_while_publishing", N, loop, args=[]))
 """)
 
 
-def test_ctrl_c_while_publishing_is_a_clean_stop(ros_env):
-    res = subprocess.run([sys.executable, "-c", SHUTDOWN_WHILE_PUBLISHING], env=ros_env,
+@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM", "external"])
+def test_a_stop_while_publishing_is_clean_and_destroys_the_node_before_the_context(ros_env, how):
+    """Ctrl-C and SIGTERM end a node publishing in its loop with exit status 0, no traceback,
+    and its entities destroyed while the context is still valid: the main thread alone tears
+    the node down (nodes.common.run_main). With rclpy's own signal handler the context is shut
+    down from rclpy's signal thread, beside the node's teardown (the rc -11 of docs/faults.md,
+    Signals), and this prints False. An external rclpy.shutdown() is a clean stop too."""
+    res = subprocess.run([sys.executable, "-c", STOP_WHILE_PUBLISHING, how], env=ros_env,
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
-    assert "Traceback" not in res.stderr
+    assert "Traceback" not in res.stderr, res.stderr
+    ok = "external" != how
+    assert f"context ok at destroy: {ok}" in res.stdout, res.stdout + res.stderr
 
 
 def test_a_node_that_crashes_in_native_code_logs_where(ros_env, tmp_path, request):

@@ -354,14 +354,51 @@ def accept() -> SetParametersResult:
     return SetParametersResult(successful=True)
 
 
+class _Signals:
+    """The node's own SIGINT / SIGTERM handling (run_main). While the node runs, the first
+    signal raises KeyboardInterrupt in the main thread (or calls the node's `on_signal`); once
+    its teardown has begun, a signal is only noted, so that nothing interrupts the close and
+    the destruction of the node's entities."""
+
+    def __init__(self, on_signal: Callable | None):
+        self.on_signal, self.received, self.tearing_down = on_signal, None, False
+
+    def __call__(self, signum, frame):
+        first = self.received is None
+        self.received = signum
+        if self.on_signal is not None:
+            self.on_signal(signum, frame)
+        elif first and not self.tearing_down:
+            raise KeyboardInterrupt
+
+    def install(self) -> None:
+        import signal
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self)
+
+
 def run_main(name: str, factory: Callable[[], Node], loop: Callable | None = None,
-             args=None, **init_kw) -> int:
-    """init / build the node / spin (or `loop(node, executor)`) / shutdown, like the ros2
-    demos' talker: Ctrl-C and an external shutdown end the node quietly; a StartupError is
-    logged and gives exit status 2. A crash in native code (a segmentation fault) prints every
-    thread's Python stack to stderr, the node's log, before the process dies (faulthandler)."""
+             args=None, on_signal: Callable | None = None, **init_kw) -> int:
+    """init / build the node / spin (or `loop(node, executor)`) / close, destroy, shutdown.
+    Ctrl-C (SIGINT), SIGTERM and an external shutdown end the node quietly (exit status 0); a
+    StartupError is logged and gives exit status 2. A crash in native code (a segmentation
+    fault) prints every thread's Python stack to stderr, the node's log, before the process
+    dies (faulthandler).
+
+    Signals are the node's own (_Signals), not rclpy's: rclpy's handler shuts the context down
+    from a thread of its own, beside a main thread that may be destroying the node's publishers
+    at that moment, and a plant stopped so crashed in a publisher's destroy (rc -11; the stack
+    is in docs/faults.md, Signals). Here the main thread alone ends the node, in order: the loop
+    ends, `node.close()`, the node's entities are destroyed while the context is valid, then the
+    context is shut down. A loop must wake at least every ~0.1 s (LeanSpinner does, every slow
+    period) for the signal to be seen. `on_signal(signum, frame)`: a node's own handler instead
+    of the KeyboardInterrupt (the recorder's: stop taking, drain, close the bag)."""
     import faulthandler
+    from rclpy.signals import SignalHandlerOptions
     faulthandler.enable()
+    signals = _Signals(on_signal)
+    signals.install()
+    init_kw["signal_handler_options"] = SignalHandlerOptions.NO
     try:
         # Kilted's rclpy.init returns a context manager, Jazzy's None: shut down by hand
         rclpy.init(args=args, **init_kw)
@@ -377,18 +414,19 @@ def run_main(name: str, factory: Callable[[], Node], loop: Callable | None = Non
                 if loop is not None:
                     rc = loop(node, executor)
                 else:
-                    executor.spin()
-                    rc = 0
+                    while True:
+                        executor.spin_once(timeout_sec=0.1)
             except (KeyboardInterrupt, ExternalShutdownException):
                 rc = 0
             except Exception:
-                # Ctrl-C shuts the context down from rclpy's signal handler while the node
-                # may be publishing: "publisher's context is invalid" (an RCLError) is that
+                # an external shutdown (rclpy.shutdown by the embedding process) while the
+                # node was publishing: "publisher's context is invalid" (an RCLError) is that
                 # shutdown, not a failure. Anything else while the context lives is.
                 if node.context.ok():
                     raise
                 rc = 0
             finally:
+                signals.tearing_down = True
                 close = getattr(node, "close", None)
                 if close is not None:
                     close()
@@ -396,6 +434,7 @@ def run_main(name: str, factory: Callable[[], Node], loop: Callable | None = Non
                 node.destroy_node()
             return int(rc or 0)
         finally:
+            signals.tearing_down = True
             rclpy.try_shutdown()
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0

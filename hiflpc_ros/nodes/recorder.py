@@ -40,14 +40,12 @@ subscribed once they appear on the graph (their type is looked up there).
 from __future__ import annotations
 
 import importlib
-import signal
 import sys
 import time
 from datetime import datetime
 
 import rclpy
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 
 from ..io import codec
 from ..io.bag import BagError, free_bytes
@@ -332,12 +330,9 @@ def loop(node: RecorderNode, executor) -> int:
 
 def main(args=None) -> int:
     use_profile("recorder")   # before rclpy.init: readers that free what they took
-    # Our own SIGINT/SIGTERM handlers: stop spinning, take what has arrived, close the bag.
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    # Our own SIGINT/SIGTERM handler: stop spinning, take what has arrived, close the bag.
     _stop.update(signal=None, error=False)
-    rc = run_main("recorder", RecorderNode, loop, args=args,
-                  signal_handler_options=SignalHandlerOptions.NO)
+    rc = run_main("recorder", RecorderNode, loop, args=args, on_signal=_on_signal)
     return 1 if rc == 0 and _stop["error"] else rc
 
 
