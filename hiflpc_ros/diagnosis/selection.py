@@ -109,6 +109,9 @@ in [DROP_MIN, 0.05): 7 were wrong, one of them confident (7741 run 61, an out-of
 combustion transducer curvature named confident as gain + offset jump + a wall heat loss at
 0.026), and the 2 right ones (5501 runs 69 and 97, 0.048) were unconfident for other reasons.
 In sets of two such members were right 16 times of 32, and the bar there stays DROP_MIN.
+A member with a parameter fitted to the far bound of its range (not its nominal end) is not
+confident either (AT_BOUND, at_bound): the data ask for more of it than the effect holds, as an
+effect outside the library does through its nearest ones (seed 8191 run 62).
 """
 from __future__ import annotations
 
