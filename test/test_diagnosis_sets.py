@@ -102,8 +102,9 @@ def test_forward_selection_adds_the_second_effect_and_stops_on_noise():
 
 def test_a_member_fitted_to_the_bound_of_its_range_is_not_confident(monkeypatch):
     """A set complete to the noise, but one member's parameter held at the far bound of its
-    range (not its nominal end): that member is not confident, its reason names the bound, and
-    switched off (AT_BOUND) it is confident again. A leak fitted to 0, its nominal, is not held."""
+    range (not its nominal end): that member is not confident, its reason names the bound, nor
+    is the member fitted beside it; switched off (AT_BOUND) both are confident again. A leak
+    fitted to 0, its nominal, is not held."""
     cells = [("reservoir", "return")]
     table = {frozenset(["reservoir_leak"]): after(0.5, cells=cells),
              frozenset(["friction_factor"]): after(0.4, cells=cells),
@@ -128,10 +129,12 @@ def test_a_member_fitted_to_the_bound_of_its_range_is_not_confident(monkeypatch)
     held = members(hi)["friction_factor"]
     assert not held["confident"] and held["at_bound"] == ["f"]
     assert f"fitted to the bound of its range ({hi:g}" in held["reason"]
-    assert members(hi)["reservoir_leak"]["confident"]
+    beside = members(hi)["reservoir_leak"]      # fitted jointly with the held member
+    assert not beside["confident"] and beside["at_bound"] == []
+    assert "fitted beside friction_factor, held by the bound" in beside["reason"]
     assert members(0.2, leak=0.0)["reservoir_leak"]["confident"]   # its nominal end
     monkeypatch.setattr(selection, "AT_BOUND", False)
-    assert members(hi)["friction_factor"]["confident"]
+    assert all(m["confident"] for m in members(hi).values())
 
 
 def test_at_bound_reads_each_parameters_range_and_its_nominal_end():

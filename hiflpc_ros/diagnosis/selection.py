@@ -110,8 +110,9 @@ combustion transducer curvature named confident as gain + offset jump + a wall h
 0.026), and the 2 right ones (5501 runs 69 and 97, 0.048) were unconfident for other reasons.
 In sets of two such members were right 16 times of 32, and the bar there stays DROP_MIN.
 A member with a parameter fitted to the far bound of its range (not its nominal end) is not
-confident either (AT_BOUND, at_bound): the data ask for more of it than the effect holds, as an
-effect outside the library does through its nearest ones (seed 8191 run 62).
+confident, nor is any member fitted jointly beside it (AT_BOUND, at_bound): the data ask for more
+of it than the effect holds, as an effect outside the library does through its nearest ones
+(seed 8191 run 62).
 """
 from __future__ import annotations
 
@@ -149,8 +150,8 @@ NAME_SHRINK = ADD_MIN  # a set is named only if it shrinks the held-out gap by a
                        # much (the bar every member after the first meets: ADD_MIN)
 CLEAN_RESTART = True   # a restart's smaller set that leaves no significant cell replaces a set
                        # of MAX_EFFECTS that leaves one; its members are never confident
-AT_BOUND = True        # a member with a parameter fitted to the bound of its range away from its
-                       # nominal value is not confident (at_bound)
+AT_BOUND = True        # a set with a member whose parameter is fitted to the bound of its range
+                       # away from its nominal value: no member is confident (at_bound)
 BOUND_TOL = 1e-6       # ... within this fraction of the range (of its log for a log parameter)
 
 
@@ -734,6 +735,10 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict], cfg=None) -> dict:
             f"({' + '.join(S.labels)}, held-out shrink {sh:.2f}) and still {gap}: the library "
             f"does not hold what the data show, or not within {MAX_EFFECTS} effects"),
             stop=sel.get("stop"))
+    # members fitted to a far bound of their range (at_bound): the set's joint fit is held by the
+    # box, so no member of it is confident
+    pinned_all = [at_bound(m, _member_params(S, i)[0], cfg) if AT_BOUND and cfg is not None
+                  else [] for i, m in enumerate(S.members)]
     members = []
     for i, m in enumerate(S.members):
         c = sets.candidate(m)
@@ -768,10 +773,13 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict], cfg=None) -> dict:
         phase = unresolved(S, i, sel.get("phase_resolution_s", 0.0))
         if phase:
             reasons.append(phase)
-        pinned = at_bound(m, params, cfg) if AT_BOUND and cfg is not None else []
+        pinned = pinned_all[i]
         for name, b, unit in pinned:
             reasons.append(f"its {name} is fitted to the bound of its range ({b:g} {unit}".rstrip()
                            + "): the data ask for more of it than the effect holds")
+        held = [S.labels[j] for j, pj in enumerate(pinned_all) if pj and j != i]
+        if held:
+            reasons.append(f"it is fitted beside {', '.join(held)}, held by the bound of its range")
         if sel.get("taken_over_capped"):
             reasons.append(f"the set was taken, as it leaves no cell above its noise floor, "
                            f"over {' + '.join(sel['taken_over_capped'])}, which leaves less misfit but "
