@@ -73,16 +73,22 @@ def _select(script, order):
     return selection.select(singles, 1.0, [M[e] for e in PLANT], script.run)
 
 
-def test_forward_selection_adds_the_second_effect_and_stops_on_noise():
+def leak_and_friction() -> dict:
+    """Held-out maps of a run whose gap a reservoir leak + friction factor close to the noise
+    (0.95), each alone or with another candidate leaving the reservoir's return phase."""
     cells = [("reservoir", "return")]
-    S = Script({frozenset(["reservoir_leak"]): after(0.5, cells=cells),
-                frozenset(["friction_factor"]): after(0.4, cells=cells),
-                frozenset(["wall_heat_loss"]): after(0.1, cells=cells),
-                frozenset(["check_valve_leak"]): after(0.05, cells=cells),
-                frozenset(["reservoir_leak", "friction_factor"]): after(0.95),
-                frozenset(["reservoir_leak", "wall_heat_loss"]): after(0.55, cells=cells),
-                frozenset(["reservoir_leak", "check_valve_leak"]): after(0.52, cells=cells),
-                frozenset(["wall_heat_loss", "friction_factor"]): after(0.45, cells=cells)},
+    return {frozenset(["reservoir_leak"]): after(0.5, cells=cells),
+            frozenset(["friction_factor"]): after(0.4, cells=cells),
+            frozenset(["wall_heat_loss"]): after(0.1, cells=cells),
+            frozenset(["check_valve_leak"]): after(0.05, cells=cells),
+            frozenset(["reservoir_leak", "friction_factor"]): after(0.95),
+            frozenset(["reservoir_leak", "wall_heat_loss"]): after(0.55, cells=cells),
+            frozenset(["reservoir_leak", "check_valve_leak"]): after(0.52, cells=cells),
+            frozenset(["wall_heat_loss", "friction_factor"]): after(0.45, cells=cells)}
+
+
+def test_forward_selection_adds_the_second_effect_and_stops_on_noise():
+    S = Script(leak_and_friction(),
                {(frozenset(["reservoir_leak"]), "friction_factor"): 0.9,
                 (frozenset(["reservoir_leak"]), "wall_heat_loss"): 0.1,
                 (frozenset(["reservoir_leak"]), "check_valve_leak"): 0.05})
@@ -105,15 +111,7 @@ def test_a_member_fitted_to_the_bound_of_its_range_is_not_confident(monkeypatch)
     range (not its nominal end): that member is not confident, its reason names the bound, nor
     is the member fitted beside it; switched off (AT_BOUND) both are confident again. A leak
     fitted to 0, its nominal, is not held."""
-    cells = [("reservoir", "return")]
-    table = {frozenset(["reservoir_leak"]): after(0.5, cells=cells),
-             frozenset(["friction_factor"]): after(0.4, cells=cells),
-             frozenset(["wall_heat_loss"]): after(0.1, cells=cells),
-             frozenset(["check_valve_leak"]): after(0.05, cells=cells),
-             frozenset(["reservoir_leak", "friction_factor"]): after(0.95),
-             frozenset(["reservoir_leak", "wall_heat_loss"]): after(0.55, cells=cells),
-             frozenset(["reservoir_leak", "check_valve_leak"]): after(0.52, cells=cells),
-             frozenset(["wall_heat_loss", "friction_factor"]): after(0.45, cells=cells)}
+    table = leak_and_friction()
     screens = {(frozenset(["reservoir_leak"]), "friction_factor"): 0.9}
     hi = fx.get_effect("friction_factor").param_specs(CFG)[0].hi
     cell = [{"sensor": "reservoir", "phase": "return", "z": 9.0}]

@@ -737,12 +737,13 @@ def verdict(sel: dict, g0: float, nominal_cells: list[dict], cfg=None) -> dict:
             stop=sel.get("stop"))
     # members fitted to a far bound of their range (at_bound): the set's joint fit is held by the
     # box, so no member of it is confident
-    pinned_all = [at_bound(m, _member_params(S, i)[0], cfg) if AT_BOUND and cfg is not None
-                  else [] for i, m in enumerate(S.members)]
+    fitted = [_member_params(S, i) for i in range(len(S.members))]
+    pinned_all = [at_bound(m, fitted[i][0], cfg) if AT_BOUND and cfg is not None else []
+                  for i, m in enumerate(S.members)]
     members = []
     for i, m in enumerate(S.members):
         c = sets.candidate(m)
-        params, sig = _member_params(S, i)
+        params, sig = fitted[i]
         swap = sel["swaps"][i] if i < len(sel["swaps"]) else None
         mg = margin_of(S, swap)
         share = sel["shares"][i]
