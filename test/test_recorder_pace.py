@@ -71,3 +71,38 @@ def test_a_stopped_recorder_is_forgotten_at_once_and_lead_zero_never_waits():
     off = RecorderPace(0)
     off.note(1, 0, 0.0)
     assert off.holds(10 ** 9, 100.0) == (False, [])
+
+
+def test_a_hold_asks_for_its_status_once_as_it_reaches_warn_after():
+    """The plant publishes /diagnostics at once when a hold reaches warn_after_s (its WARN),
+    so that a hold shorter than the 1 s status period is seen; the plant's loop wakes for it."""
+    pace = RecorderPace(LEAD, timeout_s=1.0, warn_after_s=0.5)
+    pace.note(1, 0, 0.0)
+    assert pace.holds(LEAD, 0.2) == (True, [])
+    assert pace.wait_s(0.2) == pytest.approx(0.5)       # wake at 0.7 s for the status
+    assert not pace.warn_due(0.69)
+    assert pace.warn_due(0.7)
+    assert not pace.warn_due(0.8)                       # once per hold
+    assert pace.wait_s(0.8) == pytest.approx(0.2)       # then until the let-go is due
+    pace.note(1, 100, 0.9)
+    assert pace.holds(LEAD, 0.9) == (False, [])
+    assert pace.holds(LEAD + 100, 1.0) == (True, [])    # a new hold asks again
+    assert not pace.warn_due(1.4) and pace.warn_due(1.5)
+    assert not RecorderPace(LEAD).warn_due(10.0)        # no warn_after_s: never
+
+
+def test_a_recorder_that_reports_again_but_writes_nothing_is_named_as_deaf():
+    """Taken back after a let-go, a recorder that writes nothing more before it is let go
+    again receives nothing the plant publishes: the let-go says so. One that writes on is
+    not named, however often it is let go."""
+    pace = RecorderPace(LEAD, timeout_s=1.0)
+    pace.note(1, 0, 0.0)
+    _, gone = pace.holds(LEAD, 1.0)
+    assert len(gone) == 1 and "receive nothing" not in gone[0]
+    pace.note(1, 0, 1.5)                                   # reports again, as far as before
+    _, gone = pace.holds(LEAD, 2.5)
+    assert len(gone) == 1 and "seems to receive nothing the plant publishes" in gone[0]
+    pace.note(1, 100, 3.0)                                 # reports again, and writes on
+    pace.note(1, 200, 3.1)
+    _, gone = pace.holds(LEAD + 200, 4.2)
+    assert len(gone) == 1 and "receive nothing" not in gone[0]

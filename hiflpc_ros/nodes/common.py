@@ -67,6 +67,7 @@ class LeanSpinner:
         self.gc = SignalHandlerGuardCondition(context=self.ctx)
         self.ws = _rclpy.WaitSet(len(self.subs), 1, 0, 0, 0, 0, self.ctx.handle)
         self.taken = 0
+        self.info: dict | None = None
 
     def _take_all(self, ready) -> int:
         n = 0
@@ -79,6 +80,7 @@ class LeanSpinner:
                     info = sub.handle.take_message(sub.msg_type, sub.raw)
                 if info is None:
                     break
+                self.info = info[1]     # the message's MessageInfo, for the handler to read
                 handler(info[0])
                 n += 1
                 left -= 1

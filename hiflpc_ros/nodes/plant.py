@@ -44,7 +44,7 @@ from ..core.channels import PRESSURE_SENSORS, SAMPLE_DT_S, sample_index
 from ..core.config import ConfigError, load_config
 from ..lockstep import PlantLogic, plant_keys, plant_restart_only, sensor_noise, step_messages
 from ..lockstep.gate import CommandGate, fmt_id
-from ..lockstep.health import plant_status
+from ..lockstep.health import RECORDER_WARN_S, plant_status
 from ..lockstep.pacer import MODES, Pacer
 from ..lockstep.recorders import RecorderPace
 from .common import (LeanSpinner, RefusalLog, StartupError, accept, check_overrides, declare,
@@ -120,7 +120,7 @@ class PlantNode(Node):
         self.gate = CommandGate(float(p("controller_timeout_s").value), self._lookahead_cap())
         self.max_commands_bytes = int(p("max_commands_bytes").value)
         self.recorders = RecorderPace(sample_index(float(p("recorder_lead_s").value)),
-                                      float(p("recorder_timeout_s").value))
+                                      float(p("recorder_timeout_s").value), RECORDER_WARN_S)
         self.status_name = codec.status_name(self.get_name(), self.get_namespace())
         self.refusals = RefusalLog(self.get_logger())
         self.noise = sensor_noise(self.cfg)
@@ -245,9 +245,12 @@ class PlantNode(Node):
         """Fast mode: a recorder has not written enough of what was published yet."""
         if self.mode != "fast":
             return False
-        held, gone = self.recorders.holds(self.published_k, time.monotonic())
+        now = time.monotonic()
+        held, gone = self.recorders.holds(self.published_k, now)
         for text in gone:
             self.get_logger().warning(text)
+        if held and self.recorders.warn_due(now):
+            self.publish_diagnostics()      # the WARN at once, not at the next period
         return held
 
     def on_parameters(self, params):

@@ -158,7 +158,8 @@ class Listener:
     Checks as it hears: every `pressures` sample follows the previous one (k + 1) - gaps and
     repeats are counted; `/clock` values; `cycle_report` JSON; the FluidPressure topics'
     frames and stamps; receipt time of each batch (CLOCK_MONOTONIC, the clock the plant paces
-    realtime mode with, for its latency).
+    realtime mode with, for its latency) and its source timestamp (the writer's system time:
+    when the plant published it, whatever the listener's lag).
     """
 
     def __init__(self, name: str = "hiflpc_listener", keep_samples: bool = False,
@@ -191,10 +192,12 @@ class Listener:
         self.fluid: dict[str, list[tuple[int, str, float, float]]] = {}  # stamp, frame, Pa, var
         self.status: dict | None = None
         self.recv: list[tuple[int, int]] = []   # (k_end, receipt time.monotonic_ns)
+        self.sent: list[tuple[int, int]] = []   # (k_end, the writer's source timestamp, ns)
         self.commands = 0
         self.on_cycle: Callable[[dict], None] | None = None
         self.diagnostics: list[tuple[int, codec.DiagnosticStatus]] = []  # (receipt ns, status)
         self.requests: list = []                 # decoded sample_hold (codec.Request)
+        self.recorded: list[tuple] = []   # recorders' reports (samples, id, source timestamp)
         self.on_request: Callable[[object], None] | None = None
         self.on_state: Callable[[tuple, np.ndarray], None] | None = None
         subs = []
@@ -224,6 +227,8 @@ class Listener:
                 sub(t, self._on_diagnostics)
             elif t == "sample_hold":
                 sub(t, self._on_request)
+            elif t == "recorded":
+                sub(t, self._on_recorded)
             elif t.endswith("/pressure"):
                 sub(t, lambda m, s=t.split("/")[0]: self._on_fluid(s, m))
         self.executor = make_executor()
@@ -250,6 +255,9 @@ class Listener:
         self.n_samples += rows.shape[0]
         self.batches += 1
         self.recv.append((int(k[-1]) + 1, now))
+        info = self.spinner.info
+        if info is not None:
+            self.sent.append((int(k[-1]) + 1, int(info["source_timestamp"])))
         if self.keep_samples:
             self.samples.append(rows)
 
@@ -264,6 +272,11 @@ class Listener:
     def _on_diagnostics(self, msg) -> None:
         now = time.monotonic_ns()
         self.diagnostics += [(now, s) for s in codec.decode_diagnostics(msg)[1]]
+
+    def _on_recorded(self, msg) -> None:
+        info = self.spinner.info
+        self.recorded.append((*codec.decode_recorded(msg),
+                              None if info is None else int(info["source_timestamp"])))
 
     def _on_request(self, msg) -> None:
         req = codec.decode_sample_hold(msg)
