@@ -59,19 +59,21 @@ class LeanSpinner:
         self.node, self.executor = node, executor
         self.ctx = node.context
         # (subscription, handler(msg)[, most messages taken per wake-up]): a limit keeps a
-        # burst of costly messages (the plant's `commands` flood) from holding up the caller
+        # burst of costly messages (the plant's `commands` flood) from holding up the caller.
+        # A handler that takes two arguments gets (msg, message info), as rclpy's executor
+        # gives a subscription callback of two (it may run these callbacks too, each slow period)
         self.subs = list(subscriptions)
+        self.with_info = [_takes_message_info(s[1]) for s in self.subs]
         self.slow = slow_period_s
         self.coalesce = coalesce_s   # after a wake-up, let more messages arrive (throughput)
         self.next_slow = 0.0
         self.gc = SignalHandlerGuardCondition(context=self.ctx)
         self.ws = _rclpy.WaitSet(len(self.subs), 1, 0, 0, 0, 0, self.ctx.handle)
         self.taken = 0
-        self.info: dict | None = None
 
     def _take_all(self, ready) -> int:
         n = 0
-        for sub, handler, *limit in self.subs:
+        for (sub, handler, *limit), with_info in zip(self.subs, self.with_info):
             if ready is not None and sub.handle.pointer not in ready:
                 continue
             left = limit[0] if limit else -1
@@ -80,8 +82,10 @@ class LeanSpinner:
                     info = sub.handle.take_message(sub.msg_type, sub.raw)
                 if info is None:
                     break
-                self.info = info[1]     # the message's MessageInfo, for the handler to read
-                handler(info[0])
+                if with_info:
+                    handler(*info)
+                else:
+                    handler(info[0])
                 n += 1
                 left -= 1
         self.taken += n
@@ -119,6 +123,19 @@ class LeanSpinner:
             time.sleep(self.coalesce)
             return self._take_all(None)
         return self._take_all(set(ready)) if ready else 0
+
+
+def _takes_message_info(handler) -> bool:
+    """Whether `handler` is called (msg, message info), by rclpy's rule for a subscription
+    callback: one that cannot be called with the message alone but can with two arguments."""
+    import inspect
+    sig = inspect.signature(handler)
+    try:
+        sig.bind(object())
+        return False
+    except TypeError:
+        sig.bind(object(), object())
+        return True
 
 
 class ExitStackOf:

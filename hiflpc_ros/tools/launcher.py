@@ -238,7 +238,7 @@ class Listener:
         self.publishers: dict[str, object] = {}
 
     # callbacks -----------------------------------------------------------------------------
-    def _on_pressures(self, msg) -> None:
+    def _on_pressures(self, msg, info: dict) -> None:
         rows = codec.decode_pressures(msg)
         now = time.monotonic_ns()
         k = np.rint(rows[:, 0] / SAMPLE_DT_S).astype(np.int64)
@@ -255,9 +255,7 @@ class Listener:
         self.n_samples += rows.shape[0]
         self.batches += 1
         self.recv.append((int(k[-1]) + 1, now))
-        info = self.spinner.info
-        if info is not None:
-            self.sent.append((int(k[-1]) + 1, int(info["source_timestamp"])))
+        self.sent.append((int(k[-1]) + 1, int(info["source_timestamp"])))
         if self.keep_samples:
             self.samples.append(rows)
 
@@ -273,10 +271,8 @@ class Listener:
         now = time.monotonic_ns()
         self.diagnostics += [(now, s) for s in codec.decode_diagnostics(msg)[1]]
 
-    def _on_recorded(self, msg) -> None:
-        info = self.spinner.info
-        self.recorded.append((*codec.decode_recorded(msg),
-                              None if info is None else int(info["source_timestamp"])))
+    def _on_recorded(self, msg, info: dict) -> None:
+        self.recorded.append((*codec.decode_recorded(msg), int(info["source_timestamp"])))
 
     def _on_request(self, msg) -> None:
         req = codec.decode_sample_hold(msg)
