@@ -653,9 +653,9 @@ def at_bound(member, params: dict, cfg) -> list[tuple[str, float, str]]:
         v, v0 = params.get(p.name), nominal.get(p.name)
         if v is None or p.hi <= p.lo:
             continue
+        pos, pos0 = _box_pos(p, v), None if v0 is None else _box_pos(p, v0)
         for end, b in ((0.0, p.lo), (1.0, p.hi)):
-            if abs(_box_pos(p, v) - end) <= BOUND_TOL and \
-                    (v0 is None or abs(_box_pos(p, v0) - end) > BOUND_TOL):
+            if abs(pos - end) <= BOUND_TOL and (pos0 is None or abs(pos0 - end) > BOUND_TOL):
                 out.append((p.name, b, p.unit))
     return out
 

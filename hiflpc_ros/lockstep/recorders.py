@@ -92,10 +92,16 @@ class RecorderPace:
             self.held_since = None
         return held, gone
 
+    def _warn_at(self) -> float | None:
+        """When this hold's status is due (None: no hold, or asked for already)."""
+        if self.warn_after_s is None or self.held_since is None or self.warned:
+            return None
+        return self.held_since + self.warn_after_s
+
     def warn_due(self, now: float) -> bool:
         """True once per hold, when it has lasted warn_after_s: publish the status now."""
-        if (self.warn_after_s is None or self.held_since is None or self.warned
-                or now < self.held_since + self.warn_after_s):
+        at = self._warn_at()
+        if at is None or now < at:
             return False
         self.warned = True
         return True
@@ -110,8 +116,9 @@ class RecorderPace:
         if not self.heard:
             return 0.0
         due = min(self.heard.values()) + self.timeout_s
-        if self.warn_after_s is not None and self.held_since is not None and not self.warned:
-            due = min(due, self.held_since + self.warn_after_s)
+        at = self._warn_at()
+        if at is not None:
+            due = min(due, at)
         return max(0.0, due - now)
 
     @property
